@@ -24,6 +24,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the map in DIR")
     p.add_argument("--force", action="store_true", help="replace the outputs in DIR")
     p.add_argument("--rate", choices=("1", "max"), default="1", help="realtime replay rate")
+    p.add_argument(
+        "--read-ahead",
+        type=int,
+        default=2,
+        metavar="N",
+        help="lockstep: frames the imaging thread may run ahead of the agents (0: none; the "
+        "outputs do not depend on it)",
+    )
     add_config_options(p)
     p.set_defaults(func=_run)
 
@@ -56,6 +64,7 @@ def _run(args: argparse.Namespace) -> int:
         dump_features=args.dump_features,
         resume=args.resume,
         force=args.force,
+        read_ahead=args.read_ahead,
     )
     brief = {k: s[k] for k in ("frames", "wall_s", "fps", "features")}
     print(json.dumps(brief, indent=1, sort_keys=True))

@@ -15,7 +15,10 @@ class ImagingAgent(Agent):
 
     ``context.extras["timing"]`` (a callable ``(stage, ms)``), when present, receives the stage
     times; ``context.extras["features_sink"]`` (a callable ``(stamp_s, features)``) the features
-    of every frame (``cans run --dump-features``).
+    of every frame (``cans run --dump-features``); ``context.extras["imaging_prefetch"]`` (an
+    :class:`~cans.agents.prefetch.ImagingPrefetcher`), when present, supplies results computed
+    ahead in a thread for the frames it read (the lockstep read-ahead), which are used instead
+    of computing them again.
     """
 
     name = "imaging"
@@ -34,13 +37,15 @@ class ImagingAgent(Agent):
         msg = self.frames.take()
         if msg is None:
             return False
-        result = self.pipeline.process(msg.to_frame())
+        pre = self.context.extras.get("imaging_prefetch")
+        result = None if pre is None else pre.result_for(msg.frame_index, msg.stamp_s)
+        if result is None:
+            result = self.pipeline.process(msg.to_frame())
         self.last_result = result
         timing = self.context.extras.get("timing")
         if timing is not None:
             for stage, ms in result.timings_ms.items():
-                if stage != "total":
-                    timing(f"imaging.{stage}", ms)
+                timing(f"imaging.{'compute' if stage == 'total' else stage}", ms)
         sink = self.context.extras.get("features_sink")
         if sink is not None:
             sink(msg.stamp_s, result.features)

@@ -10,6 +10,15 @@ store → slam updates and fills the buffer → dbutil applies the buffer to the
 :func:`run_lockstep` writes into the run folder: ``trajectory.tum``, ``map.sqlite``,
 ``map.json``, ``timing.csv`` (``frame,stage,ms`` with a ``total`` row per frame),
 ``summary.json`` and, when asked, ``features.jsonl``.
+
+With ``read_ahead`` (the default) the source is wrapped in an
+:class:`~cans.agents.prefetch.ImagingPrefetcher`: a thread reads frame k+1 and runs the imaging
+module on it while the agents step through frame k. The imaging module is a pure function of
+the frame, so the outputs are the same byte for byte as without read-ahead; the step order the
+agents see is unchanged. Timing rows then mean: ``imaging`` the time the imaging agent held up
+the frame (waiting for the thread, publishing), ``imaging.compute`` (and ``imaging.channels``,
+``.segment``, ``.extract``) the work itself, done in the thread; ``total`` is the wall time of
+the frame in the stepping thread.
 """
 
 from __future__ import annotations
@@ -111,6 +120,7 @@ def run_lockstep(
     resume: bool = False,
     force: bool = False,
     progress: bool = True,
+    read_ahead: int = 2,
 ) -> dict[str, Any]:
     """Run the whole system over a source in lockstep; return the summary (also in the folder).
 
@@ -130,10 +140,15 @@ def run_lockstep(
         Continue from the folder's map, or replace the folder's outputs.
     progress : bool
         Show a progress bar on stderr (only on a terminal).
+    read_ahead : int
+        Frames the imaging thread may run ahead of the agents (0: no thread, imaging runs in
+        the imaging agent's step). Outputs do not depend on it.
     """
     from cans.kvdb.store import Store
 
     cfg = config or CansConfig()
+    if isinstance(read_ahead, bool) or not isinstance(read_ahead, int) or read_ahead < 0:
+        raise RunError(f"read_ahead: expected an int >= 0, got {read_ahead!r}")
     if frames is not None and int(frames) < 1:
         raise RunError(f"--frames: expected a positive number, got {frames!r}")
     if isinstance(source, str):
@@ -159,6 +174,12 @@ def run_lockstep(
             feat_file.write(features_line(stamp_s, feats))
 
     extras = {"source": src, "timing": timing, "features_sink": sink, "resume_trajectory": False}
+    if read_ahead:
+        from cans.agents.prefetch import ImagingPrefetcher
+        from cans.imaging.pipeline import ImagingPipeline
+
+        pre = ImagingPrefetcher(src, ImagingPipeline(cfg), depth=read_ahead)
+        extras["source"] = extras["imaging_prefetch"] = pre
     ctx = RunContext(
         config=cfg, out_dir=out, run_id="lockstep", store=store, source=src_name, extras=extras
     )
@@ -229,6 +250,7 @@ def run_lockstep(
     kinds = list(rows.kinds)
     summary = {
         "mode": "lockstep",
+        "read_ahead": int(read_ahead),
         "source": src_name,
         "frames": n,
         "wall_s": round(wall_s, 3),

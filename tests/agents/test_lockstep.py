@@ -64,8 +64,10 @@ def test_outputs_are_written(run_dir):
 
 
 def test_same_input_gives_identical_outputs(run_dir):
-    out, _ = run_dir
-    run_lockstep(_source(), out / "b", _config(), dump_features=True, progress=False)
+    # "a" ran with the default read-ahead (imaging in a thread), "b" without: same bytes
+    out, summary = run_dir
+    assert summary["read_ahead"] > 0
+    run_lockstep(_source(), out / "b", _config(), dump_features=True, progress=False, read_ahead=0)
     for name in ("trajectory.tum", "map.json", "features.jsonl"):
         assert (out / "a" / name).read_bytes() == (out / "b" / name).read_bytes(), name
 
