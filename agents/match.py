@@ -5,19 +5,88 @@ predicted to this frame), globalises the features, defines search ranges, search
 trims and gates (:func:`cans.slam.association.associate` with the linearised innovation gate
 :func:`cans.slam.association.centroid_gate`), and publishes the pairs and the unmatched indices.
 It only reads the store.
+
+The per-frame work runs on arrays (:func:`feature_arrays` reads the message's records straight
+into metric rows; :func:`cans.slam.association.globalise_values` and
+:func:`cans.slam.association.associate_arrays`), without building :class:`Feature` objects.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.stats import chi2
 
 from cans.agents.agent import Agent, RunContext
 from cans.agents.bus import Bus, Topic
-from cans.agents.messages import MatchesMsg, SlamStateMsg
-from cans.slam.association import associate, centroid_gate, globalise
+from cans.agents.messages import FeaturesMsg, MatchesMsg, SlamStateMsg
+from cans.config.errors import InputError
+from cans.slam.association import associate_arrays, centroid_gate, globalise_values
 
-__all__ = ["MatchAgent", "pose_of"]
+__all__ = ["FeatureArrays", "MatchAgent", "feature_arrays", "pose_of"]
+
+_FIXED = {"x": 0, "y": 1, "z": 2, "a": 3, "b": 4, "c": 5, "qx": 6, "qy": 7, "qz": 8, "qw": 9}
+
+
+@dataclass(frozen=True)
+class FeatureArrays:
+    """The features of one :class:`FeaturesMsg` as arrays, in the message's frame.
+
+    Attributes
+    ----------
+    kinds : tuple of str
+        ``"ellipsoid"`` or ``"prism"`` per feature.
+    values : numpy.ndarray
+        (n, m) metric values in the order of the ``metrics`` asked for (what
+        :meth:`Feature.metric_values` gives; NaN for a channel the feature lacks), the quaternion
+        normalised as :class:`Feature` does.
+    sigmas : numpy.ndarray
+        (n, m) their uncertainties (``Feature.sigmas``, 0 where missing).
+    centroid_m : numpy.ndarray
+        (n, 3) the centroids (metres).
+    """
+
+    kinds: tuple[str, ...]
+    values: np.ndarray
+    sigmas: np.ndarray
+    centroid_m: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.kinds)
+
+
+def feature_arrays(msg: FeaturesMsg, metrics) -> FeatureArrays:
+    """Metric rows of every feature of ``msg`` (validated records) for the store ``metrics``."""
+    if not isinstance(msg, FeaturesMsg):
+        raise InputError(f"msg: expected a FeaturesMsg, got {type(msg).__name__}")
+    names = list(metrics)
+    recs = msg.features
+    n, m = len(recs), len(names)
+    fixed = np.empty((n, 10))
+    for i, r in enumerate(recs):
+        fixed[i, :3] = r.centroid_m
+        fixed[i, 3:6] = r.axes_m
+        fixed[i, 6:] = r.quat_xyzw
+    if n:
+        fixed[:, 6:] /= np.linalg.norm(fixed[:, 6:], axis=1, keepdims=True)
+    other = [name for name in names if name not in _FIXED]
+    means = np.array([[r.means.get(c, np.nan) for c in other] for r in recs]).reshape(n, len(other))
+    values = np.empty((n, m))
+    j_other = 0
+    for j, name in enumerate(names):
+        if name in _FIXED:
+            values[:, j] = fixed[:, _FIXED[name]]
+        else:
+            values[:, j] = means[:, j_other]
+            j_other += 1
+    sigmas = np.array([[r.sigmas.get(c, 0.0) for c in names] for r in recs], dtype=float)
+    return FeatureArrays(
+        kinds=tuple(r.kind for r in recs),
+        values=values,
+        sigmas=sigmas.reshape(n, m),
+        centroid_m=fixed[:, :3].copy(),
+    )
 
 
 def pose_of(state: SlamStateMsg | None) -> np.ndarray:
@@ -56,34 +125,39 @@ class MatchAgent(Agent):
         if msg is None:
             return False
         store = self.context.store
-        cam = msg.to_features()
+        metrics = list(store.metrics) if store is not None else list(self.config.kvdb.metrics)
+        cam = feature_arrays(msg, metrics)
+        n = len(cam)
         T = pose_of(self.state)
-        world = globalise(cam, T)
-        pose_sigma = None
         gate = None
-        if self.state is not None and len(cam):
+        sig = cam.sigmas
+        if self.state is not None and n:
             P = self.state.covariance
             pos_sigma = float(np.sqrt(max(np.trace(P[:3, :3]) / 3, 0.0)))
             att_sigma = float(np.sqrt(max(np.trace(P[6:9, 6:9]) / 3, 0.0)))
-            ranges = np.array([np.linalg.norm(f.centroid_m) for f in cam])
-            pose_sigma = pos_sigma + att_sigma * ranges
+            pose_sigma = pos_sigma + att_sigma * np.linalg.norm(cam.centroid_m, axis=1)
+            sig = sig.copy()
+            for j, name in enumerate(metrics):
+                if name in ("x", "y", "z"):
+                    sig[:, j] = np.hypot(sig[:, j], pose_sigma)
             r_var = self.config.slam.r_position
 
             def gate(obs, maps, _T=T, _P=P, _r=r_var):
                 return centroid_gate(_T, _P, obs, maps, _r)
 
-        if store is None or len(store) == 0 or not cam:
+        if store is None or len(store) == 0 or not n:
             pairs = np.zeros((0, 2), np.int64)
-            unmatched = np.arange(len(cam), dtype=np.int64)
+            unmatched = np.arange(n, dtype=np.int64)
         else:
-            res = associate(
-                world,
-                cam,
+            res = associate_arrays(
+                globalise_values(cam.values, metrics, T),
+                sig,
+                cam.kinds,
+                cam.centroid_m,
                 store,
                 self.config.kvdb,
                 gate=gate,
                 gate_threshold=self.threshold,
-                pose_sigma_m=pose_sigma,
             )
             self.last_association = res
             pairs, unmatched = res.pairs, res.unmatched

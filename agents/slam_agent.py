@@ -22,8 +22,9 @@ from scipy.spatial.transform import Rotation
 
 from cans.agents.agent import Agent, RunContext
 from cans.agents.bus import Bus, Topic
+from cans.agents.match import feature_arrays
 from cans.agents.messages import BufferEntry, BufferEntryMsg, FeaturesMsg, SlamStateMsg
-from cans.slam.association import centroid_gate, globalise
+from cans.slam.association import centroid_gate, globalise_values
 from cans.slam.odometry import VisualOdometry
 from cans.slam.ukf import PoseUKF, SlamState
 
@@ -175,16 +176,17 @@ class SlamAgent(Agent):
         if fm is None or self.ukf is None:
             self.counters["matches_without_features"] += 1
             return
-        cam = fm.to_features()
         store = self.context.store
+        metrics = list(store.metrics) if store is not None else list(self.config.kvdb.metrics)
+        cam = feature_arrays(fm, metrics)
         pairs = m.pairs
         accepted = np.zeros(len(pairs), bool)
         if len(pairs) and store is not None and self.config.slam.update_map_features:
             rows = store.get(pairs[:, 1])
-            cols = [list(store.metrics).index(c) for c in ("x", "y", "z")]
+            cols = [metrics.index(c) for c in ("x", "y", "z")]
             maps = rows.values[:, cols]
-            obs = np.array([cam[i].centroid_m for i in pairs[:, 0]])
-            sig = np.array([[cam[i].sigmas.get(c, 0.0) for c in "xyz"] for i in pairs[:, 0]])
+            obs = cam.centroid_m[pairs[:, 0]]
+            sig = cam.sigmas[pairs[:, 0]][:, cols]
             st = self.ukf.state
             d2 = centroid_gate(
                 st.T_world_camera, st.covariance, obs, maps, self.config.slam.r_position
@@ -192,12 +194,13 @@ class SlamAgent(Agent):
             accepted = d2 <= self.ukf.gate_threshold()
             self.counters["gated_in_update"] += int((~accepted).sum())
             # only ellipsoids (labels of interest) localise; patches are not unique (thesis III.A.4)
-            use = accepted & np.array([cam[i].kind == "ellipsoid" for i in pairs[:, 0]])
+            use = accepted & np.array([cam.kinds[i] == "ellipsoid" for i in pairs[:, 0]])
             if use.sum() > self.config.slam.max_update_features:
                 best = np.argsort(np.where(use, sig.max(axis=1), np.inf), kind="stable")
                 use = np.zeros_like(use)
                 use[best[: self.config.slam.max_update_features]] = True
             if use.any():
+                # all matched centroids in one joint update (PoseUKF.update_centroids)
                 self.ukf.update_centroids(obs[use], maps[use], sig[use])
                 self.counters["updates"] += 1
                 self.counters["update_features"] += int(use.sum())
@@ -205,7 +208,7 @@ class SlamAgent(Agent):
             accepted[:] = True
         self._publish_state()
         self._record(m.frame_index)
-        self._send_buffer(fm, cam, pairs, accepted, m.unmatched, self.ukf.state)
+        self._send_buffer(fm, cam, metrics, pairs, accepted, m.unmatched, self.ukf.state)
 
     def _late_matches(self, m) -> None:
         """Matches of a frame the filter has already moved past (realtime: imaging and match
@@ -218,31 +221,36 @@ class SlamAgent(Agent):
             return
         self.counters["late_matches"] += 1
         accepted = np.ones(len(m.pairs), bool)
-        self._send_buffer(fm, fm.to_features(), m.pairs, accepted, m.unmatched, st)
-
-    def _send_buffer(self, fm, cam, pairs, accepted, unmatched, st: SlamState) -> None:
         store = self.context.store
         metrics = list(store.metrics) if store is not None else list(self.config.kvdb.metrics)
+        cam = feature_arrays(fm, metrics)
+        self._send_buffer(fm, cam, metrics, m.pairs, accepted, m.unmatched, st)
+
+    def _send_buffer(self, fm, cam, metrics, pairs, accepted, unmatched, st: SlamState) -> None:
         pos_sigma = float(np.sqrt(max(np.trace(st.covariance[:3, :3]) / 3, 0.0)))
-        world = globalise(cam, st.T_world_camera)
-        entries = []
-        chosen = [(int(i), int(fid)) for (i, fid), ok in zip(pairs, accepted, strict=True) if ok]
-        chosen += [(int(i), -1) for i in unmatched]
-        for i, fid in chosen:
-            f = world[i]
-            values = f.metric_values(metrics)
-            if not np.all(np.isfinite(values)):
-                self.counters["buffer_skipped_missing_metric"] += 1
-                continue
-            sig = np.array([f.sigmas.get(n, 0.0) for n in metrics])
-            for j, n in enumerate(metrics):
-                if n in ("x", "y", "z"):
-                    sig[j] = float(np.hypot(sig[j], pos_sigma))
-            entries.append(
-                BufferEntry(
-                    feature_id=fid, kind=f.kind, metric_names=metrics, values=values, sigmas=sig
-                )
+        obs = np.concatenate([np.asarray(pairs[:, 0])[accepted], unmatched]).astype(np.int64)
+        fids = np.concatenate(
+            [np.asarray(pairs[:, 1])[accepted], np.full(len(unmatched), -1)]
+        ).astype(np.int64)
+        if len(obs) == 0:
+            return
+        values = globalise_values(cam.values[obs], metrics, st.T_world_camera)
+        sig = cam.sigmas[obs]
+        for j, n in enumerate(metrics):
+            if n in ("x", "y", "z"):
+                sig[:, j] = np.hypot(sig[:, j], pos_sigma)
+        finite = np.all(np.isfinite(values), axis=1)
+        self.counters["buffer_skipped_missing_metric"] += int((~finite).sum())
+        entries = [
+            BufferEntry(
+                feature_id=int(fids[k]),
+                kind=cam.kinds[obs[k]],
+                metric_names=metrics,
+                values=values[k],
+                sigmas=sig[k],
             )
+            for k in np.flatnonzero(finite)
+        ]
         if entries:
             self.bus.publish(Topic.BUFFER, BufferEntryMsg(stamp_s=fm.stamp_s, entries=entries))
             self.counters["buffer_entries"] += len(entries)

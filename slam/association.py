@@ -32,7 +32,44 @@ from cans.config.validation import check_array
 from cans.imaging.features import Feature
 from cans.kvdb.ops import define_search_range
 
-__all__ = ["Association", "associate", "centroid_gate", "globalise", "observation_arrays"]
+__all__ = [
+    "Association",
+    "associate",
+    "associate_arrays",
+    "centroid_gate",
+    "globalise",
+    "globalise_values",
+    "observation_arrays",
+]
+
+#: Store metrics that change with the frame: the centroid and the orientation quaternion.
+_XYZ = ("x", "y", "z")
+_QUAT = ("qx", "qy", "qz", "qw")
+_KIND_CODES = {"ellipsoid": 0, "prism": 1}
+
+
+def _quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hamilton products ``p ⊗ q`` of a (4,) quaternion with (n, 4) ones (scalar last)."""
+    px, py, pz, pw = p
+    qx, qy, qz, qw = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack(
+        [
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+            pw * qw - px * qx - py * qy - pz * qz,
+        ],
+        axis=1,
+    )
+
+
+def _rotate_quats(R: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """World quaternions (n, 4) ``R · q_i``, unit, scalar last and >= 0."""
+    qn = q / np.linalg.norm(q, axis=1, keepdims=True)
+    out = _quat_mul(Rotation.from_matrix(R).as_quat(), qn)
+    out /= np.linalg.norm(out, axis=1, keepdims=True)
+    out[out[:, 3] < 0] *= -1.0
+    return out
 
 
 def globalise(features: Sequence[Feature], T_world_camera: np.ndarray) -> list[Feature]:
@@ -46,16 +83,53 @@ def globalise(features: Sequence[Feature], T_world_camera: np.ndarray) -> list[F
         (4, 4) pose of the camera in the world.
     """
     T = check_array(T_world_camera, "T_world_camera", shape=(4, 4), finite=True)
-    R, t = T[:3, :3], T[:3, 3]
-    Rw = Rotation.from_matrix(R)
-    out = []
-    for f in features:
+    feats = list(features)
+    for f in feats:
         if not isinstance(f, Feature):
             raise InputError(f"features: expected Feature objects, got {type(f).__name__}")
-        q = (Rw * Rotation.from_quat(f.quat_xyzw)).as_quat()
-        if q[3] < 0:
-            q = -q
-        out.append(replace(f, centroid_m=R @ f.centroid_m + t, quat_xyzw=q))
+    if not feats:
+        return []
+    R, t = T[:3, :3], T[:3, 3]
+    c = np.array([f.centroid_m for f in feats]) @ R.T + t
+    q = _rotate_quats(R, np.array([f.quat_xyzw for f in feats]))
+    return [replace(f, centroid_m=c[i], quat_xyzw=q[i]) for i, f in enumerate(feats)]
+
+
+def globalise_values(
+    values: np.ndarray, metrics: Sequence[str], T_world_camera: np.ndarray
+) -> np.ndarray:
+    """Camera-frame metric rows (n, m) moved into the world frame (a new array).
+
+    The centroid columns ``x y z`` become ``R c + p`` and the quaternion columns
+    ``qx qy qz qw`` the world orientation ``R · q`` (unit, scalar last and >= 0, as
+    :func:`globalise` gives them); the other metrics (sizes, channel means) do not depend on
+    the frame. The array form of :func:`globalise`, for the agents' per-frame work.
+
+    Parameters
+    ----------
+    values : numpy.ndarray
+        (n, m) float64 metric values in the order of ``metrics``, camera optical frame.
+    metrics : sequence of str
+        Column names; the centroid needs all of ``x y z`` and the orientation all of
+        ``qx qy qz qw`` when any of them is present.
+    T_world_camera : numpy.ndarray
+        (4, 4) pose of the camera in the world.
+    """
+    names = list(metrics)
+    v = check_array(values, "values", shape=(None, len(names)))
+    T = check_array(T_world_camera, "T_world_camera", shape=(4, 4), finite=True)
+    out = v.copy()
+    R, t = T[:3, :3], T[:3, 3]
+    for group in (_XYZ, _QUAT):
+        present = [c in names for c in group]
+        if any(present) and not all(present):
+            raise InputError(f"metrics: expected all of {list(group)} or none, got {names}")
+    if len(v) and "x" in names:
+        cols = [names.index(c) for c in _XYZ]
+        out[:, cols] = v[:, cols] @ R.T + t
+    if len(v) and "qx" in names:
+        cols = [names.index(c) for c in _QUAT]
+        out[:, cols] = _rotate_quats(R, v[:, cols])
     return out
 
 
@@ -105,15 +179,22 @@ def centroid_gate(
     R, p = T[:3, :3], T[:3, 3]
     idx = [0, 1, 2, 6, 7, 8]
     Pp = P[np.ix_(idx, idx)]
-    out = np.empty(len(z))
-    for i in range(len(z)):
-        d = m[i] - p
-        skew = np.array([[0, -d[2], d[1]], [d[2], 0, -d[0]], [-d[1], d[0], 0]])
-        J = np.hstack([-R.T, R.T @ skew])
-        S = J @ Pp @ J.T + np.eye(3) * r_var_m2
-        r = z[i] - R.T @ d
-        out[i] = float(r @ np.linalg.solve(S, r))
-    return out
+    k = len(z)
+    if k == 0:
+        return np.empty(0)
+    d = m - p
+    # J_i = Rᵀ [−I, [d_i]×], all k at once: (k, 3, 6)
+    skew = np.zeros((k, 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2] = -d[:, 2], d[:, 1]
+    skew[:, 1, 0], skew[:, 1, 2] = d[:, 2], -d[:, 0]
+    skew[:, 2, 0], skew[:, 2, 1] = -d[:, 1], d[:, 0]
+    J = np.empty((k, 3, 6))
+    J[:, :, :3] = -R.T
+    J[:, :, 3:] = R.T @ skew
+    S = J @ Pp @ J.transpose(0, 2, 1)
+    S[:, [0, 1, 2], [0, 1, 2]] += r_var_m2
+    r = z - d @ R
+    return np.einsum("ki,ki->k", r, np.linalg.solve(S, r[:, :, None])[:, :, 0])
 
 
 @dataclass(frozen=True)
@@ -165,6 +246,8 @@ def associate(
         Largest accepted squared Mahalanobis distance.
     pose_sigma_m : numpy.ndarray, optional
         (n,) pose uncertainty at each observation, added to the centroid search half-widths.
+    max_candidates : int
+        Candidates kept per observation for the one-to-one assignment.
     """
     n = len(features_world)
     if len(features_camera) != n:
@@ -175,49 +258,131 @@ def associate(
         return Association(np.zeros((0, 2), np.int64), np.arange(n, dtype=np.int64), 0, 0)
     metrics = list(store.metrics)
     vals, sig = observation_arrays(features_world, metrics, pose_sigma_m)
+    obs = np.array([f.centroid_m for f in features_camera]).reshape(n, 3)
+    return associate_arrays(
+        vals,
+        sig,
+        [f.kind for f in features_world],
+        obs,
+        store,
+        config,
+        gate=gate,
+        gate_threshold=gate_threshold,
+        max_candidates=max_candidates,
+    )
+
+
+def associate_arrays(
+    values: np.ndarray,
+    sigmas: np.ndarray,
+    kinds: Sequence[str],
+    obs_camera_m: np.ndarray,
+    store,
+    config: KvdbConfig,
+    *,
+    gate: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+    gate_threshold: float = np.inf,
+    max_candidates: int = 8,
+) -> Association:
+    """:func:`associate` on arrays: the agents' per-frame form (no :class:`Feature` objects).
+
+    Parameters
+    ----------
+    values, sigmas : numpy.ndarray
+        (n, m) world-frame metric values (NaN: the feature lacks the metric) and their
+        uncertainties (>= 0, the pose uncertainty already combined into ``x y z``), columns in
+        the order of ``store.metrics`` (:func:`observation_arrays`, :func:`globalise_values`).
+    kinds : sequence of str
+        ``"ellipsoid"`` or ``"prism"`` per observation.
+    obs_camera_m : numpy.ndarray
+        (n, 3) the observed centroids in the camera frame (what the gate compares).
+    store, config, gate, gate_threshold, max_candidates
+        As in :func:`associate`.
+
+    Notes
+    -----
+    Every candidate of every observation is ranked at once: the candidates of the same kind
+    that pass the gate are sorted by (observation, trim distance, id) and the first
+    ``max_candidates`` of each observation kept; then the greedy one-to-one assignment.
+    """
+    metrics = list(store.metrics)
+    m = len(metrics)
+    vals = check_array(values, "values", shape=(None, m))
+    n = vals.shape[0]
+    sig = check_array(sigmas, "sigmas", shape=(n, m), finite=True)
+    obs_cam = check_array(obs_camera_m, "obs_camera_m", shape=(n, 3), finite=True)
+    kl = list(kinds)
+    if len(kl) != n or any(k not in _KIND_CODES for k in kl):
+        raise InputError(f"kinds: expected {n} of {tuple(_KIND_CODES)}, got {kl!r}")
+    if int(max_candidates) < 1:
+        raise InputError(f"max_candidates: expected >= 1, got {max_candidates!r}")
+    if n == 0 or len(store) == 0:
+        return Association(np.zeros((0, 2), np.int64), np.arange(n, dtype=np.int64), 0, 0)
     lo, hi = define_search_range(vals, sig, metrics, config)
     flat, off = store.search_many_flat(lo, hi)
     w = np.array([config.weights.get(name, 1.0) for name in metrics])
     db = np.array([config.uncertainty.get(name, config.gis_uncertainty) for name in metrics])
     scale = np.sqrt(sig**2 + db**2)
     weights = w / np.where(scale > 0, scale, 1.0)
-    xyz = [metrics.index(c) for c in ("x", "y", "z")]
-    # one read of every candidate row, then per-observation ranking on arrays
-    uniq, inv = np.unique(flat, return_inverse=True)
-    rows = store.get(uniq) if len(uniq) else None
-    kinds_u = np.array(rows.kinds) if rows is not None else np.array([], dtype=object)
-    obs_kind = np.array([f.kind for f in features_world])
+    xyz = [metrics.index(c) for c in _XYZ]
+    obs_kind = np.array([_KIND_CODES[k] for k in kl], dtype=np.int8)
     owner = np.repeat(np.arange(n), np.diff(off))
-    ranked: list[list[tuple[float, int]]] = [[] for _ in range(n)]
     n_cand = 0
     gated = 0
+    first = np.zeros(
+        n + 1, np.int64
+    )  # ranked candidates of observation i: cand[first[i]:first[i + 1]]
+    cand_d2 = np.empty(0)
+    cand_id = np.empty(0, np.int64)
     if len(flat):
+        # one read of every candidate row, then all observations' candidates ranked at once
+        uniq, inv = np.unique(flat, return_inverse=True)
+        rows = store.get(uniq)
+        kinds_u = np.array([_KIND_CODES[k] for k in rows.kinds], dtype=np.int8)
         same = kinds_u[inv] == obs_kind[owner]
         vals_c = rows.values[inv]
         diff = (vals_c - vals[owner]) * weights[owner]
         diff = np.where(np.isnan(diff), 0.0, diff)
         d2_all = np.einsum("ij,ij->i", diff, diff)
-        m2_all = np.zeros(len(flat))
         keep = same.copy()
         if gate is not None and keep.any():
-            obs = np.array([features_camera[i].centroid_m for i in owner[keep]])
-            m2_all[keep] = gate(obs, vals_c[keep][:, xyz])
-            ok = m2_all <= gate_threshold
-            gated = int((keep & ~ok).sum())
-            keep &= ok
+            sel = np.flatnonzero(keep)
+            m2 = np.asarray(gate(obs_cam[owner[sel]], vals_c[sel][:, xyz]), dtype=float)
+            ok = m2 <= gate_threshold
+            gated = int((~ok).sum())
+            keep[sel[~ok]] = False
         n_cand = int(same.sum())
-        for i in np.unique(owner[keep]):
-            sel = np.flatnonzero(keep & (owner == i))
-            order = sel[np.lexsort((flat[sel], d2_all[sel]))][:max_candidates]
-            ranked[i] = [(float(d2_all[o]), int(flat[o])) for o in order]
-    # greedy one-to-one assignment by distance
+        sel = np.flatnonzero(keep)
+        order = sel[np.lexsort((flat[sel], d2_all[sel], owner[sel]))]
+        own = owner[order]
+        start = np.searchsorted(own, np.arange(n + 1))
+        rank = np.arange(len(order)) - start[own]
+        order = order[rank < max_candidates]
+        first = np.searchsorted(owner[order], np.arange(n + 1))
+        cand_d2 = d2_all[order]
+        cand_id = flat[order]
+    pairs = _assign_one_to_one(n, first.tolist(), cand_d2.tolist(), cand_id.tolist())
+    matched = np.zeros(n, bool)
+    pair_arr = np.array(pairs, dtype=np.int64).reshape(-1, 2)
+    matched[pair_arr[:, 0]] = True
+    unmatched = np.flatnonzero(~matched).astype(np.int64)
+    return Association(pair_arr, unmatched, n_cand, gated)
+
+
+def _assign_one_to_one(
+    n: int, first: list[int], d2: list[float], ids: list[int]
+) -> list[tuple[int, int]]:
+    """Greedy one-to-one assignment: each observation takes its best candidate that no closer
+    observation holds (ties: the smaller observation index); a displaced observation tries its
+    next candidate. Returns (observation, id) pairs sorted by observation."""
     taken: dict[int, tuple[float, int]] = {}
-    pointer = [0] * n
+    pointer = list(first[:n])
     pending = list(range(n))
     while pending:
         i = pending.pop()
-        while pointer[i] < len(ranked[i]):
-            dist, fid = ranked[i][pointer[i]]
+        end = first[i + 1]
+        while pointer[i] < end:
+            dist, fid = d2[pointer[i]], ids[pointer[i]]
             holder = taken.get(fid)
             if holder is None or dist < holder[0] or (dist == holder[0] and i < holder[1]):
                 taken[fid] = (dist, i)
@@ -226,8 +391,4 @@ def associate(
                     pending.append(holder[1])
                 break
             pointer[i] += 1
-    pairs = sorted((i, fid) for fid, (_, i) in taken.items())
-    matched = {i for i, _ in pairs}
-    unmatched = np.array([i for i in range(n) if i not in matched], dtype=np.int64)
-    pair_arr = np.array(pairs, dtype=np.int64).reshape(-1, 2)
-    return Association(pair_arr, unmatched, n_cand, gated)
+    return sorted((i, fid) for fid, (_, i) in taken.items())

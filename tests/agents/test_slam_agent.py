@@ -65,3 +65,32 @@ def test_a_resumed_sensor_continues_after_its_last_frame():
         pass
     assert stamps == [float(t) for t in src.stamps_s[2:4]]
     assert sensor.counters["resume_skipped"] == 2 and sensor.counters["non_monotonic"] == 0
+
+
+def test_feature_arrays_are_the_metric_values_of_the_features():
+    from cans.agents.match import feature_arrays
+
+    rng = np.random.default_rng(5)
+    metrics = load_config(env={}).kvdb.metrics + ["gis_a"]
+    feats = []
+    for k in range(6):
+        q = rng.normal(size=4)
+        feats.append(
+            Feature(
+                kind="prism" if k % 2 else "ellipsoid",
+                centroid_m=rng.normal(size=3),
+                axes_m=rng.uniform(0.01, 0.2, 3),
+                quat_xyzw=q / np.linalg.norm(q),
+                means={n: float(rng.uniform(0, 255)) for n in ("R", "G", "B", "L", "u")},
+                sigmas={"x": 0.01, "z": 0.03, "R": 2.0},
+            )
+        )
+    arr = feature_arrays(FeaturesMsg.from_features(1.0, 0, feats), metrics)
+    want = np.array([f.metric_values(metrics) for f in feats])
+    assert np.allclose(arr.values, want, atol=1e-15, equal_nan=True)
+    assert np.isnan(arr.values[:, metrics.index("v")]).all()  # no "v" channel: NaN
+    assert arr.sigmas.tolist() == [[f.sigmas.get(n, 0.0) for n in metrics] for f in feats]
+    assert arr.kinds == tuple(f.kind for f in feats) and len(arr) == 6
+    assert np.array_equal(arr.centroid_m, [f.centroid_m for f in feats])
+    empty = feature_arrays(FeaturesMsg.from_features(1.0, 0, []), metrics)
+    assert empty.values.shape == (0, len(metrics)) and len(empty) == 0
