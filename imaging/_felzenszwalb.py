@@ -37,7 +37,13 @@ __all__ = [
 DIRS = ((0, 1), (1, 0), (1, 1), (1, -1))
 
 _LOG2E = float32(1.4426950408889634)
-_OPTS = {"cache": True, "fastmath": True, "error_model": "numpy"}
+_OPTS = {
+    "cache": True,
+    "fastmath": True,
+    "error_model": "numpy",
+    "boundscheck": False,
+    "nogil": True,
+}
 
 
 @njit(**_OPTS)
@@ -143,7 +149,7 @@ def edge_weights(chm, wts, sigmoid, ln_a, neg_om, cs, czs, lcs, valid, out):  # 
 _FINITE_POS = uint32(0x7F800000)
 
 
-@njit(cache=True)
+@njit(**_OPTS)
 def sorted_edges(weights):  # pragma: no cover - compiled
     """Edges with a weight >= 0, sorted by weight, packed as uint64 ``bits(weight) << 32 | id``.
 
@@ -202,7 +208,7 @@ def sorted_edges(weights):  # pragma: no cover - compiled
     return a2
 
 
-@njit(cache=True)
+@njit(**_OPTS)
 def unpack_edges(edges):  # pragma: no cover - compiled
     """Split packed edges into float32 weights and int32 ids."""
     n = edges.shape[0]
@@ -214,93 +220,112 @@ def unpack_edges(edges):  # pragma: no cover - compiled
     return keys.view(np.float32), ids
 
 
-@njit(cache=True, inline="always")
-def _find(parent, x):  # pragma: no cover - compiled
-    # path halving (Tarjan & van Leeuwen 1984): every other node on the path skips a level
-    while parent[x] != x:
-        g = parent[parent[x]]
-        parent[x] = g
-        x = g
-    return x
+#: Candidate edges examined per block by the branch-free filter of :func:`fh_segment`.
+_BLOCK = 64
 
 
-@njit(cache=True)
+@njit(**_OPTS, inline="always")
+def _join(comp, nxt, size, a, b):  # pragma: no cover - compiled
+    # union by size; the smaller component's members (a circular list through nxt) are relabelled
+    sa = size[a]
+    sb = size[b]
+    if sa < sb:
+        a, b = b, a
+        sb = sa
+    comp[b] = a
+    if sb > 1:
+        m = nxt[b]
+        while m != b:
+            comp[m] = a
+            m = nxt[m]
+    t = nxt[a]
+    nxt[a] = nxt[b]
+    nxt[b] = t
+    s = size[a] + size[b]
+    size[a] = s
+    return a, s
+
+
+@njit(**_OPTS)
 def fh_segment(edges, valid, k, min_size):  # pragma: no cover - compiled
     """Felzenszwalb–Huttenlocher merging over sorted packed edges; returns int32 labels (H, W).
 
     Two components C1, C2 joined by an edge of weight w merge when
     ``w <= min(Int(C1) + k/|C1|, Int(C2) + k/|C2|)`` (Int = largest weight of the component's
     minimum spanning tree, which is the weight of the last edge that merged it, since edges
-    arrive in increasing order). A second pass over the same edges then merges every pair in
-    which a component is smaller than ``min_size``. Union by rank, path compression by halving.
-    Labels are 0..n-1 in raster order of first appearance; invalid pixels get -1.
+    arrive in increasing order). A second pass over the same order then merges every pair in
+    which a component is smaller than ``min_size``. Labels are 0..n-1 in raster order of first
+    appearance; invalid pixels get -1. **Overwrites** ``edges`` (the rejected edges are compacted
+    to its front for the second pass).
+
+    Components are kept by "quick-find" with union by size (every pixel stores its component
+    id, the smaller side is relabelled through a circular member list: O(n log n) relabels in
+    all), so "same component?" is two loads. Edges are taken in blocks of ``_BLOCK``: a
+    branch-free pass keeps those whose endpoints had different ids at the start of the block
+    (ids only ever merge, so an edge found internal stays internal and may be skipped; the kept
+    ones are tested again before use), then the kept ones are merged in order. This gives the
+    same result as a plain sequential union-find. Only edges rejected by the first pass can
+    merge in the second (the others are internal by then), so the second pass visits only them.
     """
     h, w = valid.shape
     npx = h * w
     offs = np.empty(4, dtype=np.int64)
     for d in range(4):
         offs[d] = DIRS[d][0] * w + DIRS[d][1]
-    parent = np.arange(npx, dtype=np.int32)
-    rank = np.zeros(npx, dtype=np.uint8)
+    comp = np.arange(npx, dtype=np.int32)
+    nxt = np.arange(npx, dtype=np.int32)
+    size = np.ones(npx, dtype=np.int32)
     kk = float32(k)
-    # per root: [Int(C) + k/|C|, |C|] side by side so one cache line serves both
-    rd = np.empty((npx, 2), dtype=np.float32)
-    rd[:, 0] = kk
-    rd[:, 1] = 1.0
+    thr = np.full(npx, kk, dtype=np.float32)  # Int(C) + k/|C| per component id
+    cand = np.empty(_BLOCK, dtype=np.uint64)
     ne = edges.shape[0]
-    for e in range(ne):
-        x = edges[e]
-        eid = int32(x & uint64(0xFFFFFFFF))
-        a = _find(parent, eid >> 2)
-        b = _find(parent, (eid >> 2) + offs[eid & 3])
-        if a == b:
-            continue
-        wt = np.uint32(x >> uint64(32)).view(np.float32)
-        if wt <= rd[a, 0] and wt <= rd[b, 0]:
-            if rank[a] < rank[b]:
-                a, b = b, a
-            parent[b] = a
-            if rank[a] == rank[b]:
-                rank[a] += 1
-            sz = rd[a, 1] + rd[b, 1]
-            rd[a, 1] = sz
-            rd[a, 0] = wt + kk / sz
+    nrej = 0
+    for e0 in range(0, ne, _BLOCK):
+        e1 = min(ne, e0 + _BLOCK)
+        nc = 0
+        for e in range(e0, e1):
+            x = edges[e]
+            eid = int32(x & uint64(0xFFFFFFFF))
+            p = eid >> 2
+            cand[nc] = x
+            nc += comp[p] != comp[p + offs[eid & 3]]
+        for c in range(nc):
+            x = cand[c]
+            eid = int32(x & uint64(0xFFFFFFFF))
+            p = eid >> 2
+            a = comp[p]
+            b = comp[p + offs[eid & 3]]
+            if a == b:
+                continue
+            wt = np.uint32(x >> uint64(32)).view(np.float32)
+            if wt <= thr[a] and wt <= thr[b]:
+                r, s = _join(comp, nxt, size, a, b)
+                thr[r] = wt + kk / float32(s)
+            else:
+                edges[nrej] = x  # nrej <= the index of x: no edge still to come is overwritten
+                nrej += 1
     if min_size > 1:
-        # Only edges touching a component that is small after the first pass can merge in the
-        # second (components only grow), so a per-pixel flag skips the others without a find.
-        small = np.zeros(npx, dtype=np.bool_)
-        vflat = valid.ravel()
-        any_small = False
-        for p in range(npx):
-            if vflat[p] and rd[_find(parent, p), 1] < min_size:
-                small[p] = True
-                any_small = True
-        if any_small:
-            for e in range(ne):
-                eid = int32(edges[e] & uint64(0xFFFFFFFF))
-                p = eid >> 2
-                q = p + offs[eid & 3]
-                if not (small[p] or small[q]):
-                    continue
-                a = _find(parent, p)
-                b = _find(parent, q)
-                if a != b and (rd[a, 1] < min_size or rd[b, 1] < min_size):
-                    if rank[a] < rank[b]:
-                        a, b = b, a
-                    parent[b] = a
-                    if rank[a] == rank[b]:
-                        rank[a] += 1
-                    rd[a, 1] = rd[a, 1] + rd[b, 1]
-    labels = np.full(npx, -1, dtype=np.int32)
-    lab_of_root = np.full(npx, -1, dtype=np.int32)
+        for e in range(nrej):
+            eid = int32(edges[e] & uint64(0xFFFFFFFF))
+            p = eid >> 2
+            a = comp[p]
+            b = comp[p + offs[eid & 3]]
+            if a != b and (size[a] < min_size or size[b] < min_size):
+                _join(comp, nxt, size, a, b)
+    labels = np.empty(npx, dtype=np.int32)
+    lab_of = size  # reused: > 0 while a component has no label, -1 - label afterwards
     vflat = valid.ravel()
     n = 0
     for p in range(npx):
         if not vflat[p]:
+            labels[p] = -1
             continue
-        r = _find(parent, p)
-        if lab_of_root[r] < 0:
-            lab_of_root[r] = n
+        r = comp[p]
+        v = lab_of[r]
+        if v > 0:
+            lab_of[r] = -1 - n
+            labels[p] = n
             n += 1
-        labels[p] = lab_of_root[r]
+        else:
+            labels[p] = -1 - v
     return labels.reshape(h, w)
