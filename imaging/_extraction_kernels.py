@@ -1,159 +1,388 @@
-"""Numba kernels of feature extraction (private; see cans.imaging.extraction)."""
+"""Numba kernels of feature extraction (private; see cans.imaging.extraction).
+
+Every kernel releases the GIL (``nogil``) so that imaging can run in a thread beside other work,
+and uses numpy's error model (no division checks). ``fastmath`` is not used: the sums below are
+accumulated in raster order in float64, exactly as a per-label computation over the label's
+pixels in raster order would, and the ellipsoid method compares sums to pick regions, so
+reassociated or contracted arithmetic would change results (measured: no speed gain here).
+
+Point and channel arrays are passed as flat views ``(H * W, k)`` of the pipeline's channel stack
+(any strides, float32 or float64); pixel ``i = row * W + col``.
+"""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numba import njit
 
-__all__ = ["segment_moments", "projected_extents"]
+__all__ = [
+    "count_nearby_invalid",
+    "ellipsoid_fit",
+    "fit_ellipsoids",
+    "label_stats",
+    "projected_extents",
+    "segment_deviations",
+]
+
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
-@njit(cache=True)
-def segment_moments(points, chans, starts, labels):
-    """Per segment (in ``labels``): point mean (n, 3), covariance (n, 3, 3), channel mean and
-    standard deviation (n, C). Rows ``starts[l]:starts[l+1]`` of ``points``/``chans`` belong to
-    segment ``l`` (sorted by label)."""
-    n = labels.shape[0]
-    c = chans.shape[1]
-    mean = np.zeros((n, 3))
-    cov = np.zeros((n, 3, 3))
-    cmean = np.zeros((n, c))
-    cstd = np.zeros((n, c))
-    for i in range(n):
-        a = starts[labels[i]]
-        b = starts[labels[i] + 1]
-        m = b - a
+@njit(**_JIT)
+def count_nearby_invalid(labels, valid, radius):
+    """Copy of ``labels`` (H, W) where each invalid unlabelled pixel takes the largest label
+    within the (2 radius + 1)² window around it, if any (a grey dilation of the label map).
+
+    Row by row with branch-free, vectorisable loops: the column maxima over the window's rows
+    into a padded row buffer, then their maxima over the window's columns. (Explicit loops:
+    numba's slice assignments are several times slower here.)
+    """
+    h, w = labels.shape
+    out = labels.copy()
+    low = np.iinfo(labels.dtype).min
+    colmax = np.full(w + 2 * radius, low, labels.dtype)
+    win = np.empty(w, labels.dtype)
+    for r in range(h):
+        r0 = max(r - radius, 0)
+        r1 = min(r + radius + 1, h)
+        row = colmax[radius : radius + w]
+        first = labels[r0]
+        for c in range(w):
+            row[c] = first[c]
+        for rr in range(r0 + 1, r1):
+            lr = labels[rr]
+            for c in range(w):
+                v = lr[c]
+                m = row[c]
+                row[c] = v if v > m else m
+        for c in range(w):
+            win[c] = colmax[c]
+        for o in range(1, 2 * radius + 1):
+            sh = colmax[o : o + w]
+            for c in range(w):
+                v = sh[c]
+                m = win[c]
+                win[c] = v if v > m else m
+        lr = labels[r]
+        vr = valid[r]
+        orow = out[r]
+        for c in range(w):
+            take = (not vr[c]) & (lr[c] < 0) & (win[c] >= 0)
+            orow[c] = win[c] if take else orow[c]
+    return out
+
+
+@njit(**_JIT)
+def _run_end(labels, r, c, w):
+    """End (exclusive) of the run of equal labels starting at ``labels[r, c]``."""
+    lab = labels[r, c]
+    e = c + 1
+    while e < w and labels[r, e] == lab:
+        e += 1
+    return e
+
+
+@njit(**_JIT)
+def label_stats(labels, valid, points, chans, n):
+    """One pass over the label map: per label 0..n-1 the pixels, the valid pixels, the sums of
+    the valid points (n, 3) and of their channels (n, C). Labels < 0 are skipped.
+
+    Runs of equal labels along a row keep the counts and point sums in registers (the same
+    additions in the same order as pixel by pixel).
+    """
+    n_pix = np.zeros(n, np.int64)
+    n_val = np.zeros(n, np.int64)
+    nc = chans.shape[1]
+    psum = np.zeros((n, 3))
+    csum = np.zeros((n, nc))
+    h, w = labels.shape
+    for r in range(h):
+        base = r * w
+        c = 0
+        while c < w:
+            lab = labels[r, c]
+            e = _run_end(labels, r, c, w)
+            if lab >= 0:
+                n_pix[lab] += e - c
+                nv = n_val[lab]
+                s0 = psum[lab, 0]
+                s1 = psum[lab, 1]
+                s2 = psum[lab, 2]
+                for cc in range(c, e):
+                    if valid[r, cc]:
+                        i = base + cc
+                        nv += 1
+                        s0 += points[i, 0]
+                        s1 += points[i, 1]
+                        s2 += points[i, 2]
+                        for k in range(nc):
+                            csum[lab, k] += chans[i, k]
+                n_val[lab] = nv
+                psum[lab, 0] = s0
+                psum[lab, 1] = s1
+                psum[lab, 2] = s2
+            c = e
+    return n_pix, n_val, psum, csum
+
+
+@njit(**_JIT)
+def segment_deviations(labels, valid, points, chans, slot, count, pmean, cmean, fit_row, fstarts):
+    """Second pass over the label map, for the labels with ``slot[label] >= 0``.
+
+    Returns the point covariance (k, 3, 3) and the channel standard deviations (k, C) about the
+    given means (population normalisation by ``count``), and ``members``: for the labels with
+    ``fit_row[label] >= 0``, their valid pixel indices in raster order, label ``l`` at
+    ``members[fstarts[fit_row[l]]:fstarts[fit_row[l] + 1]]`` (a counting sort).
+    """
+    k = pmean.shape[0]
+    nc = chans.shape[1]
+    cov = np.zeros((k, 3, 3))
+    cstd = np.zeros((k, nc))
+    members = np.empty(fstarts[-1], np.int64)
+    pos = fstarts[:-1].copy()
+    h, w = labels.shape
+    for r in range(h):
+        base = r * w
+        c = 0
+        while c < w:
+            lab = labels[r, c]
+            e = _run_end(labels, r, c, w)
+            s = slot[lab] if lab >= 0 else -1
+            if s >= 0:
+                f = fit_row[lab]
+                p = pos[f] if f >= 0 else 0
+                m0 = pmean[s, 0]
+                m1 = pmean[s, 1]
+                m2 = pmean[s, 2]
+                c00 = cov[s, 0, 0]
+                c01 = cov[s, 0, 1]
+                c02 = cov[s, 0, 2]
+                c11 = cov[s, 1, 1]
+                c12 = cov[s, 1, 2]
+                c22 = cov[s, 2, 2]
+                for cc in range(c, e):
+                    if not valid[r, cc]:
+                        continue
+                    i = base + cc
+                    d0 = points[i, 0] - m0
+                    d1 = points[i, 1] - m1
+                    d2 = points[i, 2] - m2
+                    c00 += d0 * d0
+                    c01 += d0 * d1
+                    c02 += d0 * d2
+                    c11 += d1 * d1
+                    c12 += d1 * d2
+                    c22 += d2 * d2
+                    for q in range(nc):
+                        g = chans[i, q] - cmean[s, q]
+                        cstd[s, q] += g * g
+                    if f >= 0:
+                        members[p] = i
+                        p += 1
+                cov[s, 0, 0] = c00
+                cov[s, 0, 1] = c01
+                cov[s, 0, 2] = c02
+                cov[s, 1, 1] = c11
+                cov[s, 1, 2] = c12
+                cov[s, 2, 2] = c22
+                if f >= 0:
+                    pos[f] = p
+            c = e
+    for s in range(k):
+        m = count[s]
         if m == 0:
             continue
-        for r in range(a, b):
-            for k in range(3):
-                mean[i, k] += points[r, k]
-            for k in range(c):
-                cmean[i, k] += chans[r, k]
-        for k in range(3):
-            mean[i, k] /= m
-        for k in range(c):
-            cmean[i, k] /= m
-        for r in range(a, b):
-            d0 = points[r, 0] - mean[i, 0]
-            d1 = points[r, 1] - mean[i, 1]
-            d2 = points[r, 2] - mean[i, 2]
-            cov[i, 0, 0] += d0 * d0
-            cov[i, 0, 1] += d0 * d1
-            cov[i, 0, 2] += d0 * d2
-            cov[i, 1, 1] += d1 * d1
-            cov[i, 1, 2] += d1 * d2
-            cov[i, 2, 2] += d2 * d2
-            for k in range(c):
-                e = chans[r, k] - cmean[i, k]
-                cstd[i, k] += e * e
         for u in range(3):
             for v in range(u, 3):
-                cov[i, u, v] /= m
-                cov[i, v, u] = cov[i, u, v]
-        for k in range(c):
-            cstd[i, k] = np.sqrt(cstd[i, k] / m)
-    return mean, cov, cmean, cstd
+                cov[s, u, v] /= m
+                cov[s, v, u] = cov[s, u, v]
+        for q in range(nc):
+            cstd[s, q] = np.sqrt(cstd[s, q] / m)
+    return cov, cstd, members
 
 
-@njit(cache=True)
-def projected_extents(points, starts, labels, mean, vecs):
-    """Min and max (n, 3) of each segment's points projected on its axes ``vecs[i]`` (columns)."""
-    n = labels.shape[0]
-    lo = np.full((n, 3), np.inf)
-    hi = np.full((n, 3), -np.inf)
-    for i in range(n):
-        for r in range(starts[labels[i]], starts[labels[i] + 1]):
-            d0 = points[r, 0] - mean[i, 0]
-            d1 = points[r, 1] - mean[i, 1]
-            d2 = points[r, 2] - mean[i, 2]
-            for k in range(3):
-                p = d0 * vecs[i, 0, k] + d1 * vecs[i, 1, k] + d2 * vecs[i, 2, k]
-                if p < lo[i, k]:
-                    lo[i, k] = p
-                if p > hi[i, k]:
-                    hi[i, k] = p
+@njit(**_JIT)
+def projected_extents(labels, valid, points, slot, mean, vecs):
+    """Min and max (k, 3) of the valid points of the labels with ``slot[label] >= 0``, projected
+    on the axes ``vecs[s]`` (columns) about ``mean[s]``; runs of equal labels along a row keep
+    the extremes in registers."""
+    k = mean.shape[0]
+    lo = np.full((k, 3), np.inf)
+    hi = np.full((k, 3), -np.inf)
+    h, w = labels.shape
+    for r in range(h):
+        base = r * w
+        c = 0
+        while c < w:
+            lab = labels[r, c]
+            e = _run_end(labels, r, c, w)
+            s = slot[lab] if lab >= 0 else -1
+            if s >= 0:
+                m0 = mean[s, 0]
+                m1 = mean[s, 1]
+                m2 = mean[s, 2]
+                v00 = vecs[s, 0, 0]
+                v10 = vecs[s, 1, 0]
+                v20 = vecs[s, 2, 0]
+                v01 = vecs[s, 0, 1]
+                v11 = vecs[s, 1, 1]
+                v21 = vecs[s, 2, 1]
+                v02 = vecs[s, 0, 2]
+                v12 = vecs[s, 1, 2]
+                v22 = vecs[s, 2, 2]
+                l0 = lo[s, 0]
+                l1 = lo[s, 1]
+                l2 = lo[s, 2]
+                h0 = hi[s, 0]
+                h1 = hi[s, 1]
+                h2 = hi[s, 2]
+                for cc in range(c, e):
+                    if not valid[r, cc]:
+                        continue
+                    i = base + cc
+                    d0 = points[i, 0] - m0
+                    d1 = points[i, 1] - m1
+                    d2 = points[i, 2] - m2
+                    p = d0 * v00 + d1 * v10 + d2 * v20
+                    l0 = min(l0, p)
+                    h0 = max(h0, p)
+                    p = d0 * v01 + d1 * v11 + d2 * v21
+                    l1 = min(l1, p)
+                    h1 = max(h1, p)
+                    p = d0 * v02 + d1 * v12 + d2 * v22
+                    l2 = min(l2, p)
+                    h2 = max(h2, p)
+                lo[s, 0] = l0
+                lo[s, 1] = l1
+                lo[s, 2] = l2
+                hi[s, 0] = h0
+                hi[s, 1] = h1
+                hi[s, 2] = h2
+            c = e
     return lo, hi
 
 
-@njit(cache=True)
-def label_stats(labels, valid, points, n):
-    """Pixels, valid pixels and the sum of valid points per label 0..n-1 (labels < 0 skipped)."""
-    n_pix = np.zeros(n, np.int64)
-    n_val = np.zeros(n, np.int64)
-    sums = np.zeros((n, 3))
-    h, w = labels.shape
-    for r in range(h):
-        for c in range(w):
-            lab = labels[r, c]
-            if lab < 0:
-                continue
-            n_pix[lab] += 1
-            if valid[r, c]:
-                n_val[lab] += 1
-                for k in range(3):
-                    sums[lab, k] += points[r, c, k]
-    return n_pix, n_val, sums
+@njit(**_JIT)
+def _swap(a, i, j):
+    t = a[i]
+    a[i] = a[j]
+    a[j] = t
 
 
-@njit(cache=True)
+@njit(**_JIT)
+def _select(a, n, kth):
+    """The ``kth`` smallest (0-based) of ``a[:n]``, reordering ``a`` in place (Hoare's
+    quickselect, median-of-three pivot)."""
+    lo = 0
+    hi = n - 1
+    while hi > lo:
+        mid = (lo + hi) >> 1
+        if a[mid] < a[lo]:
+            _swap(a, mid, lo)
+        if a[hi] < a[lo]:
+            _swap(a, hi, lo)
+        if a[hi] < a[mid]:
+            _swap(a, hi, mid)
+        pivot = a[mid]
+        i = lo
+        j = hi
+        while i <= j:
+            while a[i] < pivot:
+                i += 1
+            while a[j] > pivot:
+                j -= 1
+            if i <= j:
+                _swap(a, i, j)
+                i += 1
+                j -= 1
+        if kth <= j:
+            hi = j
+        elif kth >= i:
+            lo = i
+        else:
+            return a[kth]
+    return a[kth]
+
+
+@njit(**_JIT)
+def _median(a, n):
+    """The median of ``a[:n]`` (mean of the two middle values for even n), reordering ``a``."""
+    half = n >> 1
+    hi = _select(a, n, half)
+    if n & 1:
+        return hi
+    lo = a[0]  # after the selection a[:half] holds the half smallest: its maximum
+    for i in range(1, half):
+        if a[i] > lo:
+            lo = a[i]
+    return (lo + hi) / 2
+
+
+@njit(**_JIT)
 def _octant(x, y, z):
     return (1 if x >= 0 else 0) + (2 if y >= 0 else 0) + (4 if z >= 0 else 0)
 
 
-@njit(cache=True)
-def ellipsoid_fit(pts, fraction, R2):
-    """The thesis's ellipsoid method (see cans.imaging.extraction) on (n, 3) points.
+@njit(**_JIT)
+def _fit_one(pts, m_all, fraction, R2, buf, d2, d, code, qcode):
+    """The thesis's ellipsoid method on ``pts[:m_all]`` (float64 (m, 3)); see ellipsoid_fit.
 
-    Returns ``(centroid (3,), frame (3, 3) with the primary, secondary, tertiary axes as
-    columns, rms (3,) extents along them, ok)``; ``ok`` is False when every point sits at the
-    centroid. ``R2`` rotates ``d`` into the second octant set (45° about x, then about y).
+    ``buf``, ``d2`` (m,), ``d`` (m, 3), ``code`` and ``qcode`` (m, 2) are scratch arrays.
+    Returns ``(centroid (3,), frame (3, 3), rms (3,), ok)``.
     """
-    n = pts.shape[0]
+    n = m_all
+    c = np.zeros(3)
     if fraction > 0 and n >= 8:
         keep = max(4, int(np.ceil(n * (1.0 - fraction))))
         med = np.empty(3)
         for k in range(3):
-            med[k] = np.median(pts[:, k])
-        d2 = np.empty(n)
+            for i in range(n):
+                buf[i] = pts[i, k]
+            med[k] = _median(buf, n)
         for i in range(n):
             s = 0.0
             for k in range(3):
                 e = pts[i, k] - med[k]
                 s += e * e
             d2[i] = s
-        thr = np.partition(d2.copy(), keep - 1)[keep - 1]
-        sel = np.empty(keep, np.int64)
+            buf[i] = s
+        thr = _select(buf, n, keep - 1)
+        # kept: the points nearer than the threshold in order, then ties in order, up to keep
         m = 0
         for i in range(n):
             if d2[i] < thr and m < keep:
-                sel[m] = i
+                for k in range(3):
+                    d[m, k] = pts[i, k]
                 m += 1
         for i in range(n):
             if m >= keep:
                 break
             if d2[i] == thr:
-                sel[m] = i
+                for k in range(3):
+                    d[m, k] = pts[i, k]
                 m += 1
-        kept = np.empty((m, 3))
-        for j in range(m):
-            kept[j] = pts[sel[j]]
     else:
-        kept = pts.copy()
-    m = kept.shape[0]
-    c = np.zeros(3)
+        m = n
+        for i in range(n):
+            for k in range(3):
+                d[i, k] = pts[i, k]
     for i in range(m):
         for k in range(3):
-            c[k] += kept[i, k]
-    c /= m
-    d = kept - c
+            c[k] += d[i, k]
+    for k in range(3):
+        c[k] /= m
+    for i in range(m):
+        for k in range(3):
+            d[i, k] -= c[k]
     # 16 overlapping regions: the octants of d, then of R2 d
     sums = np.zeros(16)
     counts = np.zeros(16, np.int64)
     vsum = np.zeros((16, 3))
-    code = np.empty((m, 2), np.int64)
     for i in range(m):
-        x, y, z = d[i, 0], d[i, 1], d[i, 2]
+        x = d[i, 0]
+        y = d[i, 1]
+        z = d[i, 2]
         r2 = x * x + y * y + z * z
         a = _octant(x, y, z)
         rx = R2[0, 0] * x + R2[0, 1] * y + R2[0, 2] * z
@@ -162,39 +391,54 @@ def ellipsoid_fit(pts, fraction, R2):
         b = 8 + _octant(rx, ry, rz)
         code[i, 0] = a
         code[i, 1] = b
-        for cc in (a, b):
-            sums[cc] += r2
-            counts[cc] += 1
-            vsum[cc, 0] += x
-            vsum[cc, 1] += y
-            vsum[cc, 2] += z
+        sums[a] += r2
+        counts[a] += 1
+        vsum[a, 0] += x
+        vsum[a, 1] += y
+        vsum[a, 2] += z
+        sums[b] += r2
+        counts[b] += 1
+        vsum[b, 0] += x
+        vsum[b, 1] += y
+        vsum[b, 2] += z
     best = -1
     for r in range(16):
         if counts[r] > 0 and (best < 0 or sums[r] > sums[best]):
             best = r
     frame = np.eye(3)
     rms = np.zeros(3)
-    e1 = vsum[best] / counts[best]
-    n1 = np.sqrt(e1 @ e1)
+    e10 = vsum[best, 0] / counts[best]
+    e11 = vsum[best, 1] / counts[best]
+    e12 = vsum[best, 2] / counts[best]
+    n1 = np.sqrt(e10 * e10 + e11 * e11 + e12 * e12)
     if n1 <= 1e-12:
         return c, frame, rms, False
-    e1 = e1 / n1
-    # a perpendicular u and w = e1 x u
-    hx = 1.0 if abs(e1[0]) < 0.9 else 0.0
-    hy = 0.0 if abs(e1[0]) < 0.9 else 1.0
-    u = np.array([e1[1] * 0.0 - e1[2] * hy, e1[2] * hx - e1[0] * 0.0, e1[0] * hy - e1[1] * hx])
-    u = u / np.sqrt(u @ u)
-    w = np.array(
-        [e1[1] * u[2] - e1[2] * u[1], e1[2] * u[0] - e1[0] * u[2], e1[0] * u[1] - e1[1] * u[0]]
-    )
+    e10 /= n1
+    e11 /= n1
+    e12 /= n1
+    # a perpendicular u = e1 x h and w = e1 x u
+    hx = 1.0 if abs(e10) < 0.9 else 0.0
+    hy = 0.0 if abs(e10) < 0.9 else 1.0
+    u0 = e11 * 0.0 - e12 * hy
+    u1 = e12 * hx - e10 * 0.0
+    u2 = e10 * hy - e11 * hx
+    nu = np.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    u0 /= nu
+    u1 /= nu
+    u2 /= nu
+    w0 = e11 * u2 - e12 * u1
+    w1 = e12 * u0 - e10 * u2
+    w2 = e10 * u1 - e11 * u0
     s2 = np.zeros(8)
     c2 = np.zeros(8, np.int64)
     v2 = np.zeros((8, 3))
-    qcode = np.empty((m, 2), np.int64)
     r2inv = 1.0 / np.sqrt(2.0)
     for i in range(m):
-        pu = d[i] @ u
-        pw = d[i] @ w
+        x = d[i, 0]
+        y = d[i, 1]
+        z = d[i, 2]
+        pu = x * u0 + y * u1 + z * u2
+        pw = x * w0 + y * w1 + z * w2
         su = (pu + pw) * r2inv
         sw = (pw - pu) * r2inv
         a = (1 if pu >= 0 else 0) + (2 if pw >= 0 else 0)
@@ -202,45 +446,168 @@ def ellipsoid_fit(pts, fraction, R2):
         qcode[i, 0] = a
         qcode[i, 1] = b
         p2 = pu * pu + pw * pw
-        for cc in (a, b):
-            s2[cc] += p2
-            c2[cc] += 1
-            v2[cc] += d[i]
+        s2[a] += p2
+        c2[a] += 1
+        v2[a, 0] += x
+        v2[a, 1] += y
+        v2[a, 2] += z
+        s2[b] += p2
+        c2[b] += 1
+        v2[b, 0] += x
+        v2[b, 1] += y
+        v2[b, 2] += z
     best2 = -1
     for r in range(8):
         if c2[r] > 0 and (best2 < 0 or s2[r] > s2[best2]):
             best2 = r
-    mean2 = v2[best2] / c2[best2]
-    e2 = mean2 - (mean2 @ e1) * e1
-    n2 = np.sqrt(e2 @ e2)
-    e2 = u if n2 <= 1e-12 else e2 / n2
-    e3 = np.array(
-        [
-            e1[1] * e2[2] - e1[2] * e2[1],
-            e1[2] * e2[0] - e1[0] * e2[2],
-            e1[0] * e2[1] - e1[1] * e2[0],
-        ]
-    )
-    frame[:, 0] = e1
-    frame[:, 1] = e2
-    frame[:, 2] = e3
+    g0 = v2[best2, 0] / c2[best2]
+    g1 = v2[best2, 1] / c2[best2]
+    g2 = v2[best2, 2] / c2[best2]
+    ge = g0 * e10 + g1 * e11 + g2 * e12
+    e20 = g0 - ge * e10
+    e21 = g1 - ge * e11
+    e22 = g2 - ge * e12
+    n2 = np.sqrt(e20 * e20 + e21 * e21 + e22 * e22)
+    if n2 <= 1e-12:
+        e20 = u0
+        e21 = u1
+        e22 = u2
+    else:
+        e20 /= n2
+        e21 /= n2
+        e22 /= n2
+    e30 = e11 * e22 - e12 * e21
+    e31 = e12 * e20 - e10 * e22
+    e32 = e10 * e21 - e11 * e20
+    frame[0, 0] = e10
+    frame[1, 0] = e11
+    frame[2, 0] = e12
+    frame[0, 1] = e20
+    frame[1, 1] = e21
+    frame[2, 1] = e22
+    frame[0, 2] = e30
+    frame[1, 2] = e31
+    frame[2, 2] = e32
     a1 = 0.0
     k1 = 0
     a2 = 0.0
     k2 = 0
     a3 = 0.0
     for i in range(m):
+        x = d[i, 0]
+        y = d[i, 1]
+        z = d[i, 2]
         if code[i, 0] == best or code[i, 1] == best:
-            p = d[i] @ e1
+            p = x * e10 + y * e11 + z * e12
             a1 += p * p
             k1 += 1
         if qcode[i, 0] == best2 or qcode[i, 1] == best2:
-            p = d[i] @ e2
+            p = x * e20 + y * e21 + z * e22
             a2 += p * p
             k2 += 1
-        p = d[i] @ e3
+        p = x * e30 + y * e31 + z * e32
         a3 += p * p
     rms[0] = np.sqrt(a1 / max(k1, 1))
     rms[1] = np.sqrt(a2 / max(k2, 1))
     rms[2] = np.sqrt(a3 / m)
     return c, frame, rms, True
+
+
+@njit(**_JIT)
+def ellipsoid_fit(pts, fraction, R2):
+    """The thesis's ellipsoid method (see cans.imaging.extraction) on (n, 3) points.
+
+    Returns ``(centroid (3,), frame (3, 3) with the primary, secondary, tertiary axes as
+    columns, rms (3,) extents along them, ok)``; ``ok`` is False when every point sits at the
+    centroid. ``R2`` rotates ``d`` into the second octant set (45° about x, then about y).
+    """
+    n = pts.shape[0]
+    p = np.empty((n, 3))
+    for i in range(n):
+        for k in range(3):
+            p[i, k] = pts[i, k]
+    return _fit_one(
+        p,
+        n,
+        fraction,
+        R2,
+        np.empty(n),
+        np.empty(n),
+        np.empty((n, 3)),
+        np.empty((n, 2), np.int64),
+        np.empty((n, 2), np.int64),
+    )
+
+
+@njit(**_JIT)
+def fit_ellipsoids(points, members, starts, max_fit_points, fraction, alpha, R2):
+    """Ellipsoids of many segments in one call.
+
+    Segment ``j`` owns the pixels ``members[starts[j]:starts[j + 1]]`` of the flat (H * W, 3)
+    ``points``; segments with more than ``max_fit_points`` of them are fitted to every
+    ``ceil(n / max_fit_points)``-th (a regular subsample in raster order).
+
+    Returns centroids (k, 3), semi-axes (k, 3) descending (``alpha`` × the RMS extents) and
+    right-handed frames (k, 3, 3) with those axes as columns; a degenerate segment (all points
+    at the centroid) gets zero axes and the identity frame.
+    """
+    k = starts.shape[0] - 1
+    cen = np.zeros((k, 3))
+    axes = np.zeros((k, 3))
+    frames = np.zeros((k, 3, 3))
+    cap = 0
+    for j in range(k):
+        cap = max(cap, min(starts[j + 1] - starts[j], max_fit_points))
+    pts = np.empty((cap, 3))
+    buf = np.empty(cap)
+    d2 = np.empty(cap)
+    d = np.empty((cap, 3))
+    code = np.empty((cap, 2), np.int64)
+    qcode = np.empty((cap, 2), np.int64)
+    ax = np.empty(3)
+    for j in range(k):
+        a = starts[j]
+        n = starts[j + 1] - a
+        step = 1
+        if n > max_fit_points:
+            step = int(math.ceil(n / max_fit_points))
+        m = 0
+        for t in range(a, a + n, step):
+            i = members[t]
+            for q in range(3):
+                pts[m, q] = points[i, q]
+            m += 1
+        c, frame, rms, ok = _fit_one(pts, m, fraction, R2, buf, d2, d, code, qcode)
+        for q in range(3):
+            cen[j, q] = c[q]
+        if not ok:
+            for q in range(3):
+                frames[j, q, q] = 1.0
+            continue
+        for q in range(3):
+            ax[q] = alpha * rms[q]
+        # descending, stable: the first of equal axes stays first
+        o0 = 0
+        o1 = 1
+        o2 = 2
+        if ax[o1] > ax[o0]:
+            o0, o1 = o1, o0
+        if ax[o2] > ax[o1]:
+            o1, o2 = o2, o1
+            if ax[o1] > ax[o0]:
+                o0, o1 = o1, o0
+        order = (o0, o1, o2)
+        for t in range(3):
+            axes[j, t] = ax[order[t]]
+            for q in range(3):
+                frames[j, q, t] = frame[q, order[t]]
+        f = frames[j]
+        det = (
+            f[0, 0] * (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1])
+            - f[0, 1] * (f[1, 0] * f[2, 2] - f[1, 2] * f[2, 0])
+            + f[0, 2] * (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0])
+        )
+        if det < 0:
+            for q in range(3):
+                frames[j, q, 2] = -frames[j, q, 2]
+    return cen, axes, frames

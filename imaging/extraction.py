@@ -38,11 +38,12 @@ from cans.config.imaging import ExtractionConfig, PredicateConfig
 from cans.config.validation import check_array
 from cans.imaging._extraction_kernels import (
     ellipsoid_fit,
+    fit_ellipsoids,
     label_stats,
     projected_extents,
-    segment_moments,
+    segment_deviations,
 )
-from cans.imaging.features import Feature
+from cans.imaging.features import Feature, _feature_unchecked
 
 __all__ = [
     "RegionStats",
@@ -59,6 +60,8 @@ _R45_X = Rotation.from_euler("x", 45, degrees=True).as_matrix()
 _R45_Y = Rotation.from_euler("y", 45, degrees=True).as_matrix()
 #: Rotation applied to ``d`` for the second octant set: 45° about x, then 45° about y.
 _R_SECOND = _R45_Y @ _R45_X
+#: The fixed store metrics, in the order of :func:`store_metric_sigmas`.
+_FIXED_SIGMA_KEYS = ("x", "y", "z", "a", "b", "c", "qx", "qy", "qz", "qw")
 
 
 @dataclass(frozen=True)
@@ -88,6 +91,8 @@ class RegionStats:
 def _check_label_inputs(
     labels: np.ndarray, valid: np.ndarray, points_m: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validated label map (int32/int64, contiguous), mask and points (float32/float64, as
+    given: a strided view stays a view, the kernels read any strides)."""
     lab = np.asarray(labels)
     if lab.dtype.kind not in "iu" or lab.ndim != 2:
         raise InputError(f"labels: expected a 2-D integer label map, got {lab.dtype} {lab.shape}")
@@ -98,15 +103,27 @@ def _check_label_inputs(
     val = np.asarray(valid)
     if val.dtype != bool or val.shape != (h, w):
         raise InputError(f"valid: expected a bool ({h}, {w}) mask, got {val.dtype} {val.shape}")
-    pts = np.asarray(points_m)
-    # float32 and float64 points are used as they are (no copy); anything else is converted
-    pts = check_array(
-        pts,
-        "points_m",
-        dtype=pts.dtype if pts.dtype in (np.float32, np.float64) else np.float64,
-        shape=(h, w, 3),
-    )
-    return lab, val, np.ascontiguousarray(pts)
+    val = np.ascontiguousarray(val)
+    return lab, val, _float_image(points_m, "points_m", (h, w, 3))
+
+
+def _float_image(value: np.ndarray, name: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    """``value`` checked for ``shape`` (None = any length); float32 and float64 arrays are used
+    as they are (no copy, any strides), anything else is converted to float64."""
+    arr = value if isinstance(value, np.ndarray) else None
+    if arr is None or arr.dtype not in (np.float32, np.float64):
+        return check_array(value, name, dtype=np.float64, shape=shape)
+    if arr.ndim != len(shape) or any(
+        e is not None and e != a for e, a in zip(shape, arr.shape, strict=True)
+    ):
+        dims = ", ".join("*" if e is None else str(e) for e in shape)
+        raise InputError(f"{name}: expected shape ({dims}), got {tuple(arr.shape)}")
+    return arr
+
+
+def _flat(arr: np.ndarray) -> np.ndarray:
+    """(H, W, k) → (H * W, k), a view whenever the strides allow it."""
+    return arr.reshape(arr.shape[0] * arr.shape[1], arr.shape[2])
 
 
 def region_stats(labels: np.ndarray, valid: np.ndarray, points_m: np.ndarray) -> RegionStats:
@@ -126,16 +143,22 @@ def region_stats(labels: np.ndarray, valid: np.ndarray, points_m: np.ndarray) ->
     RegionStats
     """
     lab, val, pts = _check_label_inputs(labels, valid, points_m)
-    return _region_stats(lab, val, pts)
+    stats, _ = _region_stats(lab, val, _flat(pts), np.zeros((lab.size, 0)))
+    return stats
 
 
-def _region_stats(lab: np.ndarray, val: np.ndarray, pts: np.ndarray) -> RegionStats:
+def _region_stats(
+    lab: np.ndarray, val: np.ndarray, p_flat: np.ndarray, c_flat: np.ndarray
+) -> tuple[RegionStats, np.ndarray]:
+    """RegionStats and the channel means (n, C) of the valid pixels (NaN where none)."""
     n = int(lab.max()) + 1 if lab.size and lab.max() >= 0 else 0
-    n_pixels, n_valid, sums = label_stats(lab, val, pts, n)
-    cen = np.full((n, 3), np.nan)
+    n_pixels, n_valid, sums, csums = label_stats(lab, val, p_flat, c_flat, n)
     has = n_valid > 0
+    cen = np.full((n, 3), np.nan)
     cen[has] = sums[has] / n_valid[has, None]
-    return RegionStats(n_pixels=n_pixels, n_invalid=n_pixels - n_valid, centroid_m=cen)
+    cmean = np.full((n, c_flat.shape[1]), np.nan)
+    cmean[has] = csums[has] / n_valid[has, None]
+    return RegionStats(n_pixels=n_pixels, n_invalid=n_pixels - n_valid, centroid_m=cen), cmean
 
 
 def classify_regions(stats: RegionStats, config: PredicateConfig) -> np.ndarray:
@@ -246,20 +269,26 @@ def fit_prism(
 
 
 def _fit_prisms_batched(
-    p_sorted: np.ndarray, starts: np.ndarray, labels: np.ndarray, mean: np.ndarray, cov: np.ndarray
+    lab: np.ndarray,
+    val: np.ndarray,
+    p_flat: np.ndarray,
+    n_labels: int,
+    labels: np.ndarray,
+    mean: np.ndarray,
+    cov: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Oriented boxes of many segments at once: principal axes, exact min/max extents.
 
-    ``p_sorted`` (N, 3) holds the points of all segments sorted by label; segment ``labels[i]``
-    owns rows ``starts[labels[i]]:starts[labels[i] + 1]`` and has point mean ``mean[i]`` and
-    covariance ``cov[i]``. Returns centres (n, 3), half extents (n, 3) descending and
-    quaternions (n, 4).
+    Segment ``labels[i]`` (of ``n_labels``) owns the valid pixels of that label in ``lab`` and
+    ``val`` and has point mean ``mean[i]`` and covariance ``cov[i]``; ``p_flat`` (H * W, 3) are
+    the points. Returns centres (n, 3), half extents (n, 3) descending and right-handed frames
+    (n, 3, 3) with the box axes as columns.
     """
-    if len(labels) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4))
     _, vecs = np.linalg.eigh(cov)  # (n, 3, 3), columns by ascending eigenvalue
     vecs = np.ascontiguousarray(vecs)
-    lo, hi = projected_extents(p_sorted, starts, labels, mean, vecs)
+    slot = np.full(n_labels, -1, np.int64)
+    slot[labels] = np.arange(len(labels))
+    lo, hi = projected_extents(lab, val, p_flat, slot, mean, vecs)
     centre = mean + np.einsum("ijk,ik->ij", vecs, (lo + hi) / 2)
     half = (hi - lo) / 2
     order = np.argsort(-half, axis=1, kind="stable")
@@ -267,9 +296,21 @@ def _fit_prisms_batched(
     frames = np.take_along_axis(vecs, order[:, None, :], axis=2)
     flip = np.linalg.det(frames) < 0
     frames[flip, :, 2] *= -1
-    q = Rotation.from_matrix(frames).as_quat()
-    q[q[:, 3] < 0] *= -1
-    return centre, half, q
+    return centre, half, frames
+
+
+def _passes_post_predicates(axes: np.ndarray, config: PredicateConfig) -> np.ndarray:
+    """:func:`passes_post_predicates` on many (k, 3) descending axis triples at once."""
+    a, b, c = axes[:, 0], axes[:, 1], axes[:, 2]
+    pos = b > 0
+    ratio = a / np.where(pos, b, 1.0)
+    return (
+        pos
+        & (config.max_aspect_ratio > ratio)
+        & (config.max_axis_m > a)
+        & (config.min_axis_m < c)
+        & (config.min_largest_axis_m < a)
+    )
 
 
 def passes_post_predicates(axes_m: np.ndarray, config: PredicateConfig) -> bool:
@@ -322,6 +363,28 @@ def store_metric_sigmas(
     return out
 
 
+def _metric_sigmas(
+    centroid_m: np.ndarray,
+    axes_m: np.ndarray,
+    n_points: np.ndarray,
+    spreads: np.ndarray,
+    view_sigma: float,
+) -> np.ndarray:
+    """:func:`store_metric_sigmas` of k features at once: (k, 10 + C) in the order
+    ``x y z a b c qx qy qz qw`` then the C channels of ``spreads`` (k, C)."""
+    k = len(centroid_m)
+    rn = np.sqrt(np.maximum(n_points, 1))
+    amax = axes_m.max(axis=1) if k else np.zeros(0)
+    z = centroid_m[:, 2]
+    base = (0.0012 + 0.0019 * (np.maximum(z, 0.4) - 0.4) ** 2) + amax / rn + view_sigma * amax
+    out = np.empty((k, 10 + spreads.shape[1]))
+    out[:, 0:3] = base[:, None]
+    out[:, 3:6] = 0.1 * axes_m + 0.005
+    out[:, 6:10] = 0.5
+    out[:, 10:] = spreads / rn[:, None] + 2.0
+    return out
+
+
 def extract_features(
     labels: np.ndarray,
     valid: np.ndarray,
@@ -342,9 +405,12 @@ def extract_features(
     valid : numpy.ndarray
         bool (H, W) valid-depth mask.
     points_m : numpy.ndarray
-        (H, W, 3) X Y Z, camera optical frame, metres.
+        (H, W, 3) X Y Z, camera optical frame, metres; float32 or float64 arrays are read as they
+        are (a view into a channel stack is not copied). Must be finite at valid pixels of the
+        segments that become features.
     channels : numpy.ndarray, optional
-        (H, W, C) channels whose mean and spread each feature carries.
+        (H, W, C) channels whose mean and spread each feature carries (float32 or float64 read
+        as they are).
     channel_names : sequence of str
         Names of the C channels (``R G B L u v`` and GIS metric names).
     predicates, extraction : config sections, optional
@@ -360,76 +426,126 @@ def extract_features(
     list of Feature
         Ellipsoids that pass P6–P9 first (in label order), then prisms, all in the camera frame.
         A segment with fewer than ``min_points`` valid points yields nothing.
+
+    Raises
+    ------
+    InputError
+        For malformed inputs, or a non-finite point at a valid pixel of a segment that would
+        become a prism.
+
+    Notes
+    -----
+    The work is a fixed number of compiled passes, whatever the number of segments: one over the
+    label map for every label's pixel counts and point and channel sums; the predicates P1–P5 on
+    those arrays; a second pass for the covariances and channel spreads of the segments kept and
+    a counting sort of the pixels of the labels of interest (raster order within a label); every
+    ellipsoid in one call (:func:`fit_ellipsoid`'s method and subsample, on those pixels); one
+    pass for the prisms' extents. Sums run in raster order in float64, so every figure equals
+    the per-segment computation over that segment's pixels.
     """
     pcfg = predicates or PredicateConfig()
     ecfg = extraction or ExtractionConfig()
     lab, val, pts = _check_label_inputs(labels, valid, points_m)
+    h, w = lab.shape
     names = list(channel_names)
-    chan = None
-    if channels is not None:
-        chan = check_array(channels, "channels", dtype=np.float64, ndim=3)
-        if chan.shape[:2] != lab.shape or chan.shape[2] != len(names):
+    if channels is None:
+        names = []
+        chan = np.zeros((h, w, 0))
+    else:
+        chan = _float_image(channels, "channels", (None, None, None))
+        if chan.shape != (h, w, len(names)):
             raise InputError(
-                f"channels: expected shape ({lab.shape[0]}, {lab.shape[1]}, {len(names)}) "
-                f"matching labels and channel_names, got {chan.shape}"
+                f"channels: expected shape ({h}, {w}, {len(names)}) matching labels and "
+                f"channel_names, got {chan.shape}"
             )
-    stats = _region_stats(lab, val, pts)
-    loi = classify_regions(stats, pcfg)
-    flat = lab.ravel()
-    use = (flat >= 0) & val.ravel()
-    idx = np.flatnonzero(use)
-    keys = flat[idx]
-    if len(keys) and keys.max() <= np.iinfo(np.int16).max:
-        keys = keys.astype(np.int16)  # numpy's stable sort of 16-bit keys is a radix sort
-    order = idx[np.argsort(keys, kind="stable")]
-    sorted_labels = flat[order]
+    p_flat = _flat(pts)
+    c_flat = _flat(chan)
+    stats, cmean_all = _region_stats(lab, val, p_flat, c_flat)
     n = len(stats.n_pixels)
-    starts = np.searchsorted(sorted_labels, np.arange(n + 1))
-    p_flat = pts.reshape(-1, 3)
-    c_flat = chan.reshape(-1, chan.shape[2]) if chan is not None else None
-    n_members = np.diff(starts)
-    use_lab = np.flatnonzero(n_members >= ecfg.min_points)
-    is_loi = loi[use_lab]
-    want = use_lab[is_loi | (patches & (n_members[use_lab] >= ecfg.min_patch_points))]
-    # np.take gathers rows several times faster than fancy indexing (same result)
-    p_sorted = np.take(p_flat, order, axis=0)
-    c_sorted = np.take(c_flat, order, axis=0) if c_flat is not None else np.zeros((len(order), 0))
-    mean, cov, cmean, cstd = segment_moments(p_sorted, c_sorted, starts, want)
-    row_of = {int(lab): i for i, lab in enumerate(want)}
-
-    def make(kind: str, label: int, centre, axes, q) -> Feature:
-        i = row_of[label]
-        means = {nm: float(v) for nm, v in zip(names, cmean[i], strict=True)}
-        spreads = {nm: float(v) for nm, v in zip(names, cstd[i], strict=True)}
-        return Feature(
-            kind=kind,
-            centroid_m=centre,
-            axes_m=axes,
-            quat_xyzw=q,
-            means=means,
-            spreads=spreads,
-            sigmas=store_metric_sigmas(
-                centre, axes, int(n_members[label]), spreads, ecfg.centroid_view_sigma
-            ),
-            n_pixels=int(stats.n_pixels[label]),
-            n_invalid=int(stats.n_invalid[label]),
-            label=label,
-        )
-
-    ellipsoids: list[Feature] = []
-    for label in want[loi[want]]:
-        members = order[starts[label] : starts[label + 1]]
-        centre, axes, q = fit_ellipsoid(p_flat[members], ecfg)
-        if passes_post_predicates(axes, pcfg):
-            ellipsoids.append(make("ellipsoid", int(label), centre, axes, q))
-    prisms: list[Feature] = []
-    patch = want[~loi[want]]
+    loi = classify_regions(stats, pcfg)
+    n_members = stats.n_valid
+    enough = n_members >= ecfg.min_points
+    ell = np.flatnonzero(enough & loi)
+    patch = (
+        np.flatnonzero(enough & ~loi & (n_members >= ecfg.min_patch_points)) if patches else ell[:0]
+    )
     if len(patch) > ecfg.max_patches:
         biggest = np.argsort(-n_members[patch], kind="stable")[: ecfg.max_patches]
         patch = np.sort(patch[biggest])
+    rows = np.concatenate([ell, patch])
+    if len(rows) == 0:
+        return []
+    slot = np.full(n, -1, np.int64)
+    slot[rows] = np.arange(len(rows))
+    fit_row = np.full(n, -1, np.int64)
+    fit_row[ell] = np.arange(len(ell))
+    fstarts = np.zeros(len(ell) + 1, np.int64)
+    np.cumsum(n_members[ell], out=fstarts[1:])
+    count = n_members[rows]
+    mean = stats.centroid_m[rows]
+    cmean = np.ascontiguousarray(cmean_all[rows])
+    if not np.isfinite(mean).all():
+        bad = int(rows[np.flatnonzero(~np.isfinite(mean).all(axis=1))[0]])
+        raise InputError(f"points_m: expected finite points at valid pixels, segment {bad} has not")
+    cov, cstd, members = segment_deviations(
+        lab, val, p_flat, c_flat, slot, count, mean, cmean, fit_row, fstarts
+    )
+    ne = len(ell)
+    centres = np.empty((len(rows), 3))
+    axes = np.empty((len(rows), 3))
+    frames = np.empty((len(rows), 3, 3))
+    if ne:
+        centres[:ne], axes[:ne], frames[:ne] = fit_ellipsoids(
+            p_flat,
+            members,
+            fstarts,
+            int(ecfg.max_fit_points),
+            float(ecfg.point_exclusion),
+            float(ecfg.alpha),
+            _R_SECOND,
+        )
     if len(patch):
-        rows = np.array([row_of[int(x)] for x in patch])
-        centres, halves, quats = _fit_prisms_batched(p_sorted, starts, patch, mean[rows], cov[rows])
-        for i, label in enumerate(patch):
-            prisms.append(make("prism", int(label), centres[i], halves[i], quats[i]))
-    return ellipsoids + prisms
+        centres[ne:], axes[ne:], frames[ne:] = _fit_prisms_batched(
+            lab, val, p_flat, n, patch, mean[ne:], cov[ne:]
+        )
+    keep = np.ones(len(rows), bool)
+    keep[:ne] = _passes_post_predicates(axes[:ne], pcfg)
+    sel = np.flatnonzero(keep)
+    if len(sel) == 0:
+        return []
+    centres, axes = centres[sel], axes[sel]
+    quats = Rotation.from_matrix(frames[sel]).as_quat()
+    quats[quats[:, 3] < 0] *= -1
+    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    sel_labels = rows[sel]
+    sigmas = _metric_sigmas(centres, axes, count[sel], cstd[sel], ecfg.centroid_view_sigma)
+    if not (np.isfinite(centres).all() and np.isfinite(axes).all() and np.isfinite(quats).all()):
+        raise InputError("points_m: the fitted features are not finite (non-finite points?)")
+    sigma_keys = (*_FIXED_SIGMA_KEYS, *names)
+    kinds = ["ellipsoid"] * int(keep[:ne].sum()) + ["prism"] * len(patch)
+    return [
+        _feature_unchecked(
+            kind,
+            centres[i],
+            axes[i],
+            quats[i],
+            dict(zip(names, cm, strict=True)),
+            dict(zip(names, cs, strict=True)),
+            dict(zip(sigma_keys, sg, strict=True)),
+            npix,
+            ninv,
+            label,
+        )
+        for i, (kind, cm, cs, sg, npix, ninv, label) in enumerate(
+            zip(
+                kinds,
+                cmean[sel].tolist(),
+                cstd[sel].tolist(),
+                sigmas.tolist(),
+                stats.n_pixels[sel_labels].tolist(),
+                stats.n_invalid[sel_labels].tolist(),
+                sel_labels.tolist(),
+                strict=True,
+            )
+        )
+    ]

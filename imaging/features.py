@@ -92,3 +92,38 @@ class Feature:
             "qw": self.quat_xyzw[3],
         }
         return np.array([fixed.get(n, self.means.get(n, np.nan)) for n in names], dtype=np.float64)
+
+
+def _feature_unchecked(
+    kind: FeatureKind,
+    centroid_m: np.ndarray,
+    axes_m: np.ndarray,
+    quat_xyzw: np.ndarray,
+    means: dict[str, float],
+    spreads: dict[str, float],
+    sigmas: dict[str, float],
+    n_pixels: int,
+    n_invalid: int,
+    label: int,
+) -> Feature:
+    """A :class:`Feature` built without ``__post_init__``'s checks (private fast path).
+
+    For producers that have already checked, for all their features at once, what
+    ``__post_init__`` checks one by one: ``kind`` valid, float64 (3,) finite centroid and
+    non-negative axes, float64 (4,) finite unit quaternion. About 20× cheaper than the checked
+    constructor (≈ 3 vs 60 µs), which matters at tens of features per frame.
+    """
+    f = object.__new__(Feature)
+    f.__dict__.update(
+        kind=kind,
+        centroid_m=centroid_m,
+        axes_m=axes_m,
+        quat_xyzw=quat_xyzw,
+        means=means,
+        spreads=spreads,
+        sigmas=sigmas,
+        n_pixels=n_pixels,
+        n_invalid=n_invalid,
+        label=label,
+    )
+    return f

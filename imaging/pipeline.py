@@ -20,10 +20,10 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from cans.config import CansConfig, ImagingConfig, InputError
+from cans.imaging._extraction_kernels import count_nearby_invalid
 from cans.imaging.channels import compute_channels
 from cans.imaging.extraction import extract_features
 from cans.imaging.features import Feature
@@ -68,15 +68,16 @@ def imaging_config(config: CansConfig | ImagingConfig | None) -> ImagingConfig:
 
 
 def _count_nearby_invalid(labels: np.ndarray, valid: np.ndarray, radius: int) -> np.ndarray:
-    """Labels with invalid pixels within ``radius`` of a segment given that segment's label."""
+    """Labels with invalid pixels within ``radius`` of a segment given that segment's label.
+
+    An invalid unlabelled pixel takes the largest label in the (2 radius + 1)² window around it
+    (a grey dilation of the label map), in one compiled pass.
+    """
     if radius <= 0 or valid.all():
         return labels
-    lab = labels.astype(np.float32)
-    grown = cv2.dilate(lab, np.ones((3, 3), np.uint8), iterations=int(radius))
-    out = labels.copy()
-    take = ~valid & (labels < 0) & (grown >= 0)
-    out[take] = grown[take].astype(np.int32)
-    return out
+    return count_nearby_invalid(
+        np.ascontiguousarray(labels), np.ascontiguousarray(valid), int(radius)
+    )
 
 
 def _channel_block(data: np.ndarray, idx: list[int]) -> np.ndarray:
