@@ -62,19 +62,30 @@ class DbUtilAgent(Agent):
 
     def _on_buffer(self, key: str, msg) -> None:
         metrics = list(self.store.metrics)
-        for e in msg.entries:
-            if list(e.metric_names) != metrics:
-                self.counters["buffer_wrong_metrics"] += 1
-                continue
-            with self._lock:
-                self.buffer.add(
-                    e.values[None, :],
-                    e.sigmas[None, :],
-                    [e.kind],
-                    np.array([e.feature_id]),
-                    stamp_s=msg.stamp_s,
-                )
-            self.counters["buffer_entries"] += 1
+        ok = [e for e in msg.entries if list(e.metric_names) == metrics]
+        self.counters["buffer_wrong_metrics"] += len(msg.entries) - len(ok)
+        if not ok:
+            return
+        # one buffer chunk per message (the entries stay in message order); an entry the store
+        # cannot take (a NaN value or uncertainty) is counted and left out
+        values = np.array([e.values for e in ok])
+        sigmas = np.array([e.sigmas for e in ok])
+        good = np.isfinite(values).all(axis=1) & np.isfinite(sigmas).all(axis=1)
+        if not good.all():
+            self.counters["buffer_bad_values"] += int((~good).sum())
+            ok = [e for e, g in zip(ok, good, strict=True) if g]
+            values, sigmas = values[good], sigmas[good]
+            if not ok:
+                return
+        with self._lock:
+            self.buffer.add(
+                values,
+                sigmas,
+                [e.kind for e in ok],
+                np.array([e.feature_id for e in ok], dtype=np.int64),
+                stamp_s=msg.stamp_s,
+            )
+        self.counters["buffer_entries"] += len(ok)
 
     def step(self, now_s: float) -> bool:
         with self._lock:

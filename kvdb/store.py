@@ -480,6 +480,13 @@ class Store:
         if ndi is not None:
             self.stats.static_rebuilds["nd"] = self.stats.static_rebuilds.get("nd", 0) + 1
 
+    def _live_rows(self) -> np.ndarray:
+        """int32 row numbers of every live row, ascending (what every index holds)."""
+        n = self._n_rows
+        if self._n_alive == n:
+            return np.arange(n, dtype=np.int32)
+        return np.flatnonzero(self._alive[:n]).astype(np.int32)
+
     def _nd_source(self, rows: np.ndarray) -> np.ndarray:
         # exact coordinates of live rows, read from the table at call time
         n = self._n_rows
@@ -660,25 +667,42 @@ class Store:
         changed = old != v
         # the table first: an index rebuilt during the moves reads exact values from it
         self._values[rows] = v
+        n_changed = changed.sum(axis=0)
+        vmin = np.where(changed, v, np.inf).min(axis=0)
+        vmax = np.where(changed, v, -np.inf).max(axis=0)
+        live = None  # live rows ascending, for the indices rebuilt from the table
         for j, name in enumerate(self.metrics):
+            k = int(n_changed[j])
+            if k == 0:
+                continue
+            kv = self._kv[j]
+            if kv._breaks(2 * k, float(vmin[j]), float(vmax[j]), True):
+                # a move is a delete and an insert (2 changes); when they would revert the
+                # index to a static build anyway (section IV.F), build it straight from the
+                # table: the same entries, without the deletes and the merge first
+                if live is None:
+                    live = self._live_rows()
+                kv._build(self._values[live, j], live, presorted=False)
+                self.stats.static_rebuilds[name] += 1
+                continue
             c = changed[:, j]
-            if c.any():
-                kv = self._kv[j]
-                nv = np.ascontiguousarray(v[c, j])
-                kv._delete(np.ascontiguousarray(old[c, j]), rows[c])
-                if kv._insert(nv, rows[c], float(nv.min()), float(nv.max())):
-                    self.stats.static_rebuilds[name] += 1
-                else:
-                    self.stats.dynamic_inserts[name] = self.stats.dynamic_inserts.get(
-                        name, 0
-                    ) + int(c.sum())
+            nv = np.ascontiguousarray(v[c, j])
+            kv._delete(np.ascontiguousarray(old[c, j]), rows[c])
+            if kv._insert(nv, rows[c], float(vmin[j]), float(vmax[j])):
+                self.stats.static_rebuilds[name] += 1
+            else:
+                self.stats.dynamic_inserts[name] = self.stats.dynamic_inserts.get(name, 0) + k
         if self._nd is not None:
             c = changed[:, self._nd_dims].any(axis=1)
             if c.any():
                 d = self._nd_dims
-                if self._nd.move(
-                    np.ascontiguousarray(old[c][:, d]), np.ascontiguousarray(v[c][:, d]), rows[c]
-                ):
+                nc = np.ascontiguousarray(v[c][:, d])
+                if self._nd.needs_rebuild(nc, 2 * int(c.sum())):
+                    if live is None:
+                        live = self._live_rows()
+                    self._nd._build(np.ascontiguousarray(self._nd_source(live)), live)
+                    self.stats.static_rebuilds["nd"] += 1
+                elif self._nd.move(np.ascontiguousarray(old[c][:, d]), nc, rows[c]):
                     self.stats.static_rebuilds["nd"] += 1
                 else:
                     self.stats.dynamic_inserts["nd"] = self.stats.dynamic_inserts.get(

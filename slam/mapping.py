@@ -77,17 +77,40 @@ def merge_duplicates(
     r = reach * vals[:, abc].max(axis=1)
     lo[:, xyz] = vals[:, xyz] - r[:, None]
     hi[:, xyz] = vals[:, xyz] + r[:, None]
-    hits = store.search_many(lo, hi)
-    pos = {int(i): k for k, i in enumerate(ids)}
-    gone: set[int] = set()
+    flat, off = store.search_many_flat(lo, hi)
+    # candidate pairs (k, j) of the selected features, and which of them pass the distance and
+    # colour tests on the values as they are now; a feature changes only when it absorbs
+    # another, so for two unchanged features this pre-test is the test (a margin keeps it
+    # conservative against rounding: a pair it calls a pass is tested exactly below)
+    owner = np.repeat(np.arange(len(sel)), np.diff(off))
+    pos_of = np.searchsorted(ids, flat)  # ids ascending (store.rows order)
+    member = (pos_of < len(ids)) & (ids[np.minimum(pos_of, len(ids) - 1)] == flat)
+    pk, pj = owner[member], pos_of[member]
+    other = pk != pj
+    pk, pj = pk[other], pj[other]
+    amax = vals[:, abc].max(axis=1)
+    dist = np.sqrt(((vals[pj][:, xyz] - vals[pk][:, xyz]) ** 2).sum(axis=1))
+    maybe = dist <= reach * np.maximum(amax[pk], amax[pj]) * (1 + 1e-9) + 1e-12
+    if col:
+        maybe &= np.all(np.abs(vals[pj][:, col] - vals[pk][:, col]) <= colour_tol + 1e-9, axis=1)
+    maybe_any = np.zeros(len(sel), bool)
+    maybe_any[pk[maybe]] = True
+    cand_off = np.searchsorted(pk, np.arange(len(sel) + 1))
+    q = [metrics.index(c) for c in ("qx", "qy", "qz", "qw") if c in metrics]
+    rest = [c for c in range(m) if c not in abc]
+    gone: set[int] = set()  # local positions removed
+    changed: set[int] = set()  # local positions whose values changed (absorbers)
+    new_sig: dict[int, np.ndarray] = {}
     merges = 0
     # strongest features first: they absorb the others
-    for k in np.lexsort((ids, -nobs)):
-        if int(ids[k]) in gone:
+    for k in np.lexsort((ids, -nobs)).tolist():
+        if k in gone:
             continue
-        for other in hits[k]:
-            j = pos.get(int(other))
-            if j is None or j == k or int(ids[j]) in gone:
+        js = pj[cand_off[k] : cand_off[k + 1]].tolist()
+        if not maybe_any[k] and k not in changed and not changed.intersection(js):
+            continue  # no pair of k can pass: both sides unchanged and the pre-test failed
+        for j in js:
+            if j in gone:
                 continue
             d = np.linalg.norm(vals[j, xyz] - vals[k, xyz])
             if d > reach * max(vals[k, abc].max(), vals[j, abc].max()):
@@ -96,23 +119,30 @@ def merge_duplicates(
                 continue
             w = nobs[k] / (nobs[k] + nobs[j])
             merged = vals[k].copy()
-            rest = [c for c in range(m) if c not in abc]
             merged[rest] = w * vals[k, rest] + (1 - w) * vals[j, rest]
             merged[abc] = np.maximum(vals[k, abc], vals[j, abc])
-            q = [metrics.index(c) for c in ("qx", "qy", "qz", "qw") if c in metrics]
             if len(q) == 4:
                 merged[q] = vals[k, q] if nobs[k] >= nobs[j] else vals[j, q]
                 merged[q] /= np.linalg.norm(merged[q])
             vals[k] = merged
             nobs[k] += nobs[j]
             last[k] = max(last[k], last[j])
-            store.update(
-                [ids[k]], merged[None], np.minimum(sigs[k], sigs[j])[None],
-                n_obs=[int(nobs[k])], last_seen=[float(last[k])],
-            )  # fmt: skip
-            store.remove([ids[j]])
-            gone.add(int(ids[j]))
+            new_sig[k] = np.minimum(sigs[k], sigs[j])
+            changed.add(k)
+            gone.add(j)
             merges += 1
             if log is not None:
                 log.append((int(ids[j]), int(ids[k])))
+    if merges:
+        # the store in one update and one removal: the final state of the pairwise merges
+        keep = sorted(changed - gone)
+        if keep:
+            store.update(
+                ids[keep],
+                vals[keep],
+                np.array([new_sig[k] for k in keep]),
+                n_obs=nobs[keep].astype(np.int64),
+                last_seen=last[keep],
+            )
+        store.remove(ids[sorted(gone)])
     return merges

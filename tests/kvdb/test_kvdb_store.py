@@ -102,6 +102,41 @@ def test_dynamic_inserts_and_rebuild_counters():
     assert all(a == 0 for a in s.allowance().values())
 
 
+def test_moves_that_pass_the_allowance_rebuild_each_changed_index_once():
+    rng = np.random.default_rng(21)
+    cfg = KvdbConfig(allowance_threshold=0.1, nd_metrics=["x", "y", "z"])
+    s = Store(METRICS, cfg)
+    ids = s.add(_workload(rng, 400), None, "ellipsoid")
+    s.remove(ids[::7])  # dead rows: the rebuilt indices must leave them out
+    s.rebuild(compact=False)  # fold those deletes (A back to 0), keep the dead rows
+    model = {int(i): v for i, v in zip(s.ids(), s.get(s.ids()).values, strict=True)}
+    base = dict(s.stats.static_rebuilds)
+    # 5 moves inside the extremes: 10 changes into ~342 entries, dynamic
+    small = s.ids()[:5]
+    v = np.clip(s.get(small).values + 0.01, [0.5, 0.5, 0.2, 5, -90, -90], [19, 19, 2.8, 95, 90, 90])
+    v[:, 3] = s.get(small).values[:, 3]  # metric L unchanged: its index untouched
+    s.update(small, v)
+    model.update({int(i): row for i, row in zip(small, v, strict=True)})
+    assert s.stats.static_rebuilds == base and s.stats.dynamic_inserts["x"] == 5
+    # 30 moves: 60 changes pass A = 0.1 -> one static build of every changed index
+    big = s.ids()[10:40]
+    v = _workload(rng, 30)
+    v[:, 3] = s.get(big).values[:, 3]
+    s.update(big, v)
+    model.update({int(i): row for i, row in zip(big, v, strict=True)})
+    want = {k: base[k] + (0 if k == "L" else 1) for k in base}
+    assert s.stats.static_rebuilds == want
+    assert s.allowance()["x"] == 0 and s.stats.dynamic_inserts.get("L", 0) == 0
+    for _ in range(40):
+        c = rng.uniform([0, 0, 0, 0, -100, -100], [20, 20, 3, 100, 100, 100])
+        lo, hi = c - [3, 3, 1, 30, 60, 60], c + [3, 3, 1, 30, 60, 60]
+        assert s.search(lo, hi).tolist() == _truth(model, lo, hi)
+        for j in range(6):  # every 1-D index on its own
+            lj, hj = np.full(6, np.nan), np.full(6, np.nan)
+            lj[j], hj[j] = lo[j], hi[j]
+            assert s.search(lj, hj).tolist() == _truth(model, lj, hj)
+
+
 def test_bad_input_raises_a_cans_error_and_changes_nothing():
     rng = np.random.default_rng(3)
     s = Store(METRICS)
