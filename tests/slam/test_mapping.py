@@ -49,3 +49,72 @@ def test_tentative_features_and_bad_arguments():
     assert merge_duplicates(s, min_obs=1) == 1
     with pytest.raises(InputError, match="reach"):
         merge_duplicates(s, reach=0)
+
+
+def _reference_merges(ids, vals, nobs, last, sigs, reach, colour_tol):
+    """Pairwise merges one at a time over every pair (brute force, no index)."""
+    vals0 = vals
+    ids, vals, nobs, last = ids.copy(), vals.copy(), nobs.astype(float), last.copy()
+    xyz, abc, col, q = [0, 1, 2], [3, 4, 5], [10, 11], [6, 7, 8, 9]
+    rest = [c for c in range(len(M)) if c not in abc]
+    box = reach * vals[:, abc].max(axis=1)  # the search boxes of the values before merging
+    gone, log, out_sig = set(), [], sigs.copy()
+    for k in np.lexsort((ids, -nobs)):
+        if k in gone:
+            continue
+        for j in range(len(ids)):
+            if j == k or j in gone or np.any(np.abs(vals0[j, xyz] - vals0[k, xyz]) > box[k]):
+                continue
+            d = np.linalg.norm(vals[j, xyz] - vals[k, xyz])
+            if d > reach * max(vals[k, abc].max(), vals[j, abc].max()):
+                continue
+            if np.any(np.abs(vals[j, col] - vals[k, col]) > colour_tol):
+                continue
+            w = nobs[k] / (nobs[k] + nobs[j])
+            merged = vals[k].copy()
+            merged[rest] = w * vals[k, rest] + (1 - w) * vals[j, rest]
+            merged[abc] = np.maximum(vals[k, abc], vals[j, abc])
+            merged[q] = vals[k, q] if nobs[k] >= nobs[j] else vals[j, q]
+            merged[q] /= np.linalg.norm(merged[q])
+            vals[k] = merged
+            nobs[k] += nobs[j]
+            last[k] = max(last[k], last[j])
+            out_sig[k] = np.minimum(sigs[k], sigs[j])
+            gone.add(j)
+            log.append((int(ids[j]), int(ids[k])))
+    keep = [i for i in range(len(ids)) if i not in gone]
+    return log, ids[keep], vals[keep], nobs[keep], last[keep], out_sig[keep]
+
+
+def test_chains_of_merges_equal_pairwise_merging_one_at_a_time():
+    rng = np.random.default_rng(8)
+    # clusters of overlapping ellipsoids, two colours per cluster, varied counts
+    centres = rng.uniform(-3, 3, (12, 3))
+    rows, n_obs = [], []
+    for c in centres:
+        for _ in range(rng.integers(2, 6)):
+            u, v = (200, 10) if rng.random() < 0.7 else (20, 180)
+            q = rng.normal(size=4)
+            q /= np.linalg.norm(q)
+            axes = rng.uniform(0.05, 0.25, 3)
+            rows.append([*(c + rng.normal(0, 0.1, 3)), *axes, *q, u + rng.normal(0, 8), v])
+            n_obs.append(int(rng.integers(2, 30)))
+    vals = np.array(rows)
+    s = Store(M, KvdbConfig(metrics=M))
+    sigs = rng.uniform(0.01, 0.1, vals.shape)
+    last = rng.uniform(0, 5, len(rows))
+    s.add(vals, sigs, ["ellipsoid"] * len(rows), n_obs=n_obs, last_seen=last)
+    want = _reference_merges(s.ids(), vals, np.array(n_obs), last, sigs, 1.0, 25.0)
+    log: list = []
+    assert merge_duplicates(s, reach=1.0, colour_tol=25.0, log=log) == len(want[0])
+    assert log == want[0] and len(log) >= 10
+    assert any(into == removed for _, into in log for removed, _ in log)  # a chain: A<-B, C<-A
+    r = s.rows()
+    assert r.ids.tolist() == want[1].tolist()
+    assert np.allclose(r.values, want[2], rtol=0, atol=1e-12)
+    assert r.n_obs.tolist() == want[3].astype(int).tolist()
+    assert np.array_equal(r.last_seen, want[4]) and np.array_equal(r.sigmas, want[5])
+    lo = np.full(len(M), np.nan)
+    hi = np.full(len(M), np.nan)
+    lo[:3], hi[:3] = -1.0, 1.0  # the index stays exact
+    assert s.search(lo, hi).tolist() == s.brute_force(lo, hi).tolist()
