@@ -14,7 +14,9 @@ from cans.imaging.extraction import (
     fit_prism,
     passes_post_predicates,
     region_stats,
+    store_metric_sigmas,
 )
+from cans.imaging.pipeline import _count_nearby_invalid
 
 AXES = np.array([0.3, 0.15, 0.06])
 ROT = Rotation.from_euler("xyz", [20, 30, 40], degrees=True)
@@ -169,3 +171,200 @@ def test_extract_features_empty_and_invalid_inputs():
         extract_features(labels, valid, pts[:, :, :2])
     with pytest.raises(InputError, match="channels"):
         extract_features(labels, valid, pts, np.zeros(labels.shape + (2,)), ["R"])
+
+
+# --- the compiled all-labels path against a straightforward per-label computation ---
+
+
+def _ref_ellipsoid(pts: np.ndarray, cfg: ExtractionConfig):
+    """The thesis's method (module docstring of cans.imaging.extraction), written per label in
+    plain numpy: subsample, exclusion, 16 regions, primary, 8 regions, secondary, tertiary."""
+    pts = pts.astype(np.float64)
+    if len(pts) > cfg.max_fit_points:
+        pts = pts[:: int(np.ceil(len(pts) / cfg.max_fit_points))]
+    n = len(pts)
+    if cfg.point_exclusion > 0 and n >= 8:
+        keep = max(4, int(np.ceil(n * (1 - cfg.point_exclusion))))
+        d2 = ((pts - np.median(pts, axis=0)) ** 2).sum(axis=1)
+        pts = pts[np.sort(np.argsort(d2, kind="stable")[:keep])]
+    c = pts.mean(axis=0)
+    d = pts - c
+    rot = Rotation.from_euler("y", 45, degrees=True) * Rotation.from_euler("x", 45, degrees=True)
+    e = rot.apply(d)
+
+    def octant(v):
+        return (v[:, 0] >= 0) + 2 * (v[:, 1] >= 0) + 4 * (v[:, 2] >= 0)
+
+    regions = [octant(d) == i for i in range(8)] + [octant(e) == i for i in range(8)]
+    r2 = (d**2).sum(axis=1)
+    best = regions[int(np.argmax([r2[m].sum() for m in regions]))]
+    e1 = d[best].mean(axis=0)
+    e1 /= np.linalg.norm(e1)
+    h = np.array([1.0, 0, 0]) if abs(e1[0]) < 0.9 else np.array([0, 1.0, 0])
+    u = np.cross(e1, h)
+    u /= np.linalg.norm(u)
+    w = np.cross(e1, u)
+    pu, pw = d @ u, d @ w
+    su, sw = (pu + pw) / np.sqrt(2), (pw - pu) / np.sqrt(2)
+    quads = [((pu >= 0) + 2 * (pw >= 0)) == i for i in range(4)]
+    quads += [((su >= 0) + 2 * (sw >= 0)) == i for i in range(4)]
+    p2 = pu**2 + pw**2
+    best2 = quads[int(np.argmax([p2[m].sum() for m in quads]))]
+    g = d[best2].mean(axis=0)
+    e2 = g - (g @ e1) * e1
+    e2 /= np.linalg.norm(e2)
+    e3 = np.cross(e1, e2)
+    rms = np.array(
+        [
+            np.sqrt(np.mean((d[best] @ e1) ** 2)),
+            np.sqrt(np.mean((d[best2] @ e2) ** 2)),
+            np.sqrt(np.mean((d @ e3) ** 2)),
+        ]
+    )
+    axes = cfg.alpha * rms
+    order = np.argsort(-axes, kind="stable")
+    frame = np.column_stack([e1, e2, e3])[:, order]
+    if np.linalg.det(frame) < 0:
+        frame[:, 2] *= -1
+    return c, axes[order], frame
+
+
+def _random_scene(seed: int, h: int = 90, w: int = 120, n_labels: int = 40):
+    """Voronoi label map with unlabelled and invalid pixels; per label a rotated Gaussian
+    point cloud at 0.4–1.8 m; three float32 channels; all in one float32 (H, W, 6) stack."""
+    rng = np.random.default_rng(seed)
+    seeds = rng.uniform([0, 0], [h, w], size=(n_labels, 2))
+    rr, cc = np.mgrid[0:h, 0:w]
+    dist = (rr[..., None] - seeds[:, 0]) ** 2 + (cc[..., None] - seeds[:, 1]) ** 2
+    labels = np.argmin(dist, axis=2).astype(np.int32)
+    labels[rng.random((h, w)) < 0.05] = -1
+    valid = rng.random((h, w)) > 0.1
+    stack = np.zeros((h, w, 6), np.float32)
+    for lab in range(n_labels):
+        m = labels == lab
+        rot = Rotation.random(random_state=rng.integers(1 << 30)).as_matrix()
+        scale = rng.uniform(0.005, 0.1, 3)
+        centre = [rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(0.4, 1.8)]
+        stack[m, :3] = (rng.normal(size=(m.sum(), 3)) * scale) @ rot.T + centre
+        stack[m, 3:] = rng.normal(rng.uniform(0, 200, 3), rng.uniform(0.5, 20, 3), (m.sum(), 3))
+    return labels, valid, stack
+
+
+LOOSE = PredicateConfig(
+    min_pixels=20,
+    max_pixels=100000,
+    max_invalid_fraction=0.5,
+    max_aspect_ratio=1e6,
+    max_axis_m=100.0,
+    min_axis_m=0.0,
+    min_largest_axis_m=0.0,
+)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_all_labels_extraction_equals_per_label_reference(seed):
+    labels, valid, stack = _random_scene(seed)
+    names = ["R", "G", "B"]
+    # a small max_fit_points exercises the subsample; patches: labels failing P1–P5
+    ecfg = ExtractionConfig(max_fit_points=60, min_patch_points=10, max_patches=1000)
+    pcfg = LOOSE.model_copy(update={"max_distance_m": 1.2})  # about half the labels pass
+    feats = extract_features(
+        labels, valid, stack[:, :, :3], stack[:, :, 3:], names, predicates=pcfg, extraction=ecfg
+    )
+    kinds = [f.kind for f in feats]
+    assert 5 < kinds.count("ellipsoid") and 5 < kinds.count("prism")
+    assert kinds == sorted(kinds)  # ellipsoids first
+    seen = set()
+    for f in feats:
+        m = labels == f.label
+        mv = m & valid
+        pts = stack[mv, :3].astype(np.float64)
+        ch = stack[mv, 3:].astype(np.float64)
+        assert f.n_pixels == m.sum() and f.n_invalid == (m & ~valid).sum()
+        assert np.linalg.norm(pts.mean(axis=0)) < 1.2 if f.kind == "ellipsoid" else True
+        np.testing.assert_allclose([f.means[k] for k in names], ch.mean(axis=0), rtol=1e-12)
+        np.testing.assert_allclose([f.spreads[k] for k in names], ch.std(axis=0), rtol=1e-9)
+        frame = Rotation.from_quat(f.quat_xyzw).as_matrix()
+        if f.kind == "ellipsoid":
+            c, axes, ref_frame = _ref_ellipsoid(pts, ecfg)
+            np.testing.assert_allclose(f.centroid_m, c, atol=1e-12)
+            np.testing.assert_allclose(f.axes_m, axes, rtol=1e-9)
+            np.testing.assert_allclose(frame, ref_frame, atol=1e-9)
+            # the public single-segment fit gives the same
+            c1, a1, q1 = fit_ellipsoid(pts, ecfg)
+            np.testing.assert_allclose(c1, f.centroid_m, atol=1e-12)
+            np.testing.assert_allclose(a1, f.axes_m, rtol=1e-9)
+            np.testing.assert_allclose(q1, f.quat_xyzw, atol=1e-9)
+        else:
+            mean = pts.mean(axis=0)
+            _, vecs = np.linalg.eigh(np.cov(pts.T, bias=True))
+            proj = (pts - mean) @ vecs
+            lo, hi = proj.min(axis=0), proj.max(axis=0)
+            np.testing.assert_allclose(f.centroid_m, mean + vecs @ ((lo + hi) / 2), atol=1e-9)
+            np.testing.assert_allclose(f.axes_m, np.sort((hi - lo) / 2)[::-1], rtol=1e-9)
+            # box axes: the covariance's eigenvectors (up to sign), largest extent first
+            order = np.argsort(-(hi - lo), kind="stable")
+            assert np.allclose(np.abs(np.sum(frame * vecs[:, order], axis=0)), 1, atol=1e-9)
+        assert np.linalg.det(frame) == pytest.approx(1.0) and f.quat_xyzw[3] >= 0
+        ref_sig = store_metric_sigmas(
+            f.centroid_m, f.axes_m, int(mv.sum()), f.spreads, ecfg.centroid_view_sigma
+        )
+        assert list(f.sigmas) == list(ref_sig)
+        np.testing.assert_allclose(list(f.sigmas.values()), list(ref_sig.values()), rtol=1e-12)
+        seen.add(f.label)
+    # every label with enough points became exactly one feature
+    n_valid = np.bincount(labels[valid & (labels >= 0)], minlength=labels.max() + 1)
+    assert seen == set(np.flatnonzero(n_valid >= ecfg.min_patch_points).tolist())
+
+
+def test_strided_float32_views_equal_contiguous_float64():
+    labels, valid, stack = _random_scene(3)
+    pcfg = LOOSE.model_copy(update={"max_distance_m": 1.2})
+    a = extract_features(labels, valid, stack[:, :, :3], stack[:, :, 3:], "RGB", predicates=pcfg)
+    b = extract_features(
+        labels.astype(np.int64),
+        valid,
+        np.ascontiguousarray(stack[:, :, :3], np.float64),
+        np.ascontiguousarray(stack[:, :, 3:], np.float64),
+        "RGB",
+        predicates=pcfg,
+    )
+    assert [(f.kind, f.label) for f in a] == [(f.kind, f.label) for f in b] and len(a) > 5
+    for f, g in zip(a, b, strict=True):
+        for x, y in [
+            (f.centroid_m, g.centroid_m),
+            (f.axes_m, g.axes_m),
+            (f.quat_xyzw, g.quat_xyzw),
+        ]:
+            np.testing.assert_array_equal(x, y)
+        assert f.means == g.means and f.spreads == g.spreads and f.sigmas == g.sigmas
+
+
+def test_non_finite_points_of_a_feature_are_refused():
+    labels, valid, stack = _scene()
+    pts = stack.copy()
+    pts[5, 50] = [np.nan, 0, 1]  # a valid pixel of the wall (label 0, a patch)
+    with pytest.raises(InputError, match="points_m: expected finite"):
+        extract_features(labels, valid, pts, predicates=PredicateConfig(min_pixels=200))
+
+
+@pytest.mark.parametrize("radius", [1, 2, 4])
+def test_count_nearby_invalid_equals_brute_force_window_maximum(radius):
+    rng = np.random.default_rng(radius)
+    for _ in range(20):
+        h, w = rng.integers(1, 25, 2)
+        labels = rng.integers(-3, 6, (h, w)).astype(np.int32)
+        labels[rng.random((h, w)) < 0.4] = -1
+        valid = rng.random((h, w)) < 0.5
+        want = labels.copy()
+        for r in range(h):
+            for c in range(w):
+                if valid[r, c] or labels[r, c] >= 0:
+                    continue
+                win = labels[
+                    max(r - radius, 0) : r + radius + 1, max(c - radius, 0) : c + radius + 1
+                ]
+                if win.max() >= 0:
+                    want[r, c] = win.max()
+        np.testing.assert_array_equal(_count_nearby_invalid(labels, valid, radius), want)
+    assert _count_nearby_invalid(labels, valid, 0) is labels
