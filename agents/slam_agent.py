@@ -24,11 +24,12 @@ from cans.agents.agent import Agent, RunContext
 from cans.agents.bus import Bus, Topic
 from cans.agents.match import feature_arrays
 from cans.agents.messages import BufferEntry, BufferEntryMsg, FeaturesMsg, SlamStateMsg
+from cans.config.errors import InputError
 from cans.slam.association import centroid_gate, globalise_values
 from cans.slam.odometry import VisualOdometry
 from cans.slam.ukf import PoseUKF, SlamState
 
-__all__ = ["SlamAgent", "initial_pose"]
+__all__ = ["SlamAgent", "buffer_message", "initial_pose"]
 
 #: Camera optical axes (x right, y down, z forward) expressed in a z-up world looking along +x.
 _R_WORLD_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -52,6 +53,55 @@ def initial_pose(mode: str, imu: np.ndarray | None) -> np.ndarray:
                 # rows: world axes expressed in the camera frame
                 T[:3, :3] = np.vstack([fwd, left, up_cam])
     return T
+
+
+def buffer_message(
+    stamp_s: float,
+    metrics: list[str],
+    feature_ids: np.ndarray,
+    kinds: list[str],
+    values: np.ndarray,
+    sigmas: np.ndarray,
+) -> BufferEntryMsg:
+    """The ``kvdb/buffer`` message of one frame's observations (one entry per row).
+
+    The rows come from validated features and the store's metric list: ``feature_ids`` int64
+    >= -1, ``kinds`` of :data:`cans.kvdb.store.KINDS`, ``values`` and ``sigmas`` finite (n, m)
+    float64 with ``sigmas`` >= 0, ``metrics`` distinct names. Those are what the message schema
+    checks, so the message is built without validating every entry again (a test checks that it
+    equals the validated message); receivers validate it when they decode it.
+    """
+    ids = np.asarray(feature_ids, dtype=np.int64)
+    vals = np.ascontiguousarray(values, dtype=np.float64)
+    sigs = np.ascontiguousarray(sigmas, dtype=np.float64)
+    n, m = vals.shape
+    if (
+        ids.shape != (n,)
+        or sigs.shape != (n, m)
+        or len(kinds) != n
+        or len(metrics) != m
+        or len(set(metrics)) != m
+        or (n and ids.min() < -1)
+        or not np.isfinite(vals).all()
+        or not (np.isfinite(sigs).all() and (sigs >= 0).all())
+        or any(k not in ("ellipsoid", "prism") for k in kinds)
+    ):
+        raise InputError("buffer_message: inconsistent or non-finite buffer rows")
+    vals.flags.writeable = False
+    sigs.flags.writeable = False
+    names = list(metrics)
+    entries = [
+        BufferEntry.model_construct(
+            feature_id=int(ids[i]),
+            kind=kinds[i],
+            metric_names=names,
+            values=vals[i],
+            sigmas=sigs[i],
+            n_obs=1,
+        )
+        for i in range(n)
+    ]
+    return BufferEntryMsg.model_construct(stamp_s=float(stamp_s), entries=entries)
 
 
 def _tum_line(stamp_s: float, T: np.ndarray) -> str:
@@ -241,19 +291,13 @@ class SlamAgent(Agent):
                 sig[:, j] = np.hypot(sig[:, j], pos_sigma)
         finite = np.all(np.isfinite(values), axis=1)
         self.counters["buffer_skipped_missing_metric"] += int((~finite).sum())
-        entries = [
-            BufferEntry(
-                feature_id=int(fids[k]),
-                kind=cam.kinds[obs[k]],
-                metric_names=metrics,
-                values=values[k],
-                sigmas=sig[k],
-            )
-            for k in np.flatnonzero(finite)
-        ]
-        if entries:
-            self.bus.publish(Topic.BUFFER, BufferEntryMsg(stamp_s=fm.stamp_s, entries=entries))
-            self.counters["buffer_entries"] += len(entries)
+        keep = np.flatnonzero(finite & np.all(np.isfinite(sig) & (sig >= 0), axis=1))
+        self.counters["buffer_skipped_bad_sigma"] += int(finite.sum() - len(keep))
+        if len(keep):
+            msg = buffer_message(fm.stamp_s, metrics, fids[keep], [cam.kinds[i] for i in obs[keep]],
+                                 values[keep], sig[keep])  # fmt: skip
+            self.bus.publish(Topic.BUFFER, msg)
+            self.counters["buffer_entries"] += len(keep)
 
     # -- output -------------------------------------------------------------------------
     def _publish_state(self) -> None:

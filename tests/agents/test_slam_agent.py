@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from cans.agents.agent import RunContext
 from cans.agents.bus import InProcessBus, Topic
@@ -94,3 +95,38 @@ def test_feature_arrays_are_the_metric_values_of_the_features():
     assert np.array_equal(arr.centroid_m, [f.centroid_m for f in feats])
     empty = feature_arrays(FeaturesMsg.from_features(1.0, 0, []), metrics)
     assert empty.values.shape == (0, len(metrics)) and len(empty) == 0
+
+
+def test_buffer_message_equals_the_validated_message():
+    from cans.agents.messages import BufferEntry, BufferEntryMsg, decode, encode
+    from cans.agents.slam_agent import buffer_message
+    from cans.config import InputError
+
+    rng = np.random.default_rng(6)
+    metrics = load_config(env={}).kvdb.metrics
+    ids = np.array([-1, 4, 7, -1], np.int64)
+    kinds = ["prism", "ellipsoid", "ellipsoid", "prism"]
+    vals = rng.normal(size=(4, len(metrics)))
+    sigs = rng.uniform(0, 1, (4, len(metrics)))
+    got = buffer_message(2.5, metrics, ids, kinds, vals, sigs)
+    want = BufferEntryMsg(
+        stamp_s=2.5,
+        entries=[
+            BufferEntry(feature_id=i, kind=k, metric_names=metrics, values=v, sigmas=s)
+            for i, k, v, s in zip(ids, kinds, vals, sigs, strict=True)
+        ],
+    )
+    assert encode(got) == encode(want)
+    back = decode(encode(got))
+    assert [e.feature_id for e in back.entries] == ids.tolist()
+    assert np.array_equal(np.array([e.values for e in back.entries]), vals)
+    bad = sigs.copy()
+    bad[1, 2] = -0.1
+    for args in (
+        (ids, kinds, vals, bad),
+        (ids, kinds, np.where(vals > 1.5, np.nan, vals), sigs),
+        (ids, ["box"] * 4, vals, sigs),
+        (ids - 5, kinds, vals, sigs),
+    ):
+        with pytest.raises(InputError, match="buffer_message"):
+            buffer_message(2.5, metrics, *args)
