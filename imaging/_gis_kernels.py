@@ -1,12 +1,17 @@
-"""Private numba kernels behind :mod:`cans.imaging.gis` (no input validation here).
+"""Private numba kernels behind :mod:`cans.imaging.gis` and :mod:`cans.imaging.channels`.
 
-Every kernel takes C-contiguous float32 or float64 (H, W) fields of one organised point cloud:
-``x`` and ``y`` (the planimetric coordinates) and ``h`` (the elevation), a bool mask and the
-stencil spacing ``k`` in pixels; arithmetic is float64, temporaries and outputs float32. A 3×3 stencil at spacing ``k`` reads the pixel and its 8 neighbours at
-``±k`` rows and columns. The inner loops are straight-line code (no early exits) so that LLVM
-vectorises them; values are computed everywhere in the interior and then replaced by 0 where the
-mask says invalid, so nothing computed from an invalid point reaches a valid output and no NaN
-or inf is ever returned.
+No input validation here: the public functions validate and then call these. Every GIS kernel
+takes C-contiguous float32 or float64 (H, W) fields of one organised point cloud: ``x`` and ``y``
+(the planimetric coordinates) and ``h`` (the elevation), bool masks and the stencil spacing ``k``
+in pixels. A 3×3 stencil at spacing ``k`` reads the pixel and its 8 neighbours at ``±k`` rows and
+columns. Derivatives are computed in float64 from the stored values, stored fields are float32.
+
+Every kernel releases the GIL (``nogil``), uses the numpy error model (no zero-division checks,
+so the loops vectorise) and fast-math flags that keep NaN/inf tests working. The inner loops are
+straight-line code: values are computed for every interior pixel and then replaced by 0 where the
+mask says invalid, so nothing computed from an invalid point reaches a valid output and no NaN or
+inf is ever stored. Each kernel fuses what one output needs into one pass over the image (the
+stencil validity, depth-edge test and gradient in one; the three slope-azimuth indices in one).
 
 The formulas are documented in :mod:`cans.imaging.gis` and ``docs/gis.md``.
 """
@@ -20,6 +25,8 @@ from numba import njit
 
 # Fast-math flags without "nnan"/"ninf": NaN and inf tests keep working.
 _FM = {"nsz", "arcp", "contract", "afn", "reassoc"}
+_JIT = {"cache": True, "nogil": True, "fastmath": _FM, "error_model": "numpy"}
+_INLINE = {**_JIT, "inline": "always"}
 
 # atan(a) ≈ a·P(a²) on [0, 1]; least-squares fit with minimax reweighting, max error 1.7e-6 rad.
 _A0 = 0.9999772313
@@ -36,7 +43,7 @@ FLAT_G2 = 1e-16
 KH, KP, KV, KM, KE, KMIN, KMAX, KHE, KVE, KMEAN = range(10)
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
+@njit(**_INLINE)
 def _atan2_pos(y: float, x: float) -> float:
     """atan2(y, x) for y >= 0, in [0, pi], to 1.7e-6 rad (0 for y = x = 0)."""
     ax = abs(x)
@@ -49,7 +56,7 @@ def _atan2_pos(y: float, x: float) -> float:
     return math.pi - phi if x < 0.0 else phi
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def atan2_pos(y: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Vectorised :func:`_atan2_pos` over 1-D arrays (for tests of the approximation)."""
     out = np.empty(y.shape[0])
@@ -58,70 +65,44 @@ def atan2_pos(y: np.ndarray, x: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True, fastmath=_FM)
-def stencil_ok(valid, hj, tol, k):
-    """True where the pixel and its 8 neighbours are valid and no neighbour is across an edge.
-
-    A neighbour n is across a depth edge when ``|hj[n] - hj[c]| > k * tol[c]``.
-    """
-    H, W = valid.shape
-    ok = np.zeros((H, W), dtype=np.bool_)
-    for i in range(k, H - k):
-        for j in range(k, W - k):
-            c = hj[i, j]
-            lim = k * tol[i, j]
-            g = (
-                valid[i, j]
-                & valid[i - k, j - k]
-                & valid[i - k, j]
-                & valid[i - k, j + k]
-                & valid[i, j - k]
-                & valid[i, j + k]
-                & valid[i + k, j - k]
-                & valid[i + k, j]
-                & valid[i + k, j + k]
-            )
-            e = (
-                (abs(hj[i - k, j - k] - c) <= lim)
-                & (abs(hj[i - k, j] - c) <= lim)
-                & (abs(hj[i - k, j + k] - c) <= lim)
-                & (abs(hj[i, j - k] - c) <= lim)
-                & (abs(hj[i, j + k] - c) <= lim)
-                & (abs(hj[i + k, j - k] - c) <= lim)
-                & (abs(hj[i + k, j] - c) <= lim)
-                & (abs(hj[i + k, j + k] - c) <= lim)
-            )
-            ok[i, j] = g & e
-    return ok
+# Stencil helpers read three row views (row i − k, i, i + k) at the columns jm = j − k, j and
+# jp = j + k. The columns are unsigned so that numba emits no negative-index wraparound, which
+# would keep LLVM from vectorising the loops (see _cols).
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
-def _d1(f, i, j, k):
+@njit(**_INLINE)
+def _cols(jj, k):
+    """Unsigned (j − k, j, j + k) for the loop index jj = j − k >= 0."""
+    return np.uint64(jj), np.uint64(jj + k), np.uint64(jj + 2 * k)
+
+
+@njit(**_INLINE)
+def _d1(a, b, c, jm, j, jp):
     """Evans–Young 3×3 first derivatives (d/dcol, d/drow), in stencil units (×6), float64."""
-    c = np.float64(f[i, j])
-    nw = np.float64(f[i - k, j - k]) - c
-    n = np.float64(f[i - k, j]) - c
-    ne = np.float64(f[i - k, j + k]) - c
-    w = np.float64(f[i, j - k]) - c
-    e = np.float64(f[i, j + k]) - c
-    sw = np.float64(f[i + k, j - k]) - c
-    s = np.float64(f[i + k, j]) - c
-    se = np.float64(f[i + k, j + k]) - c
+    ctr = np.float64(b[j])
+    nw = np.float64(a[jm]) - ctr
+    n = np.float64(a[j]) - ctr
+    ne = np.float64(a[jp]) - ctr
+    w = np.float64(b[jm]) - ctr
+    e = np.float64(b[jp]) - ctr
+    sw = np.float64(c[jm]) - ctr
+    s = np.float64(c[j]) - ctr
+    se = np.float64(c[jp]) - ctr
     return (ne + e + se) - (nw + w + sw), (sw + s + se) - (nw + n + ne)
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
-def _d2(f, i, j, k):
+@njit(**_INLINE)
+def _d2(a, b, c, jm, j, jp):
     """Evans–Young 3×3 second derivatives (cc, cr, rr), in stencil units, float64."""
-    c = np.float64(f[i, j])
-    nw = np.float64(f[i - k, j - k]) - c
-    n = np.float64(f[i - k, j]) - c
-    ne = np.float64(f[i - k, j + k]) - c
-    w = np.float64(f[i, j - k]) - c
-    e = np.float64(f[i, j + k]) - c
-    sw = np.float64(f[i + k, j - k]) - c
-    s = np.float64(f[i + k, j]) - c
-    se = np.float64(f[i + k, j + k]) - c
+    ctr = np.float64(b[j])
+    nw = np.float64(a[jm]) - ctr
+    n = np.float64(a[j]) - ctr
+    ne = np.float64(a[jp]) - ctr
+    w = np.float64(b[jm]) - ctr
+    e = np.float64(b[jp]) - ctr
+    sw = np.float64(c[jm]) - ctr
+    s = np.float64(c[j]) - ctr
+    se = np.float64(c[jp]) - ctr
     corners = nw + ne + sw + se
     fcc = (corners + w + e - 2.0 * (n + s)) / 3.0
     frr = (corners + n + s - 2.0 * (w + e)) / 3.0
@@ -129,156 +110,238 @@ def _d2(f, i, j, k):
     return fcc, fcr, frr
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
-def _jinv(x, y, i, j, k):
+@njit(**_INLINE)
+def _jinv(xa, xb, xc, ya, yb, yc, jm, j, jp):
     """Inverse pixel Jacobian J⁻¹ = (∂(x, y)/∂(col, row))⁻¹ per one stencil step, and det."""
-    xc, xr = _d1(x, i, j, k)
-    yc, yr = _d1(y, i, j, k)
-    det = (xc * yr - xr * yc) / 36.0
+    xcol, xrow = _d1(xa, xb, xc, jm, j, jp)
+    ycol, yrow = _d1(ya, yb, yc, jm, j, jp)
+    det = (xcol * yrow - xrow * ycol) / 36.0
     inv = 1.0 / det if det != 0.0 else 0.0
-    return yr * inv / 6.0, -xr * inv / 6.0, -yc * inv / 6.0, xc * inv / 6.0, det
+    return yrow * inv / 6.0, -xrow * inv / 6.0, -ycol * inv / 6.0, xcol * inv / 6.0, det
 
 
-@njit(cache=True, fastmath=_FM)
-def _gradient(x, y, h, ok, k, p, q, ux, uy, dok):
-    """p, q and the unit downslope vector u = -(p, q)/|(p, q)| (0 where flat or invalid)."""
+@njit(**_INLINE)
+def _and9(a, b, c, jm, j, jp):
+    return a[jm] & a[j] & a[jp] & b[jm] & b[j] & b[jp] & c[jm] & c[j] & c[jp]
+
+
+@njit(**_INLINE)
+def _near(a, b, c, jm, j, jp, lim):
+    """No neighbour of the centre b[j] differs from it by more than lim."""
+    ctr = b[j]
+    return (
+        (abs(a[jm] - ctr) <= lim)
+        & (abs(a[j] - ctr) <= lim)
+        & (abs(a[jp] - ctr) <= lim)
+        & (abs(b[jm] - ctr) <= lim)
+        & (abs(b[jp] - ctr) <= lim)
+        & (abs(c[jm] - ctr) <= lim)
+        & (abs(c[j] - ctr) <= lim)
+        & (abs(c[jp] - ctr) <= lim)
+    )
+
+
+@njit(**_JIT)
+def stencil_ok(valid, ej, tol, k, sok):
+    """True where the pixel and its 8 neighbours are valid and no neighbour is across an edge.
+
+    A neighbour n is across a depth edge when ``|ej[n] − ej[c]| > k · tol[c]`` (float32).
+    Interior only, ``sok`` zeroed.
+    """
+    H, W = valid.shape
+    kf = np.float32(k)
+    for i in range(k, H - k):
+        va, vb, vc = valid[i - k], valid[i], valid[i + k]
+        ea, eb, ec = ej[i - k], ej[i], ej[i + k]
+        tolr = tol[i]
+        sok_ = sok[i]
+        for jj in range(W - 2 * k):
+            jm, j, jp = _cols(jj, k)
+            sok_[j] = _and9(va, vb, vc, jm, j, jp) & _near(ea, eb, ec, jm, j, jp, kf * tolr[j])
+
+
+# The gradient kernels keep to three output arrays: with more, LLVM gives up the runtime alias
+# checks between the (possibly overlapping) numba arrays and does not vectorise the loop.
+
+
+@njit(**_INLINE)
+def _pq(xa, xb, xc, ya, yb, yc, ha, hb, hc, sok_, jm, j, jp):
+    """p, q by the chain rule and whether they are valid (0, 0 where not)."""
+    b00, b01, b10, b11, det = _jinv(xa, xb, xc, ya, yb, yc, jm, j, jp)
+    hcol, hrow = _d1(ha, hb, hc, jm, j, jp)
+    pp = (hcol * b00 + hrow * b10) / 6.0
+    qq = (hcol * b01 + hrow * b11) / 6.0
+    good = sok_[j] & (det != 0.0) & math.isfinite(pp + qq)
+    return (pp if good else 0.0), (qq if good else 0.0), good
+
+
+@njit(**_JIT)
+def downslope(x, y, h, sok, k, ux, uy, dok):
+    """The unit downslope vector ``u = −(p, q)/|(p, q)|`` (0 where flat or not ``dok``).
+
+    ``dok``: ``sok``, a regular Jacobian and finite p, q. Interior only, outputs zeroed.
+    """
     H, W = h.shape
     for i in range(k, H - k):
-        for j in range(k, W - k):
-            b00, b01, b10, b11, det = _jinv(x, y, i, j, k)
-            hc, hr = _d1(h, i, j, k)
-            pp = (hc * b00 + hr * b10) / 6.0
-            qq = (hc * b01 + hr * b11) / 6.0
-            good = ok[i, j] & (det != 0.0) & math.isfinite(pp + qq)
-            pp = pp if good else 0.0
-            qq = qq if good else 0.0
+        xa, xb, xc = x[i - k], x[i], x[i + k]
+        ya, yb, yc = y[i - k], y[i], y[i + k]
+        ha, hb, hc = h[i - k], h[i], h[i + k]
+        sok_, ux_, uy_, dok_ = sok[i], ux[i], uy[i], dok[i]
+        for jj in range(W - 2 * k):
+            jm, j, jp = _cols(jj, k)
+            pp, qq, good = _pq(xa, xb, xc, ya, yb, yc, ha, hb, hc, sok_, jm, j, jp)
             g2 = pp * pp + qq * qq
             inv = -1.0 / math.sqrt(g2) if g2 > FLAT_G2 else 0.0
-            p[i, j] = pp
-            q[i, j] = qq
-            ux[i, j] = pp * inv
-            uy[i, j] = qq * inv
-            dok[i, j] = good
+            ux_[j] = pp * inv
+            uy_[j] = qq * inv
+            dok_[j] = good
 
 
-@njit(cache=True, fastmath=_FM)
-def _hessian(x, y, h, p, q, dok, k, r, s, t):
+@njit(**_JIT)
+def slopes(x, y, h, sok, k, p, q, dok):
+    """p, q (0 where not ``dok``: ``sok``, a regular Jacobian and finite p, q). Interior only."""
     H, W = h.shape
     for i in range(k, H - k):
-        for j in range(k, W - k):
-            pp = np.float64(p[i, j])
-            qq = np.float64(q[i, j])
-            b00, b01, b10, b11, det = _jinv(x, y, i, j, k)
-            xcc, xcr, xrr = _d2(x, i, j, k)
-            ycc, ycr, yrr = _d2(y, i, j, k)
-            hcc, hcr, hrr = _d2(h, i, j, k)
+        xa, xb, xc = x[i - k], x[i], x[i + k]
+        ya, yb, yc = y[i - k], y[i], y[i + k]
+        ha, hb, hc = h[i - k], h[i], h[i + k]
+        sok_, p_, q_, dok_ = sok[i], p[i], q[i], dok[i]
+        for jj in range(W - 2 * k):
+            jm, j, jp = _cols(jj, k)
+            pp, qq, good = _pq(xa, xb, xc, ya, yb, yc, ha, hb, hc, sok_, jm, j, jp)
+            p_[j] = pp
+            q_[j] = qq
+            dok_[j] = good
+
+
+@njit(**_JIT)
+def hessian(x, y, h, p, q, dok, k, r, s, t, hok):
+    """r, s, t by the chain rule; ``hok = dok`` and finite. Interior only, outputs zeroed."""
+    H, W = h.shape
+    for i in range(k, H - k):
+        xa, xb, xc = x[i - k], x[i], x[i + k]
+        ya, yb, yc = y[i - k], y[i], y[i + k]
+        ha, hb, hc = h[i - k], h[i], h[i + k]
+        p_, q_, dok_, r_, s_, t_, hok_ = p[i], q[i], dok[i], r[i], s[i], t[i], hok[i]
+        for jj in range(W - 2 * k):
+            jm, j, jp = _cols(jj, k)
+            pp = np.float64(p_[j])
+            qq = np.float64(q_[j])
+            b00, b01, b10, b11, det = _jinv(xa, xb, xc, ya, yb, yc, jm, j, jp)
+            xcc, xcr, xrr = _d2(xa, xb, xc, jm, j, jp)
+            ycc, ycr, yrr = _d2(ya, yb, yc, jm, j, jp)
+            hcc, hcr, hrr = _d2(ha, hb, hc, jm, j, jp)
             mcc = hcc - pp * xcc - qq * ycc
             mcr = hcr - pp * xcr - qq * ycr
             mrr = hrr - pp * xrr - qq * yrr
             rr = b00 * b00 * mcc + 2.0 * b00 * b10 * mcr + b10 * b10 * mrr
             ss = b00 * b01 * mcc + (b00 * b11 + b10 * b01) * mcr + b10 * b11 * mrr
             tt = b01 * b01 * mcc + 2.0 * b01 * b11 * mcr + b11 * b11 * mrr
-            good = dok[i, j] & math.isfinite(rr + ss + tt)
-            r[i, j] = rr if good else 0.0
-            s[i, j] = ss if good else 0.0
-            t[i, j] = tt if good else 0.0
-            dok[i, j] = good
+            good = dok_[j] & math.isfinite(rr + ss + tt)
+            r_[j] = rr if good else 0.0
+            s_[j] = ss if good else 0.0
+            t_[j] = tt if good else 0.0
+            hok_[j] = good
 
 
-def terrain_derivatives(x, y, h, ok, k, second):
+def terrain_derivatives(x, y, h, valid, ej, tol, k, second, unit=True):
     """p q (r s t) of h(x, y) by the chain rule from pixel derivatives.
 
     With ``J = [[x_c, x_r], [y_c, y_r]]`` (c = column, r = row), ``[p, q] = [h_c, h_r] J⁻¹`` and
     ``[[r, s], [s, t]] = J⁻ᵀ (H_h − p H_x − q H_y) J⁻¹``, all pixel derivatives from the
     Evans–Young 3×3 fit at the stencil spacing.
 
-    Returns ``p, q, r, s, t, ux, uy, dok``: float32 (H, W) (r s t None unless ``second``;
-    ``ux, uy`` the unit downslope vector, 0 where flat) and bool (H, W); all 0 where not ``dok``.
+    Returns ``p, q, r, s, t, hok, ux, uy, sok, dok``: float32 (H, W) fields and bool (H, W)
+    masks: ``sok`` the complete stencil, ``dok`` a valid gradient, ``hok`` valid second
+    derivatives; ``ux, uy`` the unit downslope vector (0 where flat). Only what is asked for is
+    computed: p q r s t hok need ``second``, ux uy need ``unit`` (None otherwise).
     """
     H, W = h.shape
-    p = np.zeros((H, W), dtype=np.float32)
-    q = np.zeros((H, W), dtype=np.float32)
-    ux = np.zeros((H, W), dtype=np.float32)
-    uy = np.zeros((H, W), dtype=np.float32)
+    sok = np.zeros((H, W), dtype=np.bool_)
+    stencil_ok(valid, ej, tol, k, sok)
     dok = np.zeros((H, W), dtype=np.bool_)
-    _gradient(x, y, h, ok, k, p, q, ux, uy, dok)
-    r = s = t = None
+    p = q = r = s = t = hok = ux = uy = None
+    if unit:
+        ux = np.zeros((H, W), dtype=np.float32)
+        uy = np.zeros((H, W), dtype=np.float32)
+        downslope(x, y, h, sok, k, ux, uy, dok)
     if second:
+        p = np.zeros((H, W), dtype=np.float32)
+        q = np.zeros((H, W), dtype=np.float32)
+        slopes(x, y, h, sok, k, p, q, dok)
         r = np.zeros((H, W), dtype=np.float32)
         s = np.zeros((H, W), dtype=np.float32)
         t = np.zeros((H, W), dtype=np.float32)
-        _hessian(x, y, h, p, q, dok, k, r, s, t)
-    return p, q, r, s, t, ux, uy, dok
+        hok = np.zeros((H, W), dtype=np.bool_)
+        hessian(x, y, h, p, q, dok, k, r, s, t, hok)
+    return p, q, r, s, t, hok, ux, uy, sok, dok
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
-def _tri(ax, ay, az, bx, by, bz, cx, cy, cz):
-    """(3-D area, planimetric area) × 2 of the triangle a b c."""
-    ux = bx - ax
-    uy = by - ay
-    uz = bz - az
-    vx = cx - ax
-    vy = cy - ay
-    vz = cz - az
+@njit(**_INLINE)
+def _tri(ux, uy, uz, vx, vy, vz):
+    """(3-D area, planimetric area) × 2 of the triangle spanned by u and v."""
     nx = uy * vz - uz * vy
     ny = uz * vx - ux * vz
     nz = ux * vy - uy * vx
     return math.sqrt(nx * nx + ny * ny + nz * nz), abs(nz)
 
 
-@njit(cache=True, fastmath=_FM)
-def roughness(x, y, h, ok, k):
+@njit(**_JIT)
+def roughness(x, y, h, sok, k, out, vok):
     """Jenness (2004) surface-area ratio of the 8 triangles around each pixel.
 
-    The 8 triangles (centre, consecutive ring neighbours) of a pixel are the halves, along the
-    diagonal through the pixel, of its 4 adjacent stencil squares; each square's two diagonal
-    pairs are computed once and shared by the two pixels on that diagonal.
-
-    Returns ``ratio`` float32 (H, W) and ``valid`` bool (H, W).
+    The triangles join the centre to consecutive ring neighbours (N, NE, E, SE, S, SW, W, NW);
+    float32 arithmetic on the offsets from the centre. Interior only, outputs zeroed.
     """
     H, W = h.shape
-    # Square with top-left corner (i, j): corners a (i, j), b (i, j+k), c (i+k, j), d (i+k, j+k).
-    m3 = np.zeros((H, W), dtype=np.float32)  # main diagonal a–d: (a, b, d) + (a, c, d)
-    m2 = np.zeros((H, W), dtype=np.float32)
-    n3 = np.zeros((H, W), dtype=np.float32)  # anti-diagonal b–c: (b, a, c) + (b, d, c)
-    n2 = np.zeros((H, W), dtype=np.float32)
-    for i in range(H - k):
-        for j in range(W - k):
-            ax_ = x[i, j]
-            ay_ = y[i, j]
-            az_ = h[i, j]
-            bx_ = x[i, j + k]
-            by_ = y[i, j + k]
-            bz_ = h[i, j + k]
-            cx_ = x[i + k, j]
-            cy_ = y[i + k, j]
-            cz_ = h[i + k, j]
-            dx_ = x[i + k, j + k]
-            dy_ = y[i + k, j + k]
-            dz_ = h[i + k, j + k]
-            t3a, t2a = _tri(ax_, ay_, az_, bx_, by_, bz_, dx_, dy_, dz_)
-            t3b, t2b = _tri(ax_, ay_, az_, cx_, cy_, cz_, dx_, dy_, dz_)
-            m3[i, j] = t3a + t3b
-            m2[i, j] = t2a + t2b
-            t3a, t2a = _tri(bx_, by_, bz_, ax_, ay_, az_, cx_, cy_, cz_)
-            t3b, t2b = _tri(bx_, by_, bz_, dx_, dy_, dz_, cx_, cy_, cz_)
-            n3[i, j] = t3a + t3b
-            n2[i, j] = t2a + t2b
-    out = np.zeros((H, W), dtype=np.float32)
-    vok = np.zeros((H, W), dtype=np.bool_)
     for i in range(k, H - k):
-        for j in range(k, W - k):
-            a3 = np.float64(m3[i - k, j - k]) + n3[i - k, j] + m3[i, j] + n3[i, j - k]
-            a2 = np.float64(m2[i - k, j - k]) + n2[i - k, j] + m2[i, j] + n2[i, j - k]
-            good = ok[i, j] & (a2 > 0.0)
-            v = a3 / a2 if good else 0.0
+        xa, xb, xc = x[i - k], x[i], x[i + k]
+        ya, yb, yc = y[i - k], y[i], y[i + k]
+        ha, hb, hc = h[i - k], h[i], h[i + k]
+        sok_, out_, vok_ = sok[i], out[i], vok[i]
+        for jj in range(W - 2 * k):
+            jm, j, jp = _cols(jj, k)
+            cx = xb[j]
+            cy = yb[j]
+            cz = hb[j]
+            nx_, ny_, nz_ = xa[j] - cx, ya[j] - cy, ha[j] - cz
+            nex, ney, nez = xa[jp] - cx, ya[jp] - cy, ha[jp] - cz
+            ex, ey, ez = xb[jp] - cx, yb[jp] - cy, hb[jp] - cz
+            sex, sey, sez = xc[jp] - cx, yc[jp] - cy, hc[jp] - cz
+            sx, sy, sz = xc[j] - cx, yc[j] - cy, hc[j] - cz
+            swx, swy, swz = xc[jm] - cx, yc[jm] - cy, hc[jm] - cz
+            wx, wy, wz = xb[jm] - cx, yb[jm] - cy, hb[jm] - cz
+            nwx, nwy, nwz = xa[jm] - cx, ya[jm] - cy, ha[jm] - cz
+            a3, a2 = _tri(nx_, ny_, nz_, nex, ney, nez)
+            t3, t2 = _tri(nex, ney, nez, ex, ey, ez)
+            a3 += t3
+            a2 += t2
+            t3, t2 = _tri(ex, ey, ez, sex, sey, sez)
+            a3 += t3
+            a2 += t2
+            t3, t2 = _tri(sex, sey, sez, sx, sy, sz)
+            a3 += t3
+            a2 += t2
+            t3, t2 = _tri(sx, sy, sz, swx, swy, swz)
+            a3 += t3
+            a2 += t2
+            t3, t2 = _tri(swx, swy, swz, wx, wy, wz)
+            a3 += t3
+            a2 += t2
+            t3, t2 = _tri(wx, wy, wz, nwx, nwy, nwz)
+            a3 += t3
+            a2 += t2
+            t3, t2 = _tri(nwx, nwy, nwz, nx_, ny_, nz_)
+            a3 += t3
+            a2 += t2
+            good = sok_[j] & (a2 > 0.0)
+            v = a3 / a2 if good else np.float32(0.0)
             good = good & math.isfinite(v)
-            out[i, j] = v if good else 0.0
-            vok[i, j] = good
-    return out, vok
+            out_[j] = v if good else np.float32(0.0)
+            vok_[j] = good
 
 
-@njit(cache=True, fastmath=_FM, inline="always")
+@njit(**_INLINE)
 def _ci_term(x0, y0, xn, yn, vx, vy):
     """Angle between the neighbour's downslope direction v and the direction neighbour→centre."""
     ex = x0 - xn
@@ -286,144 +349,115 @@ def _ci_term(x0, y0, xn, yn, vx, vy):
     return _atan2_pos(abs(vx * ey - vy * ex), vx * ex + vy * ey)
 
 
-@njit(cache=True, fastmath=_FM)
-def _has_azimuth(ux, uy, has):
+@njit(**_INLINE)
+def _has(ux, uy, j):
+    return 1.0 if ux[j] * ux[j] + uy[j] * uy[j] > 0.5 else 0.0
+
+
+@njit(**_JIT)
+def azimuth(
+    x, y, ux, uy, dok, k, want_div, want_conv, want_hom, div, div_ok, conv, conv_ok, hom, hom_ok
+):
+    """Slope-azimuth divergence, convergence and homogeneity in one pass over the image.
+
+    All three need the gradients of the 9 stencil points (``dok``). Flat points (``u = 0``) are
+    skipped by the convergence and count as zero vectors in the homogeneity; the divergence is
+    invalid if one is flat. Interior only, outputs zeroed; the unwanted ones are not written.
+    """
     H, W = ux.shape
-    for i in range(H):
-        for j in range(W):
-            has[i, j] = 1.0 if ux[i, j] * ux[i, j] + uy[i, j] * uy[i, j] > 0.5 else 0.0
-
-
-@njit(cache=True, fastmath=_FM)
-def _and9(m, k, out):
-    H, W = m.shape
-    for i in range(k, H - k):
-        for j in range(k, W - k):
-            out[i, j] = (
-                m[i, j]
-                & m[i - k, j - k]
-                & m[i - k, j]
-                & m[i - k, j + k]
-                & m[i, j - k]
-                & m[i, j + k]
-                & m[i + k, j - k]
-                & m[i + k, j]
-                & m[i + k, j + k]
-            )
-
-
-@njit(cache=True, fastmath=_FM)
-def _sum8(f, k, out):
-    H, W = f.shape
-    for i in range(k, H - k):
-        for j in range(k, W - k):
-            out[i, j] = (f[i - k, j - k] + f[i - k, j] + f[i - k, j + k] + f[i, j - k]) + (
-                f[i, j + k] + f[i + k, j - k] + f[i + k, j] + f[i + k, j + k]
-            )
-
-
-@njit(cache=True, fastmath=_FM)
-def _angle_sum(x, y, ux, uy, k, out):
-    H, W = x.shape
-    for i in range(k, H - k):
-        for j in range(k, W - k):
-            x0 = x[i, j]
-            y0 = y[i, j]
-            im = i - k
-            ip = i + k
-            jm = j - k
-            jp = j + k
-            acc = _ci_term(x0, y0, x[im, jm], y[im, jm], ux[im, jm], uy[im, jm])
-            acc += _ci_term(x0, y0, x[im, j], y[im, j], ux[im, j], uy[im, j])
-            acc += _ci_term(x0, y0, x[im, jp], y[im, jp], ux[im, jp], uy[im, jp])
-            acc += _ci_term(x0, y0, x[i, jm], y[i, jm], ux[i, jm], uy[i, jm])
-            acc += _ci_term(x0, y0, x[i, jp], y[i, jp], ux[i, jp], uy[i, jp])
-            acc += _ci_term(x0, y0, x[ip, jm], y[ip, jm], ux[ip, jm], uy[ip, jm])
-            acc += _ci_term(x0, y0, x[ip, j], y[ip, j], ux[ip, j], uy[ip, j])
-            acc += _ci_term(x0, y0, x[ip, jp], y[ip, jp], ux[ip, jp], uy[ip, jp])
-            out[i, j] = acc
-
-
-@njit(cache=True, fastmath=_FM)
-def _finish_convergence(acc, cnt, okn, out, oko):
-    H, W = acc.shape
     scale = 200.0 / math.pi
-    for i in range(H):
-        for j in range(W):
-            c = cnt[i, j]
-            good = okn[i, j]
-            v = (acc[i, j] / c - 0.5 * math.pi) * scale if c > 0.0 else 0.0
-            out[i, j] = v if good else 0.0
-            oko[i, j] = good
-
-
-@njit(cache=True, fastmath=_FM)
-def _homogeneity(ux, uy, okn, k, out, oko):
-    H, W = ux.shape
     for i in range(k, H - k):
-        for j in range(k, W - k):
-            im = i - k
-            ip = i + k
-            jm = j - k
-            jp = j + k
-            sx = (ux[im, jm] + ux[im, j] + ux[im, jp] + ux[i, jm] + ux[i, j]) + (
-                ux[i, jp] + ux[ip, jm] + ux[ip, j] + ux[ip, jp]
-            )
-            sy = (uy[im, jm] + uy[im, j] + uy[im, jp] + uy[i, jm] + uy[i, j]) + (
-                uy[i, jp] + uy[ip, jm] + uy[ip, j] + uy[ip, jp]
-            )
-            good = okn[i, j]
-            v = math.sqrt(sx * sx + sy * sy) / 9.0
-            out[i, j] = v if good else 0.0
-            oko[i, j] = good
-
-
-@njit(cache=True, fastmath=_FM)
-def _divergence(x, y, ux, uy, has, cnt, okn, k, out, oko):
-    H, W = ux.shape
-    for i in range(k, H - k):
-        for j in range(k, W - k):
-            b00, b01, b10, b11, det = _jinv(x, y, i, j, k)
-            uxc, uxr = _d1(ux, i, j, k)
-            uyc, uyr = _d1(uy, i, j, k)
-            v = ((uxc * b00 + uxr * b10) + (uyc * b01 + uyr * b11)) / 6.0
-            good = okn[i, j] & (cnt[i, j] + has[i, j] == 9.0) & math.isfinite(v)
-            out[i, j] = v if good else 0.0
-            oko[i, j] = good
+        xa, xb, xc = x[i - k], x[i], x[i + k]
+        ya, yb, yc = y[i - k], y[i], y[i + k]
+        uxa, uxb, uxc = ux[i - k], ux[i], ux[i + k]
+        uya, uyb, uyc = uy[i - k], uy[i], uy[i + k]
+        da, db, dc = dok[i - k], dok[i], dok[i + k]
+        if want_conv:
+            conv_, conv_ok_ = conv[i], conv_ok[i]
+            for jj in range(W - 2 * k):
+                jm, j, jp = _cols(jj, k)
+                okn = _and9(da, db, dc, jm, j, jp)
+                cnt = (
+                    (_has(uxa, uya, jm) + _has(uxa, uya, j) + _has(uxa, uya, jp))
+                    + (_has(uxb, uyb, jm) + _has(uxb, uyb, jp))
+                    + (_has(uxc, uyc, jm) + _has(uxc, uyc, j) + _has(uxc, uyc, jp))
+                )
+                x0 = xb[j]
+                y0 = yb[j]
+                acc = _ci_term(x0, y0, xa[jm], ya[jm], uxa[jm], uya[jm])
+                acc += _ci_term(x0, y0, xa[j], ya[j], uxa[j], uya[j])
+                acc += _ci_term(x0, y0, xa[jp], ya[jp], uxa[jp], uya[jp])
+                acc += _ci_term(x0, y0, xb[jm], yb[jm], uxb[jm], uyb[jm])
+                acc += _ci_term(x0, y0, xb[jp], yb[jp], uxb[jp], uyb[jp])
+                acc += _ci_term(x0, y0, xc[jm], yc[jm], uxc[jm], uyc[jm])
+                acc += _ci_term(x0, y0, xc[j], yc[j], uxc[j], uyc[j])
+                acc += _ci_term(x0, y0, xc[jp], yc[jp], uxc[jp], uyc[jp])
+                v = (acc / cnt - 0.5 * math.pi) * scale if cnt > 0.0 else 0.0
+                conv_[j] = v if okn else 0.0
+                conv_ok_[j] = okn
+        if want_hom:
+            hom_, hom_ok_ = hom[i], hom_ok[i]
+            for jj in range(W - 2 * k):
+                jm, j, jp = _cols(jj, k)
+                okn = _and9(da, db, dc, jm, j, jp)
+                sx = (uxa[jm] + uxa[j] + uxa[jp] + uxb[jm] + uxb[j]) + (
+                    uxb[jp] + uxc[jm] + uxc[j] + uxc[jp]
+                )
+                sy = (uya[jm] + uya[j] + uya[jp] + uyb[jm] + uyb[j]) + (
+                    uyb[jp] + uyc[jm] + uyc[j] + uyc[jp]
+                )
+                v = math.sqrt(sx * sx + sy * sy) / 9.0
+                hom_[j] = v if okn else 0.0
+                hom_ok_[j] = okn
+        if want_div:
+            div_, div_ok_ = div[i], div_ok[i]
+            for jj in range(W - 2 * k):
+                jm, j, jp = _cols(jj, k)
+                okn = _and9(da, db, dc, jm, j, jp)
+                cnt9 = (
+                    (_has(uxa, uya, jm) + _has(uxa, uya, j) + _has(uxa, uya, jp))
+                    + (_has(uxb, uyb, jm) + _has(uxb, uyb, jp))
+                    + (_has(uxc, uyc, jm) + _has(uxc, uyc, j) + _has(uxc, uyc, jp))
+                )
+                cnt9 += _has(uxb, uyb, j)
+                b00, b01, b10, b11, det = _jinv(xa, xb, xc, ya, yb, yc, jm, j, jp)
+                uxcol, uxrow = _d1(uxa, uxb, uxc, jm, j, jp)
+                uycol, uyrow = _d1(uya, uyb, uyc, jm, j, jp)
+                v = ((uxcol * b00 + uxrow * b10) + (uycol * b01 + uyrow * b11)) / 6.0
+                good = okn & (cnt9 == 9.0) & math.isfinite(v)
+                div_[j] = v if good else 0.0
+                div_ok_[j] = good
 
 
 def azimuth_indices(x, y, ux, uy, dok, k, want_div, want_conv, want_hom):
     """Slope-azimuth divergence, convergence and homogeneity from the gradient field.
 
-    Flat points (no azimuth) get a zero unit vector. Returns ``div, div_ok, conv, conv_ok,
-    hom, hom_ok`` (float32 / bool (H, W); None for a metric not wanted).
+    Returns ``div, div_ok, conv, conv_ok, hom, hom_ok`` (float32 / bool (H, W); None for a
+    metric not wanted).
     """
     H, W = ux.shape
-    has = np.empty((H, W), dtype=np.float32)
-    _has_azimuth(ux, uy, has)
-    okn = np.zeros((H, W), dtype=np.bool_)
-    _and9(dok, k, okn)
-    cnt = np.zeros((H, W), dtype=np.float32)
-    _sum8(has, k, cnt)
-    div = div_ok = conv = conv_ok = hom = hom_ok = None
-    if want_conv:
-        acc = np.zeros((H, W), dtype=np.float32)
-        _angle_sum(x, y, ux, uy, k, acc)
-        conv = np.empty((H, W), dtype=np.float32)
-        conv_ok = np.empty((H, W), dtype=np.bool_)
-        _finish_convergence(acc, cnt, okn, conv, conv_ok)
-    if want_hom:
-        hom = np.zeros((H, W), dtype=np.float32)
-        hom_ok = np.zeros((H, W), dtype=np.bool_)
-        _homogeneity(ux, uy, okn, k, hom, hom_ok)
-    if want_div:
-        div = np.zeros((H, W), dtype=np.float32)
-        div_ok = np.zeros((H, W), dtype=np.bool_)
-        _divergence(x, y, ux, uy, has, cnt, okn, k, div, div_ok)
+
+    def pair(want):
+        if not want:
+            return np.zeros((1, 1), np.float32), np.zeros((1, 1), np.bool_)
+        return np.zeros((H, W), np.float32), np.zeros((H, W), np.bool_)
+
+    div, div_ok = pair(want_div)
+    conv, conv_ok = pair(want_conv)
+    hom, hom_ok = pair(want_hom)
+    azimuth(
+        x, y, ux, uy, dok, k, want_div, want_conv, want_hom, div, div_ok, conv, conv_ok, hom, hom_ok
+    )
+    if not want_div:
+        div = div_ok = None
+    if not want_conv:
+        conv = conv_ok = None
+    if not want_hom:
+        hom = hom_ok = None
     return div, div_ok, conv, conv_ok, hom, hom_ok
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_JIT)
 def curvatures(p, q, r, s, t, dok, codes):
     """The curvatures named by ``codes`` (KH … KMEAN) from p q r s t (Florinsky 2017).
 
@@ -484,3 +518,161 @@ def curvatures(p, q, r, s, t, dok, codes):
                 out[c, i, j] = v if good else 0.0
                 oko[c, i, j] = good
     return out, oko
+
+
+# ---------------------------------------------------------------------------------------------
+# Channel kernels (cans.imaging.channels)
+
+
+@njit(**_JIT)
+def depth_valid(depth, dmin, dmax, dvalid):
+    """``dvalid = depth > 0 and dmin <= depth <= dmax`` (depth float32, finite, >= 0)."""
+    H, W = depth.shape
+    for i in range(H):
+        for j in range(W):
+            z = depth[i, j]
+            dvalid[i, j] = (z > 0.0) & (z >= dmin) & (z <= dmax)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def decimate(depth, dvalid, n, dd, vd, blur):
+    """Block means of the depth on the n×n grid; a block with an invalid pixel is invalid.
+
+    ``dd`` float32 (hd, wd) mean depth (0 where invalid), ``vd`` bool validity, ``blur`` float32
+    (hd, wd, 2) the inputs of the mask-normalised smoothing: ``(dd · vd, vd)``. Strict IEEE
+    order (no fast-math): for n = 2 the sum is ``((a + b) + (c + d)) / 4`` as OpenCV's
+    ``INTER_AREA`` computes it, so the grid is the one ``cv2.resize`` gives.
+    """
+    hd, wd = dd.shape
+    inv = np.float32(1.0 / (n * n))
+    zero = np.float32(0.0)
+    for bi in range(hd):
+        i0 = bi * n
+        for bj in range(wd):
+            j0 = bj * n
+            if n == 2:
+                acc = (depth[i0, j0] + depth[i0, j0 + 1]) + (
+                    depth[i0 + 1, j0] + depth[i0 + 1, j0 + 1]
+                )
+                ok = (
+                    dvalid[i0, j0]
+                    & dvalid[i0, j0 + 1]
+                    & dvalid[i0 + 1, j0]
+                    & dvalid[i0 + 1, j0 + 1]
+                )
+            else:
+                acc = zero
+                ok = True
+                for a in range(n):
+                    for b in range(n):
+                        acc += depth[i0 + a, j0 + b]
+                        ok &= dvalid[i0 + a, j0 + b]
+            z = acc * inv if ok else zero
+            dd[bi, bj] = z
+            vd[bi, bj] = ok
+            blur[bi, bj, 0] = z
+            blur[bi, bj, 1] = np.float32(1.0) if ok else zero
+
+
+@njit(**_JIT)
+def terrain(blur, vd, dd, xd, yd, tol_scale, x, y, h, tol):
+    """The terrain h = −Z over (X, Y) from the smoothed depth ``num/den`` (valid points only).
+
+    ``blur`` float32 (hd, wd, 2): the smoothed ``(depth · valid, valid)``; ``tol = tol_scale · dd``
+    (the depth-edge limit per pixel of offset, from the unsmoothed block depth).
+    """
+    hd, wd = vd.shape
+    for i in range(hd):
+        y0 = yd[i]
+        for j in range(wd):
+            den = blur[i, j, 1]
+            good = vd[i, j] & (den > np.float32(1e-6))
+            z = blur[i, j, 0] / den if good else np.float32(0.0)
+            x[i, j] = xd[j] * z
+            y[i, j] = y0 * z
+            h[i, j] = -z
+            tol[i, j] = tol_scale * dd[i, j]
+
+
+@njit(**_JIT)
+def apply_limits(vals, ok, lo, hi, noise):
+    """In place: clip to [lo, hi], ``|v| <= noise`` → 0, then 0 where not ``ok``."""
+    H, W = vals.shape
+    for i in range(H):
+        for j in range(W):
+            v = min(max(vals[i, j], lo), hi)
+            v = v if abs(v) > noise else np.float32(0.0)
+            vals[i, j] = v if ok[i, j] else np.float32(0.0)
+
+
+@njit(**_JIT)
+def fill_stack(out, pos, depth, dvalid, rgb, luv, xn, yn, gis, rowmap, colmap):
+    """Write every channel of a frame straight into the (H, W, C) float32 stack ``out``.
+
+    ``pos[0..8]``: the stack positions of X Y Z R G B L u v (−1 = not asked for); ``pos[9 + g]``
+    the position of the GIS plane ``gis[g]`` (float32 (G, hd + 1, wd + 1), 0 where invalid; the
+    last row and column are 0 for the pixels outside every whole block). Full-resolution pixel
+    (i, j) reads ``gis[g, rowmap[i], colmap[j]]`` and is 0 where the depth is invalid.
+    """
+    H, W, C = out.shape
+    px = pos[0]
+    py = pos[1]
+    pz = pos[2]
+    pr = pos[3]
+    pg = pos[4]
+    pb = pos[5]
+    pl = pos[6]
+    pu = pos[7]
+    pv = pos[8]
+    G = gis.shape[0]
+    g0 = pos[9] if G > 0 else -1
+    g1 = pos[10] if G > 1 else -1
+    g2 = pos[11] if G > 2 else -1
+    g3 = pos[12] if G > 3 else -1
+    zero = np.float32(0.0)
+    for i in range(H):
+        y0 = yn[i]
+        bi = rowmap[i]
+        for j in range(W):
+            ok = dvalid[i, j]
+            z = depth[i, j] if ok else zero
+            if px >= 0:
+                out[i, j, px] = z * xn[j]
+            if py >= 0:
+                out[i, j, py] = z * y0
+            if pz >= 0:
+                out[i, j, pz] = z
+            if pr >= 0:
+                out[i, j, pr] = rgb[i, j, 0]
+            if pg >= 0:
+                out[i, j, pg] = rgb[i, j, 1]
+            if pb >= 0:
+                out[i, j, pb] = rgb[i, j, 2]
+            if pl >= 0:
+                out[i, j, pl] = luv[i, j, 0]
+            if pu >= 0:
+                out[i, j, pu] = luv[i, j, 1]
+            if pv >= 0:
+                out[i, j, pv] = luv[i, j, 2]
+            if G > 0:
+                bj = colmap[j]
+                if g0 >= 0:
+                    out[i, j, g0] = gis[0, bi, bj] if ok else zero
+                if g1 >= 0:
+                    out[i, j, g1] = gis[1, bi, bj] if ok else zero
+                if g2 >= 0:
+                    out[i, j, g2] = gis[2, bi, bj] if ok else zero
+                if g3 >= 0:
+                    out[i, j, g3] = gis[3, bi, bj] if ok else zero
+                for g in range(4, G):
+                    out[i, j, pos[9 + g]] = gis[g, bi, bj] if ok else zero
+
+
+@njit(**_JIT)
+def upsample_mask(okd, dvalid, rowmap, colmap, out):
+    """Full-resolution mask ``okd[rowmap[i], colmap[j]] & dvalid[i, j]`` of one GIS plane."""
+    H, W = out.shape
+    for i in range(H):
+        bi = rowmap[i]
+        for j in range(W):
+            out[i, j] = okd[bi, colmap[j]] & dvalid[i, j]

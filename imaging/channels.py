@@ -22,9 +22,8 @@ come from :class:`cans.config.imaging.ChannelConfig` ``limits``.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
-from functools import cached_property
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from functools import cached_property, lru_cache
 from typing import Any
 
 import cv2
@@ -32,8 +31,9 @@ import numpy as np
 
 from cans.config.errors import InputError
 from cans.config.imaging import CHANNEL_NAMES, ChannelConfig, ImagingConfig
+from cans.imaging import _gis_kernels as _k
 from cans.imaging.frames import Intrinsics, RGBDFrame, check_depth_image, check_rgb_image
-from cans.imaging.gis import GIS_METRICS, gis_metrics
+from cans.imaging.gis import GIS_METRICS, _compute_metrics
 
 __all__ = [
     "COLOUR_CHANNELS",
@@ -50,7 +50,6 @@ GEOMETRY_CHANNELS = ("X", "Y", "Z", *GIS_METRICS)
 COLOUR_CHANNELS = ("R", "G", "B", "L", "u", "v")
 
 
-@dataclass(frozen=True)
 class Channels:
     """A stack of named per-pixel channels of one frame.
 
@@ -62,20 +61,57 @@ class Channels:
         float32 (H, W, C) values; 0 wherever a channel is invalid; never NaN or inf.
     masks : tuple of numpy.ndarray
         One read-only bool (H, W) validity mask per channel (channels computed from the same
-        data may share one mask object).
+        data share one mask object). Built on first use: the masks of the GIS channels are
+        upsampled from their (decimated) grid only when asked for.
     valid : numpy.ndarray
-        bool (H, W): where every channel of the stack is valid.
+        bool (H, W): where every channel of the stack is valid (built on first use).
+
+    Parameters
+    ----------
+    names, data
+        As the attributes.
+    masks : sequence
+        Per channel, a bool (H, W) array or a callable without arguments that returns one.
     """
 
-    names: tuple[str, ...]
-    data: np.ndarray
-    masks: tuple[np.ndarray, ...]
-    valid: np.ndarray
+    def __init__(self, names: Sequence[str], data: np.ndarray, masks: Sequence[Any]) -> None:
+        self.names = tuple(names)
+        self.data = data
+        if len(masks) != len(self.names):
+            raise InputError(f"masks: expected {len(self.names)} masks, got {len(masks)}")
+        self._mask_src = list(masks)
+        self._mask_done: dict[int, np.ndarray] = {}
 
     @property
     def shape(self) -> tuple[int, int]:
         """Image size (H, W)."""
         return (int(self.data.shape[0]), int(self.data.shape[1]))
+
+    def _mask_at(self, i: int) -> np.ndarray:
+        m = self._mask_done.get(i)
+        if m is None:
+            src = self._mask_src[i]
+            m = src() if callable(src) else src
+            m.flags.writeable = False
+            self._mask_done[i] = m
+        return m
+
+    @property
+    def masks(self) -> tuple[np.ndarray, ...]:
+        """Per channel, the read-only bool (H, W) validity (built on first use)."""
+        return tuple(self._mask_at(i) for i in range(len(self.names)))
+
+    @cached_property
+    def valid(self) -> np.ndarray:
+        """bool (H, W): where every channel of the stack is valid (built on first use)."""
+        distinct: dict[int, np.ndarray] = {}
+        for m in self.masks:
+            distinct.setdefault(id(m), m)
+        ms = list(distinct.values())
+        joint = ms[0].copy()
+        for m in ms[1:]:
+            np.logical_and(joint, m, out=joint)
+        return joint
 
     @cached_property
     def channel_valid(self) -> np.ndarray:
@@ -104,16 +140,16 @@ class Channels:
 
     def mask(self, name: str) -> np.ndarray:
         """The read-only bool (H, W) validity of channel ``name``."""
-        return self.masks[self.index(name)]
+        return self._mask_at(self.index(name))
 
     def stack(self, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
         """Values (H, W, k) float32 and joint validity (H, W) of the channels ``names``."""
         idx = [self.index(n) for n in names]
         if not idx:
             raise InputError("names: expected at least one channel name")
-        joint = self.masks[idx[0]].copy()
+        joint = self._mask_at(idx[0]).copy()
         for i in idx[1:]:
-            np.logical_and(joint, self.masks[i], out=joint)
+            np.logical_and(joint, self._mask_at(i), out=joint)
         return np.ascontiguousarray(self.data[:, :, idx]), joint
 
 
@@ -149,14 +185,37 @@ def luv_from_rgb(rgb: Any) -> np.ndarray:
     return cv2.cvtColor(arr, cv2.COLOR_RGB2Luv).astype(np.float32)
 
 
-def _normalised_coords(intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    xn = ((np.arange(intr.width, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx))[
-        None, :
-    ]
-    yn = ((np.arange(intr.height, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy))[
-        :, None
-    ]
+@lru_cache(maxsize=16)
+def _rays(fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> tuple:
+    """Read-only float32 normalised ray coordinates ``(col − cx)/fx`` (W,) and ``(row − cy)/fy``
+    (H,) of an image size and intrinsics (cached: they depend on nothing else)."""
+    xn = (np.arange(width, dtype=np.float32) - np.float32(cx)) / np.float32(fx)
+    yn = (np.arange(height, dtype=np.float32) - np.float32(cy)) / np.float32(fy)
+    xn.flags.writeable = False
+    yn.flags.writeable = False
     return xn, yn
+
+
+@lru_cache(maxsize=16)
+def _grid(fx: float, fy: float, cx: float, cy: float, width: int, height: int, n: int) -> tuple:
+    """The decimated grid of block size ``n`` (cached): rays through the block centres,
+    float32 (wd,) and (hd,), and the maps pixel → block, uint64 (H,) and (W,) (``hd`` / ``wd``,
+    the zero padding row / column, for the pixels outside every whole block)."""
+    hd, wd = height // n, width // n
+    c0 = (n - 1) / 2.0
+    xd = ((np.arange(wd, dtype=np.float64) * n + c0 - cx) / fx).astype(np.float32)
+    yd = ((np.arange(hd, dtype=np.float64) * n + c0 - cy) / fy).astype(np.float32)
+    # Unsigned: numba then emits no negative-index wraparound for the gathers.
+    rowmap = np.minimum(np.arange(height, dtype=np.uint64) // np.uint64(n), np.uint64(hd))
+    colmap = np.minimum(np.arange(width, dtype=np.uint64) // np.uint64(n), np.uint64(wd))
+    for a in (xd, yd, rowmap, colmap):
+        a.flags.writeable = False
+    return xd, yd, rowmap, colmap
+
+
+def _normalised_coords(intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    xn, yn = _rays(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    return xn[None, :], yn[:, None]
 
 
 def _resolve_config(config: Any) -> ChannelConfig:
@@ -218,80 +277,72 @@ def _unpack(frame: Any, need_rgb: bool, need_depth: bool) -> tuple[Any, Any, Int
     return rgb_out, depth, intr
 
 
-def _smooth_depth(depth: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
-    """Mask-normalised Gaussian smoothing: only valid pixels contribute; invalid stay 0."""
-    if sigma <= 0:
-        return depth
-    m = valid.astype(np.float32)
-    num = cv2.GaussianBlur(depth * m, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
-    den = cv2.GaussianBlur(m, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
-    out = np.zeros_like(depth)
-    np.divide(num, den, out=out, where=valid & (den > 1e-6))
-    return out
+#: Stack sources of the fill kernel before the GIS planes (its ``pos[0..8]``).
+_BASE_SOURCES = ("X", "Y", "Z", "R", "G", "B", "L", "u", "v")
 
 
-def _gis_planes(
+def _gis_grid(
     depth: np.ndarray,
     dvalid: np.ndarray,
     intr: Intrinsics,
     names: list[str],
     cfg: ChannelConfig,
-) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """GIS metrics of the terrain h = -Z over (X, Y) on the decimated grid, repeated back.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """GIS metrics of the terrain h = −Z over (X, Y) on the decimated grid, with limits applied.
 
     With decimation n, each whole n×n block becomes one point: its mean depth (a block with an
-    invalid pixel is invalid) on the ray through the block centre. The metrics of a block are
-    repeated over its pixels and masked with each pixel's own depth validity; the last
-    ``H mod n`` rows and ``W mod n`` columns (no whole block) are invalid.
+    invalid pixel is invalid) on the ray through the block centre, smoothed by the
+    mask-normalised Gaussian of ``gis_smoothing_px`` (only valid points contribute; invalid stay
+    invalid). Depth edges are tested on the unsmoothed block depths, the limit scaled by n.
+
+    Returns ``values`` float32 (G, hd + 1, wd + 1) (0 where invalid, limits applied), ``valid``
+    bool of the same shape (the last row and column, for pixels outside every whole block, are
+    0 / False) and the pixel → block maps (H,) and (W,).
     """
     n = cfg.gis_decimation
     H, W = depth.shape
     hd, wd = H // n, W // n
+    _, _, rowmap, colmap = _grid(intr.fx, intr.fy, intr.cx, intr.cy, W, H, n)
+    vals = np.zeros((len(names), hd + 1, wd + 1), dtype=np.float32)
+    oks = np.zeros((len(names), hd + 1, wd + 1), dtype=np.bool_)
     if hd == 0 or wd == 0:
-        empty = np.zeros((H, W), dtype=np.float32), np.zeros((H, W), dtype=bool)
-        return {name: empty for name in names}
-    if n == 1:
-        zd, dd, vd = depth, depth, dvalid
-    else:
-        m = dvalid[: hd * n, : wd * n].astype(np.float32)
-        num = cv2.resize(depth[: hd * n, : wd * n] * m, (wd, hd), interpolation=cv2.INTER_AREA)
-        den = cv2.resize(m, (wd, hd), interpolation=cv2.INTER_AREA)
-        vd = den > np.float32(1.0 - 1e-4)
-        dd = np.zeros_like(num)
-        np.divide(num, den, out=dd, where=vd)
-        zd = dd
-    zs = _smooth_depth(zd, vd, cfg.gis_smoothing_px)
-    c0 = (n - 1) / 2.0
-    xn = ((np.arange(wd, dtype=np.float64) * n + c0 - intr.cx) / intr.fx).astype(np.float32)
-    yn = ((np.arange(hd, dtype=np.float64) * n + c0 - intr.cy) / intr.fy).astype(np.float32)
-    # Edge test per pixel of the decimated grid: the raw depth may change n times as much.
-    tol = np.float32(cfg.gis_max_depth_step * n) * dd
-    res = gis_metrics(
-        xn[None, :] * zs,
-        yn[:, None] * zs,
-        -zs,
-        vd,
-        names,
-        step=cfg.gis_step_px,
-        max_step=tol,
-        edge_field=-dd,
-    )
-    if n == 1:
-        return dict(res)
-    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    pad_r, pad_c = H - hd * n, W - wd * n
-    dv8 = dvalid.view(np.uint8)
-    for name, (vals, ok) in res.items():
-        # Nearest-neighbour upsampling by the integer factor n repeats each block value; the
-        # mask is ANDed with each pixel's own depth validity and the values multiplied by it.
-        v = cv2.resize(vals, (wd * n, hd * n), interpolation=cv2.INTER_NEAREST)
-        mk = cv2.resize(ok.view(np.uint8), (wd * n, hd * n), interpolation=cv2.INTER_NEAREST)
-        if pad_r or pad_c:
-            v = cv2.copyMakeBorder(v, 0, pad_r, 0, pad_c, cv2.BORDER_CONSTANT, value=0)
-            mk = cv2.copyMakeBorder(mk, 0, pad_r, 0, pad_c, cv2.BORDER_CONSTANT, value=0)
-        cv2.bitwise_and(mk, dv8, dst=mk)
-        out[name] = (cv2.multiply(v, mk, dtype=cv2.CV_32F), mk.view(bool))
-    return out
+        return vals, oks, rowmap, colmap
+    xd, yd, _, _ = _grid(intr.fx, intr.fy, intr.cx, intr.cy, W, H, n)
+    dd = np.empty((hd, wd), dtype=np.float32)
+    vd = np.empty((hd, wd), dtype=np.bool_)
+    blur = np.empty((hd, wd, 2), dtype=np.float32)
+    _k.decimate(depth, dvalid, n, dd, vd, blur)
+    if cfg.gis_smoothing_px > 0:
+        # Both planes (depth · valid, valid) in one call; their ratio is the normalised mean.
+        blur = cv2.GaussianBlur(
+            blur, (0, 0), cfg.gis_smoothing_px, borderType=cv2.BORDER_REPLICATE
+        ).reshape(hd, wd, 2)
+    x = np.empty((hd, wd), dtype=np.float32)
+    y = np.empty((hd, wd), dtype=np.float32)
+    h = np.empty((hd, wd), dtype=np.float32)
+    tol = np.empty((hd, wd), dtype=np.float32)
+    _k.terrain(blur, vd, dd, xd, yd, np.float32(cfg.gis_max_depth_step * n), x, y, h, tol)
+    # The edge test reads the unsmoothed block depth: |(−a) − (−b)| = |a − b|, so dd itself.
+    res = _compute_metrics(x, y, h, vd, dd, tol, cfg.gis_step_px, names)
+    for g, name in enumerate(names):
+        v, ok = res[name]
+        lim = cfg.limits.get(name)
+        if lim is not None:
+            _k.apply_limits(v, ok, lim.lo, lim.hi, lim.noise)
+        vals[g, :hd, :wd] = v
+        oks[g, :hd, :wd] = ok
+    return vals, oks, rowmap, colmap
+
+
+def _upsampled_mask(
+    okd: np.ndarray, dvalid: np.ndarray, rowmap: np.ndarray, colmap: np.ndarray
+) -> Callable[[], np.ndarray]:
+    def build() -> np.ndarray:
+        out = np.empty(dvalid.shape, dtype=np.bool_)
+        _k.upsample_mask(okd, dvalid, rowmap, colmap, out)
+        return out
+
+    return build
 
 
 def compute_channels(
@@ -342,53 +393,55 @@ def compute_channels(
     need_depth = any(n in GEOMETRY_CHANNELS for n in want)
     rgb, depth, intr = _unpack(frame, need_rgb, need_depth)
     H, W = intr.height, intr.width
-    planes: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    everywhere = np.ones((H, W), dtype=bool)
+    gis = [n for n in want if n in GIS_METRICS]
+    pos = np.full(len(_BASE_SOURCES) + len(gis), -1, dtype=np.int64)
+    for c, n in enumerate(want):
+        if n in _BASE_SOURCES:
+            pos[_BASE_SOURCES.index(n)] = c
+    for g, n in enumerate(gis):
+        pos[len(_BASE_SOURCES) + g] = want.index(n)
 
+    ones: list[np.ndarray] = []
+
+    def everywhere() -> np.ndarray:
+        if not ones:
+            ones.append(np.ones((H, W), dtype=np.bool_))
+        return ones[0]
+
+    masks: list[Any] = [everywhere] * len(want)
     if need_depth:
-        dvalid = (depth > 0) & (depth >= cfg.depth_min_m) & (depth <= cfg.depth_max_m)
-        if not dvalid.all():
-            depth = np.where(dvalid, depth, np.float32(0.0))
-        xn, yn = _normalised_coords(intr)
-        if "X" in want:
-            planes["X"] = (xn * depth, dvalid)
-        if "Y" in want:
-            planes["Y"] = (yn * depth, dvalid)
-        if "Z" in want:
-            planes["Z"] = (depth, dvalid)
-        gis = [n for n in want if n in GIS_METRICS]
-        if gis:
-            planes.update(_gis_planes(depth, dvalid, intr, gis, cfg))
-
+        depth = np.ascontiguousarray(depth)
+        dvalid = np.empty((H, W), dtype=np.bool_)
+        _k.depth_valid(depth, np.float32(cfg.depth_min_m), np.float32(cfg.depth_max_m), dvalid)
+        for c, n in enumerate(want):
+            if n in ("X", "Y", "Z"):
+                masks[c] = dvalid
+    else:
+        depth = np.zeros((H, W), dtype=np.float32)
+        dvalid = np.zeros((H, W), dtype=np.bool_)
+    if gis:
+        gvals, goks, rowmap, colmap = _gis_grid(depth, dvalid, intr, gis, cfg)
+        for g, n in enumerate(gis):
+            masks[want.index(n)] = _upsampled_mask(goks[g], dvalid, rowmap, colmap)
+    else:
+        gvals = np.zeros((0, 1, 1), dtype=np.float32)
+        rowmap = np.zeros(H, dtype=np.uint64)
+        colmap = np.zeros(W, dtype=np.uint64)
     if need_rgb:
-        # cv2.split gives contiguous uint8 planes, which convert to float32 fast.
-        if any(n in want for n in ("R", "G", "B")):
-            for c, plane in enumerate(cv2.split(rgb)):
-                if "RGB"[c] in want:
-                    planes["RGB"[c]] = (plane.astype(np.float32), everywhere)
+        rgb = np.ascontiguousarray(rgb)
+        luv = rgb
         if any(n in want for n in ("L", "u", "v")):
-            luv = cv2.split(cv2.cvtColor(rgb, cv2.COLOR_RGB2Luv))
-            for c, n in enumerate(("L", "u", "v")):
-                if n in want:
-                    planes[n] = (luv[c].astype(np.float32), everywhere)
+            luv = cv2.cvtColor(rgb, cv2.COLOR_RGB2Luv)
+    else:
+        rgb = luv = np.zeros((1, 1, 3), dtype=np.uint8)
+    xn, yn = _rays(intr.fx, intr.fy, intr.cx, intr.cy, W, H)
+    data = np.empty((H, W, len(want)), dtype=np.float32)
+    _k.fill_stack(data, pos, depth, dvalid, rgb, luv, xn, yn, gvals, rowmap, colmap)
 
+    # Limits of the GIS channels were applied on their grid; the others apply here (in place).
     for n, lim in cfg.limits.items():
-        if n not in planes:
-            continue
-        vals, ok = planes[n]
-        vals = np.clip(vals, lim.lo, lim.hi)
-        if lim.noise > 0:
-            vals[np.abs(vals) <= lim.noise] = 0.0
-        vals[~ok] = 0.0
-        planes[n] = (vals, ok)
-
-    # cv2.merge interleaves planes into (H, W, C) several times faster than strided copies.
-    vals_list = [np.ascontiguousarray(planes[n][0], dtype=np.float32) for n in want]
-    data = cv2.merge(vals_list).reshape(H, W, len(want))
-    ok_list = [np.ascontiguousarray(planes[n][1]) for n in want]
-    joint = ok_list[0].copy()
-    for m in ok_list[1:]:
-        np.logical_and(joint, m, out=joint)
-    for m in ok_list:
-        m.flags.writeable = False
-    return Channels(names=want, data=data, masks=tuple(ok_list), valid=joint)
+        if n in want and n not in GIS_METRICS:
+            c = want.index(n)
+            ok = dvalid if n in ("X", "Y", "Z") else everywhere()
+            _k.apply_limits(data[:, :, c], ok, lim.lo, lim.hi, lim.noise)
+    return Channels(names=want, data=data, masks=masks)

@@ -227,9 +227,8 @@ def surface_derivatives(
         On a non-numeric or non-2-D field, mismatched shapes, a non-bool mask or a bad step.
     """
     xa, ya, ha, ok, k, tol, ej = _prepare(x, y, h, valid, step, max_step, edge_field)
-    sok = _k.stencil_ok(ok, ej, tol, k)
-    p, q, r, s, t, _, _, dok = _k.terrain_derivatives(xa, ya, ha, sok, k, True)
-    return SurfaceDerivatives(p=p, q=q, r=r, s=s, t=t, valid=dok)
+    p, q, r, s, t, hok, _, _, _, _ = _k.terrain_derivatives(xa, ya, ha, ok, ej, tol, k, True, False)
+    return SurfaceDerivatives(p=p, q=q, r=r, s=s, t=t, valid=hok)
 
 
 def _check_names(names: Any) -> tuple[str, ...]:
@@ -282,29 +281,50 @@ def gis_metrics(
     """
     want = _check_names(names)
     xa, ya, ha, ok, k, tol, ej = _prepare(x, y, h, valid, step, max_step, edge_field)
-    curv = [n for n in want if n in CURVATURE_METRICS]
-    azim = [n for n in want if n in AZIMUTH_METRICS]
-    rough = "surface_roughness" in want
+    return _compute_metrics(xa, ya, ha, ok, ej, tol, k, want)
+
+
+def _compute_metrics(
+    x: np.ndarray,
+    y: np.ndarray,
+    h: np.ndarray,
+    valid: np.ndarray,
+    edge_field: np.ndarray,
+    tol: np.ndarray,
+    step: int,
+    names: Sequence[str],
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """:func:`gis_metrics` on prepared input, for callers that built it themselves.
+
+    No validation: ``x, y, h, edge_field`` C-contiguous float32 or float64 (H, W) of one dtype,
+    finite wherever ``valid`` (bool (H, W)) is True; ``tol`` float32 (H, W) > 0 at valid pixels
+    (the depth-edge limit per pixel of offset); ``step`` >= 1; ``names`` known, distinct GIS
+    metric names. Only the derivatives the named metrics need are computed.
+    """
+    curv = [n for n in names if n in CURVATURE_METRICS]
+    azim = [n for n in names if n in AZIMUTH_METRICS]
     out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    sok = _k.stencil_ok(ok, ej, tol, k)
-    if rough:
-        out["surface_roughness"] = _k.roughness(xa, ya, ha, sok, k)
-    if not (curv or azim):
-        return {n: out[n] for n in want}
-    p, q, r, s, t, ux, uy, dok = _k.terrain_derivatives(xa, ya, ha, sok, k, bool(curv))
+    p, q, r, s, t, hok, ux, uy, sok, dok = _k.terrain_derivatives(
+        x, y, h, valid, edge_field, tol, step, bool(curv), bool(azim)
+    )
+    if "surface_roughness" in names:
+        rough = np.zeros(h.shape, dtype=np.float32)
+        rough_ok = np.zeros(h.shape, dtype=np.bool_)
+        _k.roughness(x, y, h, sok, step, rough, rough_ok)
+        out["surface_roughness"] = (rough, rough_ok)
     if curv:
         codes = np.array([CURVATURE_METRICS.index(n) for n in curv], dtype=np.int64)
-        vals, vok = _k.curvatures(p, q, r, s, t, dok, codes)
+        vals, vok = _k.curvatures(p, q, r, s, t, hok, codes)
         for c, n in enumerate(curv):
             out[n] = (vals[c], vok[c])
     if azim:
         div, div_ok, conv, conv_ok, hom, hom_ok = _k.azimuth_indices(
-            xa,
-            ya,
+            x,
+            y,
             ux,
             uy,
             dok,
-            k,
+            step,
             "slope_azimuth_divergence" in azim,
             "slope_azimuth_convergence" in azim,
             "slope_azimuth_homogeneity" in azim,
@@ -316,4 +336,4 @@ def gis_metrics(
         }
         for n in azim:
             out[n] = found[n]
-    return {n: out[n] for n in want}
+    return {n: out[n] for n in names}
