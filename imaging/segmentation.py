@@ -184,9 +184,18 @@ def _sigmoid_arrays(params: Sequence[SigmoidParams | None]) -> tuple[np.ndarray,
     return is_sig, ln_a, neg_om, cs, czs, lcs
 
 
+def _gaussian_taps(sigma: float) -> np.ndarray:
+    """scipy's ``gaussian_filter`` kernel (radius ``int(4 sigma + 0.5)``), float32; [1] for 0."""
+    if sigma <= 0:
+        return np.ones(1, dtype=np.float32)
+    radius = int(4.0 * sigma + 0.5)
+    return cv2.getGaussianKernel(2 * radius + 1, sigma, cv2.CV_32F).ravel()
+
+
 def _segment_graph(
-    stack: np.ndarray,
-    use: np.ndarray,
+    arr: np.ndarray,
+    idx: np.ndarray,
+    valid: np.ndarray,
     *,
     weights: Sequence[float],
     k: float,
@@ -194,14 +203,17 @@ def _segment_graph(
     min_size: int,
     sigmoids: Sequence[SigmoidParams | None] | None = None,
 ) -> np.ndarray:
-    """Felzenszwalb–Huttenlocher segmentation of a checked channel-major stack (for :func:`segment`).
+    """Felzenszwalb–Huttenlocher segmentation of a checked stack (for :func:`segment`).
 
     Parameters
     ----------
-    stack : (C, H, W) float32
-        Channels; values at pixels where ``use`` is false are ignored.
-    use : (H, W) bool
-        Pixels that take part; the others get label -1 and have no edges.
+    arr : (H, W, C') float32
+        Channel stack; channels ``idx`` are used.
+    idx : (C,) int64
+        The channels used, in the order of ``weights`` and ``sigmoids``.
+    valid : (H, W) bool
+        Pixels that may take part; those where a used channel is not finite are dropped too.
+        The others get label -1 and have no edges.
     weights : sequence of C floats
         ``W_k`` of eqs. 3.17/3.18.
     k : float
@@ -217,22 +229,23 @@ def _segment_graph(
     Returns
     -------
     (H, W) int32
-        Labels 0..n-1 in raster order, -1 where ``use`` is false.
+        Labels 0..n-1 in raster order, -1 where a pixel is not usable.
 
     References
     ----------
     P. F. Felzenszwalb and D. P. Huttenlocher, "Efficient graph-based image segmentation",
     International Journal of Computer Vision 59(2), 167-181, 2004.
     """
-    c, h, w = stack.shape
-    if not use.any():
-        return _empty((h, w))
+    h, w, _ = arr.shape
+    c = idx.shape[0]
     params = list(sigmoids) if sigmoids is not None else [None] * c
-    smoothed = _smooth(stack, use, sigma)
     is_sig, ln_a, neg_om, cs, czs, lcs = _sigmoid_arrays(params)
     wts = np.asarray(weights, dtype=np.float32)
     out = np.empty((4, h, w), dtype=np.float32)
-    _fh.edge_weights(smoothed, wts, is_sig, ln_a, neg_om, cs, czs, lcs, use, out)
+    use = _fh.graph_weights(
+        np.ascontiguousarray(arr), idx, valid, _BIG, _gaussian_taps(sigma), wts,
+        is_sig, ln_a, neg_om, cs, czs, lcs, out,
+    )  # fmt: skip
     edges = _fh.sorted_edges(out)
     return _fh.fh_segment(edges, use, float(k), int(min_size))
 
@@ -606,9 +619,6 @@ def segment(
         idx = _select_index(names, [config.watershed_channel])
     else:
         idx = _select_index(names, list(config.channels))
-    sel, use = _usable(stack, idx, mask)
-    if not use.any():
-        return _empty((h, w))
     weights = list(config.weights)
     if method == "graph":
         sigmoids: list[SigmoidParams | None]
@@ -620,14 +630,18 @@ def segment(
         else:
             sigmoids = [None] * len(config.channels)
         return _segment_graph(
-            sel,
-            use,
+            stack,
+            idx,
+            mask,
             weights=weights,
             k=config.k,
             sigma=config.sigma,
             min_size=config.min_size,
             sigmoids=sigmoids,
         )
+    sel, use = _usable(stack, idx, mask)
+    if not use.any():
+        return _empty((h, w))
     if method == "kmeans":
         return _segment_kmeans(
             sel,

@@ -198,6 +198,48 @@ def test_edge_weights_match_float64_formulas(mode):
             assert np.all(out[d, :, -1] == -1)
 
 
+@pytest.mark.parametrize(
+    ("shape", "sigma", "mode"),
+    [((40, 53), 0.5, "sigmoid"), ((40, 53), 1.0, "absolute"), ((40, 53), 0.0, "sigmoid"),
+     ((3, 2), 0.8, "absolute"), ((1, 7), 0.5, "sigmoid"), ((9, 1), 1.2, "absolute")],
+)  # fmt: skip
+def test_fused_weights_equal_the_separate_stages(shape, sigma, mode):
+    # graph_weights = prepare_stack + mask-normalised smoothing (cv2) + edge_weights, streamed
+    from cans.imaging import _regions
+    from cans.imaging.segmentation import _BIG, _gaussian_taps, _sigmoid_arrays, _smooth
+
+    rng = np.random.default_rng(7)
+    h, w = shape
+    arr = rng.uniform(0, 255, (h, w, 8)).astype(np.float32)  # colour-like
+    arr[..., :3] = rng.uniform(-2, 2, (h, w, 3))  # X Y Z-like, metres
+    arr[..., 2] += 3.0
+    arr[rng.random((h, w)) < 0.05, 4] = np.nan
+    arr[rng.random((h, w)) < 0.03, 1] = np.inf
+    arr[rng.random((h, w)) < 0.03, 7] = np.nan  # an unused channel: no effect
+    valid = rng.random((h, w)) > 0.1
+    idx = np.array([2, 0, 1, 4, 5, 3], dtype=np.int64)
+    wts = np.array([1.0, 0.5, 2.0, 1.0, 0.0, 0.3], np.float32)
+    if mode == "sigmoid":
+        params = [solve_sigmoid(0.12, 0.4, 0.5)] * 3 + [solve_sigmoid(30, 150, 180)] * 3
+    else:
+        params = [None] * 6
+    sel, use_ref = _regions.prepare_stack(arr, idx, valid, _BIG)
+    ref = np.empty((4, h, w), np.float32)
+    fhk.edge_weights(_smooth(sel, use_ref, sigma), wts, *_sigmoid_arrays(params), use_ref, ref)
+    got = np.empty((4, h, w), np.float32)
+    use = fhk.graph_weights(
+        arr, idx, valid, _BIG, _gaussian_taps(sigma), wts, *_sigmoid_arrays(params), got
+    )
+    np.testing.assert_array_equal(use, use_ref)
+    np.testing.assert_array_equal(got < 0, ref < 0)
+    # float32 rounding of the smoothed channels (another summation order than cv2's), which
+    # differences of large channel values carry into small weights
+    scale = 1.0 if mode == "sigmoid" else float(np.sum(wts * np.nanmax(np.abs(sel), axis=(1, 2))))
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-6 * scale + 1e-6)
+    if sigma == 0:
+        np.testing.assert_array_equal(got, ref)  # no smoothing: bit for bit
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_fh_kernel_equals_brute_force_reference(seed):
     rng = np.random.default_rng(seed)
