@@ -112,6 +112,42 @@ def _state_residual(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+_MOTION_CODES = {"cv": 0, "gyro": 1, "odometry": 2}
+_EYE4 = np.eye(4)
+_ZERO3 = np.zeros(3)
+
+
+@njit(cache=True)
+def _fx_kernel(
+    s: np.ndarray,
+    code: int,
+    T_inc: np.ndarray,
+    w_in: np.ndarray,
+    R_ref: np.ndarray,
+    new_ref: np.ndarray,
+    odo_rate: np.ndarray,
+    dt: float,
+) -> np.ndarray:
+    """The process model of one sigma point (see :meth:`PoseUKF._fx`): ``code`` 2 odometry
+    (``T_inc`` the increment, ``odo_rate`` its rotation vector), 1 gyro (rate ``w_in``),
+    0 constant velocity and rate; the attitude error is taken about ``new_ref``."""
+    out = s.copy()
+    R_s = _exp(s[6:9]) @ R_ref
+    if code == 2:
+        dp = R_s @ np.ascontiguousarray(T_inc[:3, 3])
+        out[0:3] = s[0:3] + dp
+        out[3:6] = dp / dt
+        out[9:12] = odo_rate / dt
+        R_new = R_s @ np.ascontiguousarray(T_inc[:3, :3])
+    else:
+        w = w_in.copy() if code == 1 else s[9:12].copy()
+        out[0:3] = s[0:3] + s[3:6] * dt
+        out[9:12] = w
+        R_new = R_s @ _exp(w * dt)
+    out[6:9] = _log(R_new @ new_ref.T)
+    return out
+
+
 def state_add(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
     """``x ⊞ dx``: add a tangent vector to a state, composing the attitude (``exp(dθ)·exp(θ)``).
 
@@ -128,29 +164,39 @@ def state_residual(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _sigma_subtract(x: np.ndarray, u: np.ndarray) -> np.ndarray:
     # filterpy builds sigma points as subtract(x, -U[k]) and subtract(x, U[k]); making this
     # x ⊞ (−u) gives exactly x ⊞ U[k] and x ⊞ (−U[k]).
-    return state_add(x, -u)
+    return _state_add(x, -u)  # x: filterpy's float64 state, u: a row of its Cholesky factor
 
 
 def rotation_mean(rotvecs: np.ndarray, weights: np.ndarray, iterations: int = 5) -> np.ndarray:
     """Weighted mean of rotations given as rotation vectors (n, 3); weights may be negative.
 
     Gauss–Newton on SO(3): start at the first rotation, average the residual rotation vectors,
-    step, repeat.
+    step, repeat (compiled).
     """
-    mean = Rotation.from_rotvec(rotvecs[0])
-    rots = Rotation.from_rotvec(rotvecs)
+    r = check_array(rotvecs, "rotvecs", shape=(None, 3), finite=True)
+    w = check_array(weights, "weights", shape=(len(r),), finite=True)
+    if len(r) == 0:
+        raise InputError("rotvecs: expected at least one rotation, got none")
+    return _rotation_mean(np.ascontiguousarray(r), np.ascontiguousarray(w), int(iterations))
+
+
+@njit(cache=True)
+def _rotation_mean(rotvecs: np.ndarray, weights: np.ndarray, iterations: int) -> np.ndarray:
+    mean = _exp(rotvecs[0].copy())
+    n = rotvecs.shape[0]
     for _ in range(iterations):
-        r = (rots * mean.inv()).as_rotvec()
-        step = weights @ r
-        mean = Rotation.from_rotvec(step) * mean
-        if np.linalg.norm(step) < 1e-12:
+        step = np.zeros(3)
+        for i in range(n):
+            step += weights[i] * _log(_exp(rotvecs[i].copy()) @ mean.T)
+        mean = _exp(step) @ mean
+        if np.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) < 1e-12:
             break
-    return mean.as_rotvec()
+    return _log(mean)
 
 
 def _x_mean(sigmas: np.ndarray, Wm: np.ndarray) -> np.ndarray:
     x = Wm @ sigmas
-    x[_TH] = rotation_mean(sigmas[:, _TH], Wm)
+    x[_TH] = _rotation_mean(np.ascontiguousarray(sigmas[:, _TH]), Wm, 5)
     return x
 
 
@@ -236,25 +282,17 @@ class PoseUKF:
         self.stamp_s = float(stamp_s)
         self._new_ref = self.R_ref
         self._motion: tuple[str, np.ndarray | None] = ("cv", None)
+        self._odo_rate = np.zeros(3)
 
     # -- process model ---------------------------------------------------------------------
     def _fx(self, s: np.ndarray, dt: float) -> np.ndarray:
         kind, u = self._motion
-        out = s.copy()
-        R_s = _exp(s[_TH]) @ self._R_ref_m
-        if kind == "odometry":
-            dp_world = R_s @ u[:3, 3]
-            out[_P] = s[_P] + dp_world
-            out[_V] = dp_world / dt
-            out[_W] = self._odo_rate / dt
-            R_new = R_s @ u[:3, :3]
-        else:
-            w = u if kind == "gyro" else s[_W]
-            out[_P] = s[_P] + s[_V] * dt
-            out[_W] = w
-            R_new = R_s @ _exp(w * dt)
-        out[_TH] = _log(R_new @ self._new_ref_m.T)
-        return out
+        code = _MOTION_CODES[kind]
+        T_inc = u if kind == "odometry" else _EYE4
+        w_in = u if kind == "gyro" else _ZERO3
+        return _fx_kernel(
+            s, code, T_inc, w_in, self._R_ref_m, self._new_ref_m, self._odo_rate, float(dt)
+        )
 
     def _Q(self, dt: float) -> np.ndarray:
         c = self.config
