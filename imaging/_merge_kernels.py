@@ -5,13 +5,20 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["contact_keys", "raster_relabel", "segment_colour_stats"]
+__all__ = ["contact_keys", "pair_components", "raster_relabel", "segment_colour_stats"]
 
 
-@njit(cache=True)
+_OPTS = {"cache": True, "nogil": True, "boundscheck": False}
+
+
+@njit(**_OPTS)
 def segment_colour_stats(lab, img, n):
     """Per label 0..n-1: mean (r, g) chromaticity over pixels with R+G+B > 0, mean level
-    (R+G+B)/3 over all its pixels."""
+    (R+G+B)/3 over all its pixels.
+
+    Sums are accumulated along runs of equal labels in a row and added to the label's totals
+    when the run ends (labels come in long runs, so this avoids a memory update per pixel).
+    """
     h, w = lab.shape
     cnt = np.zeros(n)
     n_has = np.zeros(n)
@@ -19,20 +26,39 @@ def segment_colour_stats(lab, img, n):
     cg = np.zeros(n)
     lev = np.zeros(n)
     for i in range(h):
-        for j in range(w):
-            a = lab[i, j]
+        cur = -1
+        rc = 0.0
+        rh = 0.0
+        rr = 0.0
+        rg = 0.0
+        rl = 0.0
+        for j in range(w + 1):
+            a = lab[i, j] if j < w else -1
+            if a != cur:
+                if cur >= 0:
+                    cnt[cur] += rc
+                    n_has[cur] += rh
+                    cr[cur] += rr
+                    cg[cur] += rg
+                    lev[cur] += rl
+                cur = a
+                rc = 0.0
+                rh = 0.0
+                rr = 0.0
+                rg = 0.0
+                rl = 0.0
             if a < 0:
                 continue
             r = np.float32(img[i, j, 0])
             g = np.float32(img[i, j, 1])
             b = np.float32(img[i, j, 2])
             s = r + g + b
-            cnt[a] += 1.0
-            lev[a] += s / np.float32(3.0)
+            rc += 1.0
+            rl += s / np.float32(3.0)
             if s > 0:
-                n_has[a] += 1.0
-                cr[a] += r / s
-                cg[a] += g / s
+                rh += 1.0
+                rr += r / s
+                rg += g / s
     chroma = np.zeros((n, 2))
     level = np.zeros(n)
     for a in range(n):
@@ -43,7 +69,35 @@ def segment_colour_stats(lab, img, n):
     return chroma, level
 
 
-@njit(cache=True)
+@njit(**_OPTS)
+def pair_components(pa, pb, accept, n):
+    """Connected components of the graph on labels 0..n-1 with the accepted pairs as edges:
+    int64 (n,) component ids (union-find with path halving, roots = smallest label)."""
+    par = np.arange(n)
+    for t in range(pa.shape[0]):
+        if not accept[t]:
+            continue
+        a = pa[t]
+        while par[a] != a:
+            par[a] = par[par[a]]
+            a = par[a]
+        b = pb[t]
+        while par[b] != b:
+            par[b] = par[par[b]]
+            b = par[b]
+        if a < b:
+            par[b] = a
+        elif b < a:
+            par[a] = b
+    for x in range(n):
+        r = x
+        while par[r] != r:
+            r = par[r]
+        par[x] = r
+    return par
+
+
+@njit(**_OPTS)
 def contact_keys(lab, z, n, max_step):
     """``lo * n + hi`` of every horizontally or vertically adjacent pixel pair of two different
     labels whose depths are valid and differ by less than ``max_step``."""
@@ -61,19 +115,31 @@ def contact_keys(lab, z, n, max_step):
             if j + 1 < w:
                 b = lab[i, j + 1]
                 zb = z[i, j + 1]
-                if b >= 0 and b != a and zb > 0 and np.isfinite(zb) and abs(za - zb) < max_step:
-                    out[k] = min(a, b) * n + max(a, b)
+                if (
+                    b >= 0
+                    and b != a
+                    and zb > 0
+                    and np.isfinite(zb)
+                    and abs(np.float64(za) - np.float64(zb)) < max_step
+                ):
+                    out[k] = np.int64(min(a, b)) * n + max(a, b)
                     k += 1
             if i + 1 < h:
                 b = lab[i + 1, j]
                 zb = z[i + 1, j]
-                if b >= 0 and b != a and zb > 0 and np.isfinite(zb) and abs(za - zb) < max_step:
-                    out[k] = min(a, b) * n + max(a, b)
+                if (
+                    b >= 0
+                    and b != a
+                    and zb > 0
+                    and np.isfinite(zb)
+                    and abs(np.float64(za) - np.float64(zb)) < max_step
+                ):
+                    out[k] = np.int64(min(a, b)) * n + max(a, b)
                     k += 1
     return out[:k]
 
 
-@njit(cache=True)
+@njit(**_OPTS)
 def raster_relabel(comp, lab):
     """int32 labels of the components ``comp[lab]`` numbered in raster order of first
     appearance; -1 where ``lab`` < 0."""

@@ -28,7 +28,12 @@ from __future__ import annotations
 import numpy as np
 
 from cans.config.errors import InputError
-from cans.imaging._merge_kernels import contact_keys, raster_relabel, segment_colour_stats
+from cans.imaging._merge_kernels import (
+    contact_keys,
+    pair_components,
+    raster_relabel,
+    segment_colour_stats,
+)
 
 __all__ = ["merge_by_chromaticity"]
 
@@ -44,7 +49,11 @@ def _check(labels, rgb, depth_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     z = np.asarray(depth_m)
     if z.dtype.kind != "f" or z.shape != (h, w):
         raise InputError(f"depth_m: expected float ({h}, {w}) metres, got {z.dtype} {z.shape}")
-    return np.ascontiguousarray(lab, dtype=np.int64), img, z
+    if lab.dtype not in (np.int32, np.int64):
+        lab = lab.astype(np.int64)
+    if z.dtype not in (np.float32, np.float64):
+        z = z.astype(np.float64)
+    return np.ascontiguousarray(lab), np.ascontiguousarray(img), np.ascontiguousarray(z)
 
 
 def _relabel(comp: np.ndarray, lab: np.ndarray) -> np.ndarray:
@@ -108,9 +117,8 @@ def merge_by_chromaticity(
     if not ok.any():
         return np.full(lab.shape, -1, dtype=np.int32)
     n = int(lab.max()) + 1
-    chroma, level = segment_colour_stats(lab, np.ascontiguousarray(img), n)
-    zf = np.ascontiguousarray(z, dtype=np.float64)
-    keys = contact_keys(lab, zf, n, float(max_depth_step_m))
+    chroma, level = segment_colour_stats(lab, img, n)
+    keys = contact_keys(lab, z, n, float(max_depth_step_m))
     pair_keys, contacts = np.unique(keys, return_counts=True)
     pa, pb = pair_keys // n, pair_keys % n
     d = np.hypot(chroma[pa, 0] - chroma[pb, 0], chroma[pa, 1] - chroma[pb, 1])
@@ -122,9 +130,4 @@ def merge_by_chromaticity(
     )
     if not accept.any():
         return _relabel(np.arange(n), lab)
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    g = coo_matrix((np.ones(int(accept.sum())), (pa[accept], pb[accept])), shape=(n, n))
-    _, comp = connected_components(g, directed=False)
-    return _relabel(comp, lab)
+    return _relabel(pair_components(pa, pb, accept, n), lab)
