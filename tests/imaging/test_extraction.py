@@ -367,4 +367,7 @@ def test_count_nearby_invalid_equals_brute_force_window_maximum(radius):
                 if win.max() >= 0:
                     want[r, c] = win.max()
         np.testing.assert_array_equal(_count_nearby_invalid(labels, valid, radius), want)
+        np.testing.assert_array_equal(
+            _count_nearby_invalid(labels.astype(np.int64), valid, radius), want
+        )
     assert _count_nearby_invalid(labels, valid, 0) is labels
