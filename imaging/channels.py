@@ -198,19 +198,27 @@ def _rays(fx: float, fy: float, cx: float, cy: float, width: int, height: int) -
 
 @lru_cache(maxsize=16)
 def _grid(fx: float, fy: float, cx: float, cy: float, width: int, height: int, n: int) -> tuple:
-    """The decimated grid of block size ``n`` (cached): rays through the block centres,
-    float32 (wd,) and (hd,), and the maps pixel → block, uint64 (H,) and (W,) (``hd`` / ``wd``,
-    the zero padding row / column, for the pixels outside every whole block)."""
+    """The decimated grid of block size ``n`` (cached; read-only arrays).
+
+    Returns the rays through the block centres, float32 (wd,) and (hd,); the maps pixel →
+    block, uint64 (H,) and (W,) (unsigned: numba then emits no negative-index wraparound in the
+    gathers), clamped to the last block; and whether a row / column lies in a whole block, bool
+    (H,) and (W,) (False for the last ``H mod n`` rows and ``W mod n`` columns).
+    """
     hd, wd = height // n, width // n
     c0 = (n - 1) / 2.0
     xd = ((np.arange(wd, dtype=np.float64) * n + c0 - cx) / fx).astype(np.float32)
     yd = ((np.arange(hd, dtype=np.float64) * n + c0 - cy) / fy).astype(np.float32)
-    # Unsigned: numba then emits no negative-index wraparound for the gathers.
-    rowmap = np.minimum(np.arange(height, dtype=np.uint64) // np.uint64(n), np.uint64(hd))
-    colmap = np.minimum(np.arange(width, dtype=np.uint64) // np.uint64(n), np.uint64(wd))
-    for a in (xd, yd, rowmap, colmap):
+    rows = np.arange(height) // n
+    cols = np.arange(width) // n
+    rowmap = np.minimum(rows, max(hd - 1, 0)).astype(np.uint64)
+    colmap = np.minimum(cols, max(wd - 1, 0)).astype(np.uint64)
+    rowin = rows < hd
+    colin = cols < wd
+    out = (xd, yd, rowmap, colmap, rowin, colin)
+    for a in out:
         a.flags.writeable = False
-    return xd, yd, rowmap, colmap
+    return out
 
 
 def _normalised_coords(intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
@@ -287,7 +295,7 @@ def _gis_grid(
     intr: Intrinsics,
     names: list[str],
     cfg: ChannelConfig,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, tuple]:
     """GIS metrics of the terrain h = −Z over (X, Y) on the decimated grid, with limits applied.
 
     With decimation n, each whole n×n block becomes one point: its mean depth (a block with an
@@ -295,19 +303,19 @@ def _gis_grid(
     mask-normalised Gaussian of ``gis_smoothing_px`` (only valid points contribute; invalid stay
     invalid). Depth edges are tested on the unsmoothed block depths, the limit scaled by n.
 
-    Returns ``values`` float32 (G, hd + 1, wd + 1) (0 where invalid, limits applied), ``valid``
-    bool of the same shape (the last row and column, for pixels outside every whole block, are
-    0 / False) and the pixel → block maps (H,) and (W,).
+    Returns ``values`` float32 (G, hd, wd) (0 where invalid, limits applied), ``valid`` bool of
+    the same shape and the grid maps of :func:`_grid` (rowmap, colmap, rowin, colin).
     """
     n = cfg.gis_decimation
     H, W = depth.shape
     hd, wd = H // n, W // n
-    _, _, rowmap, colmap = _grid(intr.fx, intr.fy, intr.cx, intr.cy, W, H, n)
-    vals = np.zeros((len(names), hd + 1, wd + 1), dtype=np.float32)
-    oks = np.zeros((len(names), hd + 1, wd + 1), dtype=np.bool_)
+    xd, yd, *maps = _grid(intr.fx, intr.fy, intr.cx, intr.cy, W, H, n)
     if hd == 0 or wd == 0:
-        return vals, oks, rowmap, colmap
-    xd, yd, _, _ = _grid(intr.fx, intr.fy, intr.cx, intr.cy, W, H, n)
+        # No whole block: every GIS pixel is invalid (rowin or colin is all False).
+        shape = (len(names), 1, 1)
+        return np.zeros(shape, dtype=np.float32), np.zeros(shape, dtype=np.bool_), tuple(maps)
+    vals = np.zeros((len(names), hd, wd), dtype=np.float32)
+    oks = np.zeros((len(names), hd, wd), dtype=np.bool_)
     dd = np.empty((hd, wd), dtype=np.float32)
     vd = np.empty((hd, wd), dtype=np.bool_)
     blur = np.empty((hd, wd, 2), dtype=np.float32)
@@ -323,23 +331,18 @@ def _gis_grid(
     tol = np.empty((hd, wd), dtype=np.float32)
     _k.terrain(blur, vd, dd, xd, yd, np.float32(cfg.gis_max_depth_step * n), x, y, h, tol)
     # The edge test reads the unsmoothed block depth: |(−a) − (−b)| = |a − b|, so dd itself.
-    res = _compute_metrics(x, y, h, vd, dd, tol, cfg.gis_step_px, names)
+    _compute_metrics(x, y, h, vd, dd, tol, cfg.gis_step_px, names, out=(vals, oks))
     for g, name in enumerate(names):
-        v, ok = res[name]
         lim = cfg.limits.get(name)
         if lim is not None:
-            _k.apply_limits(v, ok, lim.lo, lim.hi, lim.noise)
-        vals[g, :hd, :wd] = v
-        oks[g, :hd, :wd] = ok
-    return vals, oks, rowmap, colmap
+            _k.apply_limits(vals[g], oks[g], lim.lo, lim.hi, lim.noise)
+    return vals, oks, tuple(maps)
 
 
-def _upsampled_mask(
-    okd: np.ndarray, dvalid: np.ndarray, rowmap: np.ndarray, colmap: np.ndarray
-) -> Callable[[], np.ndarray]:
+def _upsampled_mask(okd: np.ndarray, dvalid: np.ndarray, maps: tuple) -> Callable[[], np.ndarray]:
     def build() -> np.ndarray:
         out = np.empty(dvalid.shape, dtype=np.bool_)
-        _k.upsample_mask(okd, dvalid, rowmap, colmap, out)
+        _k.upsample_mask(okd, dvalid, *maps, out)
         return out
 
     return build
@@ -420,13 +423,17 @@ def compute_channels(
         depth = np.zeros((H, W), dtype=np.float32)
         dvalid = np.zeros((H, W), dtype=np.bool_)
     if gis:
-        gvals, goks, rowmap, colmap = _gis_grid(depth, dvalid, intr, gis, cfg)
+        gvals, goks, maps = _gis_grid(depth, dvalid, intr, gis, cfg)
         for g, n in enumerate(gis):
-            masks[want.index(n)] = _upsampled_mask(goks[g], dvalid, rowmap, colmap)
+            masks[want.index(n)] = _upsampled_mask(goks[g], dvalid, maps)
     else:
         gvals = np.zeros((0, 1, 1), dtype=np.float32)
-        rowmap = np.zeros(H, dtype=np.uint64)
-        colmap = np.zeros(W, dtype=np.uint64)
+        maps = (
+            np.zeros(H, dtype=np.uint64),
+            np.zeros(W, dtype=np.uint64),
+            np.zeros(H, dtype=np.bool_),
+            np.zeros(W, dtype=np.bool_),
+        )
     if need_rgb:
         rgb = np.ascontiguousarray(rgb)
         luv = rgb
@@ -436,7 +443,10 @@ def compute_channels(
         rgb = luv = np.zeros((1, 1, 3), dtype=np.uint8)
     xn, yn = _rays(intr.fx, intr.fy, intr.cx, intr.cy, W, H)
     data = np.empty((H, W, len(want)), dtype=np.float32)
-    _k.fill_stack(data, pos, depth, dvalid, rgb, luv, xn, yn, gvals, rowmap, colmap)
+    if len(gis) == 4 and want == _BASE_SOURCES + tuple(gis):
+        _k.fill_stack_canonical(data, depth, dvalid, rgb, luv, xn, yn, gvals, *maps)
+    else:
+        _k.fill_stack(data, pos, depth, dvalid, rgb, luv, xn, yn, gvals, *maps)
 
     # Limits of the GIS channels were applied on their grid; the others apply here (in place).
     for n, lim in cfg.limits.items():

@@ -293,47 +293,63 @@ def _compute_metrics(
     tol: np.ndarray,
     step: int,
     names: Sequence[str],
+    out: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """:func:`gis_metrics` on prepared input, for callers that built it themselves.
 
     No validation: ``x, y, h, edge_field`` C-contiguous float32 or float64 (H, W) of one dtype,
     finite wherever ``valid`` (bool (H, W)) is True; ``tol`` float32 (H, W) > 0 at valid pixels
     (the depth-edge limit per pixel of offset); ``step`` >= 1; ``names`` known, distinct GIS
-    metric names. Only the derivatives the named metrics need are computed.
+    metric names. Only the derivatives the named metrics need are computed. ``out``: zeroed
+    C-contiguous float32 and bool (len(names), H, W) planes to write the metrics into, in the
+    order of ``names`` (default: new ones).
     """
     curv = [n for n in names if n in CURVATURE_METRICS]
     azim = [n for n in names if n in AZIMUTH_METRICS]
-    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    if out is None:
+        out = (
+            np.zeros((len(names),) + h.shape, dtype=np.float32),
+            np.zeros((len(names),) + h.shape, dtype=np.bool_),
+        )
+    vals, oks = out
+    at = {n: g for g, n in enumerate(names)}
     p, q, r, s, t, hok, ux, uy, sok, dok = _k.terrain_derivatives(
         x, y, h, valid, edge_field, tol, step, bool(curv), bool(azim)
     )
-    if "surface_roughness" in names:
-        rough = np.zeros(h.shape, dtype=np.float32)
-        rough_ok = np.zeros(h.shape, dtype=np.bool_)
-        _k.roughness(x, y, h, sok, step, rough, rough_ok)
-        out["surface_roughness"] = (rough, rough_ok)
+    if "surface_roughness" in at:
+        g = at["surface_roughness"]
+        _k.roughness(x, y, h, sok, step, vals[g], oks[g])
     if curv:
         codes = np.array([CURVATURE_METRICS.index(n) for n in curv], dtype=np.int64)
-        vals, vok = _k.curvatures(p, q, r, s, t, hok, codes)
+        cv, cok = _k.curvatures(p, q, r, s, t, hok, codes)
         for c, n in enumerate(curv):
-            out[n] = (vals[c], vok[c])
+            vals[at[n]] = cv[c]
+            oks[at[n]] = cok[c]
     if azim:
-        div, div_ok, conv, conv_ok, hom, hom_ok = _k.azimuth_indices(
+        dummy_v = np.zeros((1, 1), dtype=np.float32)
+        dummy_ok = np.zeros((1, 1), dtype=np.bool_)
+
+        def plane(name: str) -> tuple[np.ndarray, np.ndarray]:
+            return (vals[at[name]], oks[at[name]]) if name in at else (dummy_v, dummy_ok)
+
+        div, div_ok = plane("slope_azimuth_divergence")
+        conv, conv_ok = plane("slope_azimuth_convergence")
+        hom, hom_ok = plane("slope_azimuth_homogeneity")
+        _k.azimuth(
             x,
             y,
             ux,
             uy,
             dok,
             step,
-            "slope_azimuth_divergence" in azim,
-            "slope_azimuth_convergence" in azim,
-            "slope_azimuth_homogeneity" in azim,
+            "slope_azimuth_divergence" in at,
+            "slope_azimuth_convergence" in at,
+            "slope_azimuth_homogeneity" in at,
+            div,
+            div_ok,
+            conv,
+            conv_ok,
+            hom,
+            hom_ok,
         )
-        found = {
-            "slope_azimuth_divergence": (div, div_ok),
-            "slope_azimuth_convergence": (conv, conv_ok),
-            "slope_azimuth_homogeneity": (hom, hom_ok),
-        }
-        for n in azim:
-            out[n] = found[n]
-    return {n: out[n] for n in names}
+    return {n: (vals[g], oks[g]) for g, n in enumerate(names)}
