@@ -127,20 +127,20 @@ def label_stats(labels, valid, points, chans, n):
 
 
 @njit(**_JIT)
-def segment_deviations(labels, valid, points, chans, slot, count, pmean, cmean, fit_row, fstarts):
+def segment_deviations(labels, valid, points, chans, slot, pmean, cmean, starts):
     """Second pass over the label map, for the labels with ``slot[label] >= 0``.
 
     Returns the point covariance (k, 3, 3) and the channel standard deviations (k, C) about the
-    given means (population normalisation by ``count``), and ``members``: for the labels with
-    ``fit_row[label] >= 0``, their valid pixel indices in raster order, label ``l`` at
-    ``members[fstarts[fit_row[l]]:fstarts[fit_row[l] + 1]]`` (a counting sort).
+    given means (population normalisation by the valid-pixel counts ``starts[s + 1] -
+    starts[s]``), and ``packed`` (starts[-1], 3): the valid points of slot ``s`` at rows
+    ``starts[s]:starts[s + 1]`` in raster order (a counting sort; values copied exactly).
     """
     k = pmean.shape[0]
     nc = chans.shape[1]
     cov = np.zeros((k, 3, 3))
     cstd = np.zeros((k, nc))
-    members = np.empty(fstarts[-1], np.int64)
-    pos = fstarts[:-1].copy()
+    packed = np.empty((starts[-1], 3), points.dtype)
+    pos = starts[:-1].copy()
     h, w = labels.shape
     for r in range(h):
         base = r * w
@@ -150,8 +150,7 @@ def segment_deviations(labels, valid, points, chans, slot, count, pmean, cmean, 
             e = _run_end(labels, r, c, w)
             s = slot[lab] if lab >= 0 else -1
             if s >= 0:
-                f = fit_row[lab]
-                p = pos[f] if f >= 0 else 0
+                p = pos[s]
                 m0 = pmean[s, 0]
                 m1 = pmean[s, 1]
                 m2 = pmean[s, 2]
@@ -165,9 +164,16 @@ def segment_deviations(labels, valid, points, chans, slot, count, pmean, cmean, 
                     if not valid[r, cc]:
                         continue
                     i = base + cc
-                    d0 = points[i, 0] - m0
-                    d1 = points[i, 1] - m1
-                    d2 = points[i, 2] - m2
+                    x = points[i, 0]
+                    y = points[i, 1]
+                    z = points[i, 2]
+                    packed[p, 0] = x
+                    packed[p, 1] = y
+                    packed[p, 2] = z
+                    p += 1
+                    d0 = x - m0
+                    d1 = y - m1
+                    d2 = z - m2
                     c00 += d0 * d0
                     c01 += d0 * d1
                     c02 += d0 * d2
@@ -177,20 +183,16 @@ def segment_deviations(labels, valid, points, chans, slot, count, pmean, cmean, 
                     for q in range(nc):
                         g = chans[i, q] - cmean[s, q]
                         cstd[s, q] += g * g
-                    if f >= 0:
-                        members[p] = i
-                        p += 1
                 cov[s, 0, 0] = c00
                 cov[s, 0, 1] = c01
                 cov[s, 0, 2] = c02
                 cov[s, 1, 1] = c11
                 cov[s, 1, 2] = c12
                 cov[s, 2, 2] = c22
-                if f >= 0:
-                    pos[f] = p
+                pos[s] = p
             c = e
     for s in range(k):
-        m = count[s]
+        m = starts[s + 1] - starts[s]
         if m == 0:
             continue
         for u in range(3):
@@ -199,67 +201,54 @@ def segment_deviations(labels, valid, points, chans, slot, count, pmean, cmean, 
                 cov[s, v, u] = cov[s, u, v]
         for q in range(nc):
             cstd[s, q] = np.sqrt(cstd[s, q] / m)
-    return cov, cstd, members
+    return cov, cstd, packed
 
 
 @njit(**_JIT)
-def projected_extents(labels, valid, points, slot, mean, vecs):
-    """Min and max (k, 3) of the valid points of the labels with ``slot[label] >= 0``, projected
-    on the axes ``vecs[s]`` (columns) about ``mean[s]``; runs of equal labels along a row keep
-    the extremes in registers."""
+def projected_extents(packed, starts, mean, vecs):
+    """Min and max (k, 3) of the points ``packed[starts[s]:starts[s + 1]]`` of segment ``s``
+    projected on the axes ``vecs[s]`` (columns) about ``mean[s]``."""
     k = mean.shape[0]
     lo = np.full((k, 3), np.inf)
     hi = np.full((k, 3), -np.inf)
-    h, w = labels.shape
-    for r in range(h):
-        base = r * w
-        c = 0
-        while c < w:
-            lab = labels[r, c]
-            e = _run_end(labels, r, c, w)
-            s = slot[lab] if lab >= 0 else -1
-            if s >= 0:
-                m0 = mean[s, 0]
-                m1 = mean[s, 1]
-                m2 = mean[s, 2]
-                v00 = vecs[s, 0, 0]
-                v10 = vecs[s, 1, 0]
-                v20 = vecs[s, 2, 0]
-                v01 = vecs[s, 0, 1]
-                v11 = vecs[s, 1, 1]
-                v21 = vecs[s, 2, 1]
-                v02 = vecs[s, 0, 2]
-                v12 = vecs[s, 1, 2]
-                v22 = vecs[s, 2, 2]
-                l0 = lo[s, 0]
-                l1 = lo[s, 1]
-                l2 = lo[s, 2]
-                h0 = hi[s, 0]
-                h1 = hi[s, 1]
-                h2 = hi[s, 2]
-                for cc in range(c, e):
-                    if not valid[r, cc]:
-                        continue
-                    i = base + cc
-                    d0 = points[i, 0] - m0
-                    d1 = points[i, 1] - m1
-                    d2 = points[i, 2] - m2
-                    p = d0 * v00 + d1 * v10 + d2 * v20
-                    l0 = min(l0, p)
-                    h0 = max(h0, p)
-                    p = d0 * v01 + d1 * v11 + d2 * v21
-                    l1 = min(l1, p)
-                    h1 = max(h1, p)
-                    p = d0 * v02 + d1 * v12 + d2 * v22
-                    l2 = min(l2, p)
-                    h2 = max(h2, p)
-                lo[s, 0] = l0
-                lo[s, 1] = l1
-                lo[s, 2] = l2
-                hi[s, 0] = h0
-                hi[s, 1] = h1
-                hi[s, 2] = h2
-            c = e
+    for s in range(k):
+        m0 = mean[s, 0]
+        m1 = mean[s, 1]
+        m2 = mean[s, 2]
+        v00 = vecs[s, 0, 0]
+        v10 = vecs[s, 1, 0]
+        v20 = vecs[s, 2, 0]
+        v01 = vecs[s, 0, 1]
+        v11 = vecs[s, 1, 1]
+        v21 = vecs[s, 2, 1]
+        v02 = vecs[s, 0, 2]
+        v12 = vecs[s, 1, 2]
+        v22 = vecs[s, 2, 2]
+        l0 = np.inf
+        l1 = np.inf
+        l2 = np.inf
+        h0 = -np.inf
+        h1 = -np.inf
+        h2 = -np.inf
+        for i in range(starts[s], starts[s + 1]):
+            d0 = packed[i, 0] - m0
+            d1 = packed[i, 1] - m1
+            d2 = packed[i, 2] - m2
+            p = d0 * v00 + d1 * v10 + d2 * v20
+            l0 = min(l0, p)
+            h0 = max(h0, p)
+            p = d0 * v01 + d1 * v11 + d2 * v21
+            l1 = min(l1, p)
+            h1 = max(h1, p)
+            p = d0 * v02 + d1 * v12 + d2 * v22
+            l2 = min(l2, p)
+            h2 = max(h2, p)
+        lo[s, 0] = l0
+        lo[s, 1] = l1
+        lo[s, 2] = l2
+        hi[s, 0] = h0
+        hi[s, 1] = h1
+        hi[s, 2] = h2
     return lo, hi
 
 
@@ -540,12 +529,12 @@ def ellipsoid_fit(pts, fraction, R2):
 
 
 @njit(**_JIT)
-def fit_ellipsoids(points, members, starts, max_fit_points, fraction, alpha, R2):
+def fit_ellipsoids(packed, starts, max_fit_points, fraction, alpha, R2):
     """Ellipsoids of many segments in one call.
 
-    Segment ``j`` owns the pixels ``members[starts[j]:starts[j + 1]]`` of the flat (H * W, 3)
-    ``points``; segments with more than ``max_fit_points`` of them are fitted to every
-    ``ceil(n / max_fit_points)``-th (a regular subsample in raster order).
+    Segment ``j`` owns the points ``packed[starts[j]:starts[j + 1]]`` (in raster order);
+    segments with more than ``max_fit_points`` of them are fitted to every
+    ``ceil(n / max_fit_points)``-th (a regular subsample).
 
     Returns centroids (k, 3), semi-axes (k, 3) descending (``alpha`` × the RMS extents) and
     right-handed frames (k, 3, 3) with those axes as columns; a degenerate segment (all points
@@ -573,9 +562,8 @@ def fit_ellipsoids(points, members, starts, max_fit_points, fraction, alpha, R2)
             step = int(math.ceil(n / max_fit_points))
         m = 0
         for t in range(a, a + n, step):
-            i = members[t]
             for q in range(3):
-                pts[m, q] = points[i, q]
+                pts[m, q] = packed[t, q]
             m += 1
         c, frame, rms, ok = _fit_one(pts, m, fraction, R2, buf, d2, d, code, qcode)
         for q in range(3):

@@ -269,26 +269,17 @@ def fit_prism(
 
 
 def _fit_prisms_batched(
-    lab: np.ndarray,
-    val: np.ndarray,
-    p_flat: np.ndarray,
-    n_labels: int,
-    labels: np.ndarray,
-    mean: np.ndarray,
-    cov: np.ndarray,
+    packed: np.ndarray, starts: np.ndarray, mean: np.ndarray, cov: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Oriented boxes of many segments at once: principal axes, exact min/max extents.
 
-    Segment ``labels[i]`` (of ``n_labels``) owns the valid pixels of that label in ``lab`` and
-    ``val`` and has point mean ``mean[i]`` and covariance ``cov[i]``; ``p_flat`` (H * W, 3) are
-    the points. Returns centres (n, 3), half extents (n, 3) descending and right-handed frames
-    (n, 3, 3) with the box axes as columns.
+    Segment ``i`` owns the points ``packed[starts[i]:starts[i + 1]]`` and has point mean
+    ``mean[i]`` and covariance ``cov[i]``. Returns centres (n, 3), half extents (n, 3)
+    descending and right-handed frames (n, 3, 3) with the box axes as columns.
     """
     _, vecs = np.linalg.eigh(cov)  # (n, 3, 3), columns by ascending eigenvalue
     vecs = np.ascontiguousarray(vecs)
-    slot = np.full(n_labels, -1, np.int64)
-    slot[labels] = np.arange(len(labels))
-    lo, hi = projected_extents(lab, val, p_flat, slot, mean, vecs)
+    lo, hi = projected_extents(packed, np.ascontiguousarray(starts), mean, vecs)
     centre = mean + np.einsum("ijk,ik->ij", vecs, (lo + hi) / 2)
     half = (hi - lo) / 2
     order = np.argsort(-half, axis=1, kind="stable")
@@ -435,13 +426,14 @@ def extract_features(
 
     Notes
     -----
-    The work is a fixed number of compiled passes, whatever the number of segments: one over the
-    label map for every label's pixel counts and point and channel sums; the predicates P1–P5 on
-    those arrays; a second pass for the covariances and channel spreads of the segments kept and
-    a counting sort of the pixels of the labels of interest (raster order within a label); every
-    ellipsoid in one call (:func:`fit_ellipsoid`'s method and subsample, on those pixels); one
-    pass for the prisms' extents. Sums run in raster order in float64, so every figure equals
-    the per-segment computation over that segment's pixels.
+    The work is a fixed number of compiled calls, whatever the number of segments: one pass over
+    the label map for every label's pixel counts and point and channel sums; the predicates
+    P1–P5 on those arrays; a second pass for the covariances and channel spreads of the segments
+    kept, which also packs their valid points by segment (a counting sort, raster order within a
+    segment); every ellipsoid in one call (:func:`fit_ellipsoid`'s method and subsample) and
+    every prism's extents in another, on the packed points. Sums run in raster order in float64,
+    so every figure equals the per-segment computation over that segment's pixels in raster
+    order.
     """
     pcfg = predicates or PredicateConfig()
     ecfg = extraction or ExtractionConfig()
@@ -477,28 +469,23 @@ def extract_features(
         return []
     slot = np.full(n, -1, np.int64)
     slot[rows] = np.arange(len(rows))
-    fit_row = np.full(n, -1, np.int64)
-    fit_row[ell] = np.arange(len(ell))
-    fstarts = np.zeros(len(ell) + 1, np.int64)
-    np.cumsum(n_members[ell], out=fstarts[1:])
+    starts = np.zeros(len(rows) + 1, np.int64)
+    np.cumsum(n_members[rows], out=starts[1:])
     count = n_members[rows]
     mean = stats.centroid_m[rows]
     cmean = np.ascontiguousarray(cmean_all[rows])
     if not np.isfinite(mean).all():
         bad = int(rows[np.flatnonzero(~np.isfinite(mean).all(axis=1))[0]])
         raise InputError(f"points_m: expected finite points at valid pixels, segment {bad} has not")
-    cov, cstd, members = segment_deviations(
-        lab, val, p_flat, c_flat, slot, count, mean, cmean, fit_row, fstarts
-    )
+    cov, cstd, packed = segment_deviations(lab, val, p_flat, c_flat, slot, mean, cmean, starts)
     ne = len(ell)
     centres = np.empty((len(rows), 3))
     axes = np.empty((len(rows), 3))
     frames = np.empty((len(rows), 3, 3))
     if ne:
         centres[:ne], axes[:ne], frames[:ne] = fit_ellipsoids(
-            p_flat,
-            members,
-            fstarts,
+            packed,
+            starts[: ne + 1],
             int(ecfg.max_fit_points),
             float(ecfg.point_exclusion),
             float(ecfg.alpha),
@@ -506,7 +493,7 @@ def extract_features(
         )
     if len(patch):
         centres[ne:], axes[ne:], frames[ne:] = _fit_prisms_batched(
-            lab, val, p_flat, n, patch, mean[ne:], cov[ne:]
+            packed, starts[ne:], mean[ne:], cov[ne:]
         )
     keep = np.ones(len(rows), bool)
     keep[:ne] = _passes_post_predicates(axes[:ne], pcfg)
