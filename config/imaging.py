@@ -181,6 +181,11 @@ class SegmentationConfig(Section):
     sigma: float = Field(0.5, ge=0, le=10, description="Gaussian pre-smoothing sigma, pixels")
     k: float = Field(1.0, gt=0, description="Felzenszwalb threshold constant k")
     min_size: int = Field(50, ge=1, description="Smallest region kept, pixels")
+    edge_order: Literal["quantised", "exact"] = Field(
+        "quantised",
+        description="graph: order of the edges; 'exact' sorts by the float32 weight, 'quantised' "
+        "(faster) by a 17-bit logarithmic key, equal keys within 1.2e-4 of the weight",
+    )
     kmeans_clusters: int = Field(50, ge=2, le=1000, description="k-means seed points")
     kmeans_attempts: int = Field(10, ge=1, le=100, description="k-means repetitions")
     watershed_channel: ChannelName = Field(  # type: ignore[valid-type]

@@ -30,6 +30,8 @@ __all__ = [
     "edge_weights",
     "fh_segment",
     "graph_weights",
+    "quantised_keys_scale",
+    "sorted_edges_quantised",
     "sorted_edges",
     "unpack_edges",
 ]
@@ -193,6 +195,23 @@ def _prepare_row(arr, bits, idx, valid, big, i, use, prow, r):  # pragma: no cov
             prow[c, r + jj] = prow[c, r + _reflect(jj, w)]
 
 
+#: Quantised sort keys: the float32 bit pattern of ``w * scale + 2**-13`` shifted right by 10
+#: (8 exponent bits, 13 mantissa bits), minus that of 2**-13, covers [0, 8) in 17 bits.
+_Q_SHIFT = 10
+_Q_BITS = 17
+_Q_BUCKETS = 1 << _Q_BITS
+_Q_BASE = int32(114 << 13)
+_Q_OFFSET = float32(2.0**-13)
+
+
+@njit(cache=True, nogil=True, boundscheck=False, error_model="numpy")
+def _qkey(v, scale):  # pragma: no cover - compiled
+    # no fast-math: the counting and the scattering pass must compute the same key bit for bit
+    x = np.float32(v * scale + _Q_OFFSET)
+    k = (np.int32(np.uint32(x.view(np.uint32))) >> int32(_Q_SHIFT)) - _Q_BASE
+    return min(max(k, int32(0)), int32(_Q_BUCKETS - 1))
+
+
 @njit(**_OPTS_EXACT)
 def graph_weights(
     arr, idx, valid, big, taps, wts, sigmoid, ln_a, neg_om, cs, czs, lcs, out
@@ -209,7 +228,8 @@ def graph_weights(
     produced into a ring of 2r + 1 horizontally smoothed rows and two smoothed rows, which stay
     in cache; the weights of row i are computed as soon as the smoothed rows i and i + 1 exist
     (parameters and the -1 convention as in :func:`edge_weights`) into ``out`` (4, H, W).
-    Returns the usable mask (H, W). ``arr`` must be C-contiguous.
+    Returns ``(use, n, wmax)``: the usable mask (H, W), the number of usable edges and their
+    largest weight (0 if none). ``arr`` must be C-contiguous.
     """
     h, w, _ = arr.shape
     nc = idx.shape[0]
@@ -224,6 +244,8 @@ def graph_weights(
     buf_f = buf_i.view(np.float32)
     bits = arr.view(np.uint32)
     tiny = float32(1e-12)
+    n_edges = 0
+    wmax = float32(0.0)
     nin = 0
     for i in range(h + 1):
         if i < h:
@@ -298,7 +320,13 @@ def graph_weights(
                 orow[w - 1] = -1.0
             elif dj == -1:
                 orow[0] = -1.0
-    return use
+            ob = o.view(np.uint32)
+            ne_row = 0
+            for t in range(m):
+                ne_row += ob[t] < _FINITE_POS
+                wmax = max(wmax, o[t])
+            n_edges += ne_row
+    return use, n_edges, wmax
 
 
 @njit(**_OPTS)
@@ -385,6 +413,54 @@ def sorted_edges(weights):  # pragma: no cover - compiled
     """
     hist, stats = _radix_histograms(weights)
     return _sort_counted(weights, hist, stats)
+
+
+@njit(**_OPTS)
+def quantised_keys_scale(wmax):  # pragma: no cover - compiled
+    """Scale that maps weights in [0, wmax] into [0, 8) for :func:`_qkey`."""
+    return float32(7.99 / wmax) if wmax > 0 and wmax < np.inf else float32(1.0)
+
+
+@njit(**_OPTS)
+def sorted_edges_quantised(weights, scale):  # pragma: no cover - compiled
+    """Edges with a weight >= 0 packed as in :func:`sorted_edges`, ordered by a 17-bit key.
+
+    The key is the weight quantised on a logarithmic scale: ``x = w * scale + 2**-13`` (``scale``
+    from :func:`quantised_keys_scale` puts the largest weight just below 8) keeps its exponent and
+    the top 13 bits of its mantissa, so keys order like the weights and two weights share a key
+    only when they differ by less than 2**-13 of their value (relative 1.2e-4), or, below
+    ``2**-13 / scale``, by less than ``2**-26 / scale``; weights beyond ``8 / scale`` share the
+    last key. One counting pass and one stable scatter (2**17 buckets) from the weight image:
+    edges with equal keys stay in generation order (direction, then raster order). The exact
+    float weight travels in the packed word. The order equals ``np.argsort(keys, kind="stable")``
+    of the edge list in generation order. NaN, infinite and negative weights are dropped.
+    """
+    _, h, w = weights.shape
+    npx = h * w
+    wf = weights.ravel()
+    bits = wf.view(np.uint32)
+    pos = np.zeros(_Q_BUCKETS, dtype=np.int32)
+    n = 0
+    for t in range(4 * npx):
+        if bits[t] < _FINITE_POS:
+            pos[_qkey(wf[t], scale)] += 1
+            n += 1
+    total = 0
+    for b in range(_Q_BUCKETS):
+        c = pos[b]
+        pos[b] = total
+        total += c
+    out = np.empty(n, dtype=np.uint64)
+    for d in range(4):
+        base = d * npx
+        for p in range(npx):
+            v = bits[base + p]
+            if v < _FINITE_POS:
+                k = _qkey(wf[base + p], scale)
+                dst = pos[k]
+                pos[k] = dst + 1
+                out[dst] = (uint64(v) << uint64(32)) | uint64(4 * p + d)
+    return out
 
 
 @njit(**_OPTS)

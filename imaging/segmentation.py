@@ -202,6 +202,7 @@ def _segment_graph(
     sigma: float,
     min_size: int,
     sigmoids: Sequence[SigmoidParams | None] | None = None,
+    edge_order: str = "quantised",
 ) -> np.ndarray:
     """Felzenszwalb–Huttenlocher segmentation of a checked stack (for :func:`segment`).
 
@@ -225,6 +226,9 @@ def _segment_graph(
     sigmoids : sequence of SigmoidParams or None, optional
         Per channel: eq. 3.19 applied to ``min(|dM|, L)`` (eq. 3.18), or ``None`` for the
         absolute difference ``|dM|`` (eq. 3.17). Default: all absolute.
+    edge_order : {"quantised", "exact"}
+        Edges sorted by a 17-bit logarithmic key of the weight (equal keys within 2**-13 of the
+        weight keep their generation order) or exactly by the float32 weight.
 
     Returns
     -------
@@ -242,11 +246,14 @@ def _segment_graph(
     is_sig, ln_a, neg_om, cs, czs, lcs = _sigmoid_arrays(params)
     wts = np.asarray(weights, dtype=np.float32)
     out = np.empty((4, h, w), dtype=np.float32)
-    use = _fh.graph_weights(
+    use, _, wmax = _fh.graph_weights(
         np.ascontiguousarray(arr), idx, valid, _BIG, _gaussian_taps(sigma), wts,
         is_sig, ln_a, neg_om, cs, czs, lcs, out,
     )  # fmt: skip
-    edges = _fh.sorted_edges(out)
+    if edge_order == "exact":
+        edges = _fh.sorted_edges(out)
+    else:
+        edges = _fh.sorted_edges_quantised(out, _fh.quantised_keys_scale(np.float32(wmax)))
     return _fh.fh_segment(edges, use, float(k), int(min_size))
 
 
@@ -638,6 +645,7 @@ def segment(
             sigma=config.sigma,
             min_size=config.min_size,
             sigmoids=sigmoids,
+            edge_order=config.edge_order,
         )
     sel, use = _usable(stack, idx, mask)
     if not use.any():

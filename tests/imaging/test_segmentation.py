@@ -84,9 +84,16 @@ def is_contiguous(labels: np.ndarray) -> bool:
     return bool(np.all(np.diff(first) > 0))
 
 
-def brute_force_fh(weights: dict, npx: int, k: float, min_size: int) -> np.ndarray:
-    """Felzenszwalb-Huttenlocher straight from the paper with plain lists (no tricks)."""
-    edges = sorted(weights.items(), key=lambda kv: kv[1])  # stable: insertion order on ties
+def brute_force_fh(
+    weights: dict, npx: int, k: float, min_size: int, presorted: bool = False
+) -> np.ndarray:
+    """Felzenszwalb-Huttenlocher straight from the paper with plain lists (no tricks).
+
+    Edges are taken by increasing weight (stable: insertion order on ties), or in insertion
+    order with ``presorted``. Int(C) is the largest weight merged into C."""
+    edges = list(weights.items())
+    if not presorted:
+        edges.sort(key=lambda kv: kv[1])
     comp = list(range(npx))
     internal = {i: 0.0 for i in range(npx)}
     members = {i: [i] for i in range(npx)}
@@ -100,8 +107,7 @@ def brute_force_fh(weights: dict, npx: int, k: float, min_size: int) -> np.ndarr
             for m in members[b]:
                 comp[m] = a
             members[a] += members.pop(b)
-            internal[a] = wt
-            internal.pop(b)
+            internal[a] = max(wt, internal[a], internal.pop(b))
     for (p, q), _ in edges:
         a, b = comp[p], comp[q]
         if a != b and (len(members[a]) < min_size or len(members[b]) < min_size):
@@ -160,6 +166,50 @@ def test_sorted_edges_is_a_stable_sort():
     sk, si = fhk.unpack_edges(fhk.sorted_edges(weights))
     np.testing.assert_array_equal(sk, keys[order])
     np.testing.assert_array_equal(si, ids[order])
+
+
+def quantised_key_reference(w: np.ndarray, scale: float) -> np.ndarray:
+    """The documented 17-bit key in numpy: float32 bits of w * scale + 2**-13, >> 10, - 2**-13's."""
+    x = (w.astype(np.float32) * np.float32(scale) + np.float32(2.0**-13)).astype(np.float32)
+    base = np.float32(2.0**-13).view(np.uint32) >> 10
+    return np.clip((x.view(np.uint32) >> 10).astype(np.int64) - int(base), 0, 2**17 - 1)
+
+
+def test_quantised_sort_is_a_stable_sort_of_the_keys():
+    rng = np.random.default_rng(5)
+    h, w = 31, 29
+    weights = (rng.random((4, h, w)) ** 3 * 2.5).astype(np.float32)  # many small weights
+    weights[rng.random((4, h, w)) < 0.2] = 0.5  # exact ties
+    weights[rng.random((4, h, w)) < 0.1] = 0.0
+    weights[rng.random((4, h, w)) < 0.1] = -1.0  # dropped
+    weights[2, 3, 4] = np.inf
+    weights[3, 5, 6] = np.nan
+    weights[0, 1, 1] = 1e30  # beyond the scale: the last key
+    keys, ids, vals = [], [], []
+    for d in range(4):
+        for i in range(h):
+            for j in range(w):
+                v = weights[d, i, j]
+                if v >= 0 and np.isfinite(v):
+                    vals.append(v)
+                    ids.append(4 * (i * w + j) + d)
+    vals = np.array(vals, np.float32)
+    ids = np.array(ids, np.int32)
+    scale = float(fhk.quantised_keys_scale(np.float32(2.5)))
+    assert scale == pytest.approx(7.99 / 2.5, rel=1e-6)
+    keys = quantised_key_reference(vals, scale)
+    order = np.argsort(keys, kind="stable")
+    sk, si = fhk.unpack_edges(fhk.sorted_edges_quantised(weights, np.float32(scale)))
+    np.testing.assert_array_equal(si, ids[order])
+    np.testing.assert_array_equal(sk, vals[order])  # the exact weights travel with the ids
+    # keys order like the weights and only merge weights within 2**-13 of each other
+    srt = np.sort(vals[vals < 2.5])
+    ks = quantised_key_reference(srt, scale)
+    assert np.all(np.diff(ks) >= 0)
+    same = np.diff(ks) == 0
+    gap = np.diff(srt)[same]
+    assert np.all(gap <= np.maximum(srt[1:][same] * 2.0**-13, 2.0**-26 / scale))
+    assert same.any() and not same.all()
 
 
 @pytest.mark.parametrize("mode", ["absolute", "sigmoid"])
@@ -227,10 +277,12 @@ def test_fused_weights_equal_the_separate_stages(shape, sigma, mode):
     ref = np.empty((4, h, w), np.float32)
     fhk.edge_weights(_smooth(sel, use_ref, sigma), wts, *_sigmoid_arrays(params), use_ref, ref)
     got = np.empty((4, h, w), np.float32)
-    use = fhk.graph_weights(
+    use, n_edges, wmax = fhk.graph_weights(
         arr, idx, valid, _BIG, _gaussian_taps(sigma), wts, *_sigmoid_arrays(params), got
     )
     np.testing.assert_array_equal(use, use_ref)
+    assert n_edges == int(np.sum(ref >= 0))
+    assert wmax == (got.max() if n_edges else 0.0)
     np.testing.assert_array_equal(got < 0, ref < 0)
     # float32 rounding of the smoothed channels (another summation order than cv2's), which
     # differences of large channel values carry into small weights
@@ -240,14 +292,23 @@ def test_fused_weights_equal_the_separate_stages(shape, sigma, mode):
         np.testing.assert_array_equal(got, ref)  # no smoothing: bit for bit
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_fh_kernel_equals_brute_force_reference(seed):
+@pytest.mark.parametrize(
+    ("seed", "order"),
+    [(0, "exact"), (1, "exact"), (2, "exact"), (0, "quantised"), (1, "quantised")],
+)
+def test_fh_kernel_equals_brute_force_reference(seed, order):
     rng = np.random.default_rng(seed)
     h, w = 9, 11
     vals = rng.integers(0, 6, (h, w)).astype(np.float32) * 3.0
     valid = rng.random((h, w)) > 0.15
     cfg = SegmentationConfig(
-        channels=["R"], weights=[1.0], difference="absolute", k=4.0, sigma=0.0, min_size=4
+        channels=["R"],
+        weights=[1.0],
+        difference="absolute",
+        k=4.0,
+        sigma=0.0,
+        min_size=4,
+        edge_order=order,
     )
     got = segment(vals[..., None], valid, cfg)
     weights = {}  # insertion order = the kernel's generation order: direction, then raster
@@ -260,6 +321,47 @@ def test_fh_kernel_equals_brute_force_reference(seed):
     ref = brute_force_fh(weights, h * w, 4.0, 4).reshape(h, w)
     assert np.all(got[~valid] == -1)
     assert ari(got[valid], ref[valid]) == 1.0
+
+
+@pytest.mark.parametrize("order", ["exact", "quantised"])
+def test_fh_on_float_weights_equals_brute_force_in_the_same_order(order):
+    # sigmoid weights of a noisy scene (almost no ties): the kernels' sort + union-find against
+    # np.argsort (stable) of the documented keys + the plain reference FH above
+    from cans.imaging.segmentation import _BIG, _gaussian_taps, _sigmoid_arrays
+
+    ch, _ = scene(3, noise=8.0)
+    ch = np.ascontiguousarray(ch[40:70, 30:75])
+    h, w = ch.shape[:2]
+    valid = np.random.default_rng(3).random((h, w)) > 0.05
+    params = [solve_sigmoid(0.12, 0.4, 0.5)] * 3 + [solve_sigmoid(30, 150, 180)] * 3
+    out = np.empty((4, h, w), np.float32)
+    use, _, wmax = fhk.graph_weights(
+        ch, np.arange(6), valid, _BIG, _gaussian_taps(0.5), np.ones(6, np.float32),
+        *_sigmoid_arrays(params), out,
+    )  # fmt: skip
+    vals, pairs = [], []
+    for d, (di, dj) in enumerate(fhk.DIRS):
+        for i in range(h):
+            for j in range(w):
+                if out[d, i, j] >= 0:
+                    vals.append(out[d, i, j])
+                    pairs.append((i * w + j, (i + di) * w + j + dj))
+    vals = np.array(vals, np.float32)
+    if order == "exact":
+        perm = np.argsort(vals, kind="stable")
+        edges = fhk.sorted_edges(out)
+    else:
+        scale = fhk.quantised_keys_scale(np.float32(wmax))
+        perm = np.argsort(quantised_key_reference(vals, scale), kind="stable")
+        edges = fhk.sorted_edges_quantised(out, scale)
+        assert np.any(np.diff(vals[perm]) < 0)  # the quantised order really differs here
+    k, min_size = 0.3, 6
+    got = fhk.fh_segment(edges, use, k, min_size)
+    ordered = {pairs[t]: float(vals[t]) for t in perm}
+    ref = brute_force_fh(ordered, h * w, k, min_size, presorted=True).reshape(h, w)
+    assert np.all(got[~use] == -1)
+    assert ari(got[use], ref[use]) == 1.0
+    assert 3 < got.max() < h * w // 4  # a real segmentation, not all-one or all-singletons
 
 
 # ----------------------------------------------------------------------------------------------
