@@ -16,9 +16,15 @@ something on a loaded machine:
   process sends a bounded open-loop load (``--load-qps`` for ``--load-s`` seconds); p50 and
   p99. ``zenoh`` is the bare handler (its capacity), ``zenoh_query_agent`` the
   :class:`~cans.agents.query.QueryAgent` whose rate limit refuses the excess at once (a refused
-  probe still counts as a round trip, and is counted as ``refused``).
+  probe still counts as a round trip, and is counted as ``refused``). ``zenoh_raw`` is the
+  floor in the same run: a bare Zenoh queryable returning fixed bytes of the reply's size and a
+  bare ``session.get`` with the encoded query, no codec and no search. The load process shares
+  the machine's cores with the server and the probe: its CPU use (``loader_cpu``, cores) and the
+  server's (``server_cpu``) over the load phase are reported with each variant, and so is the
+  server's CPU time per idle query (``server_cpu_us``, from ``/proc``).
 
-Run ``cans bench bus [--json]``. Peers are ``python -m cans.agents.bench_bus ROLE ...``.
+Run ``cans bench bus [--json] [--only query] [--load-qps Q] [--load-s S]``. Peers are
+``python -m cans.agents.bench_bus ROLE ...``.
 """
 
 from __future__ import annotations
@@ -144,6 +150,16 @@ def _pct(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q)) if values else float("nan")
 
 
+def _cpu_s(pid: int) -> float:
+    """User plus system CPU time of process ``pid`` so far, seconds (NaN without ``/proc``)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+
+
 def _wait_matching(entity: Any, timeout: float = 10.0) -> bool:
     ev = threading.Event()
     listener = entity.declare_matching_listener(lambda st: st.matching and ev.set())
@@ -200,9 +216,9 @@ def _peer_tcp_echo(port: int) -> None:
                     _send(conn, data)
 
 
-def _peer_zenoh_query(endpoint: str, n: int, agent: bool = False) -> None:
+def _peer_zenoh_query(endpoint: str, n: int, agent: bool = False, max_qps: float = 0.0) -> None:
     """A queryable over a store of ``n`` features: the bare handler, or the QueryAgent (with
-    its rate limit, ``launch.agents.query.max_queries_per_s``)."""
+    its rate limit, ``launch.agents.query.max_queries_per_s``, or ``max_qps`` when > 0)."""
     from cans.agents.bus import Topic, ZenohBus
     from cans.agents.query import answer_query
     from cans.config.bus import BusConfig
@@ -220,10 +236,41 @@ def _peer_zenoh_query(endpoint: str, n: int, agent: bool = False) -> None:
             from cans.agents.query import QueryAgent
             from cans.config import CansConfig
 
-            qa = QueryAgent(bus, RunContext(config=CansConfig(), store=store))
+            cfg = CansConfig()
+            extras = {}
+            if max_qps > 0:
+                extras["agent_spec"] = cfg.launch.agents["query"].model_copy(
+                    update={"max_queries_per_s": max_qps}
+                )
+            qa = QueryAgent(bus, RunContext(config=cfg, store=store, extras=extras))
             qa.setup()
         else:
             bus.declare_queryable(Topic.QUERY, handler)
+        print("ready", flush=True)
+        sys.stdin.readline()
+
+
+def _raw_reply_bytes(n: int) -> bytes:
+    """The encoded answer to :func:`_query` ``(0)`` over the benchmark store of ``n`` features."""
+    from cans.agents import messages
+    from cans.agents.query import answer_query
+
+    return messages.encode(answer_query(_store(n), _query(0)))
+
+
+def _peer_zenoh_raw_query(endpoint: str, n: int) -> None:
+    """A bare Zenoh queryable answering every query with the same bytes (no codec, no search)."""
+    import zenoh
+
+    data = _raw_reply_bytes(n)
+    key = "cans/r0/kvdb/query"
+    with zenoh.open(_zconf([], [endpoint], mode="client")) as s:
+
+        def on(query: Any) -> None:
+            with query:
+                query.reply(key, data)
+
+        s.declare_queryable(key, on)
         print("ready", flush=True)
         sys.stdin.readline()
 
@@ -323,7 +370,8 @@ def _peer_tcp_load(port: int, qps: float, seconds: float) -> None:
 _ROLES = {
     "zenoh-echo": lambda a: _peer_zenoh_echo(a[0], a[1], a[2] == "1"),
     "tcp-echo": lambda a: _peer_tcp_echo(int(a[0])),
-    "zenoh-query": lambda a: _peer_zenoh_query(a[0], int(a[1]), a[2] == "1"),
+    "zenoh-query": lambda a: _peer_zenoh_query(a[0], int(a[1]), a[2] == "1", float(a[3])),
+    "zenoh-raw-query": lambda a: _peer_zenoh_raw_query(a[0], int(a[1])),
     "tcp-query": lambda a: _peer_tcp_query(int(a[0]), int(a[1])),
     "zenoh-load": lambda a: _peer_zenoh_load(a[0], float(a[1]), float(a[2])),
     "tcp-load": lambda a: _peer_tcp_load(int(a[0]), float(a[1]), float(a[2])),
@@ -495,24 +543,52 @@ def _tcp_throughput(msg: Any, n: int) -> dict[str, float]:
 
 
 def _zenoh_queries(
-    n: int, store_n: int, load_qps: float, load_s: float, *, agent: bool = False
+    n: int, store_n: int, load_qps: float, load_s: float, *, server: str = "bus", max_qps: float = 0
 ) -> dict[str, Any]:
+    """Query round trips over Zenoh. ``server``: ``raw`` (fixed bytes, bare ``session.get``),
+    ``bus`` (the bare handler behind :class:`ZenohBus`) or ``agent`` (the QueryAgent)."""
+    import zenoh
+
+    from cans.agents import messages
     from cans.agents.bus import Topic, ZenohBus
     from cans.config.bus import BusConfig
 
     ep = f"tcp/127.0.0.1:{_free_port()}"
     out: dict[str, Any] = {}
     with ZenohBus(BusConfig(mode="router", listen=[ep])) as bus:
-        server = _Peer("zenoh-query", ep, store_n, int(agent))
+        if server == "raw":
+            peer = _Peer("zenoh-raw-query", ep, store_n)
+        else:
+            peer = _Peer("zenoh-query", ep, store_n, int(server == "agent"), max_qps)
         refused = [0]
+        failures = [0]
         try:
             if not bus.wait_for_queryable(Topic.QUERY, 10):
                 raise TimeoutError("no queryable")
             queries = [_query(i) for i in range(17)]
+            raw_payloads = [messages.encode(q) for q in queries]
+            session = bus.session
+            key = "cans/r0/kvdb/query"
+            none, every = zenoh.ConsolidationMode.NONE, zenoh.QueryTarget.ALL
 
-            failures = [0]
+            def measure_raw(count: int) -> list[float]:
+                rtts = []
+                for i in range(count):
+                    t0 = time.perf_counter()
+                    got = list(
+                        session.get(
+                            key, payload=raw_payloads[i % 17], timeout=2.0, consolidation=none,
+                            target=every,
+                        )
+                    )  # fmt: skip
+                    dt = time.perf_counter() - t0
+                    if len(got) == 1 and got[0].ok is not None:
+                        rtts.append(dt)
+                    else:
+                        failures[0] += 1
+                return rtts
 
-            def measure(count: int) -> list[float]:
+            def measure_bus(count: int) -> list[float]:
                 rtts = []
                 for i in range(count):
                     t0 = time.perf_counter()
@@ -526,27 +602,42 @@ def _zenoh_queries(
                         failures[0] += 1
                 return rtts
 
-            _idle_and_load(out, measure, n, _Peer("zenoh-load", ep, load_qps, load_s), load_s)
+            measure = measure_raw if server == "raw" else measure_bus
+            loader = _Peer("zenoh-load", ep, load_qps, load_s)
+            _idle_and_load(out, measure, n, loader, load_s, peer.proc.pid)
             out["load_info"]["probe_timeouts"] = failures[0]
             out["load_info"]["probe_refused"] = refused[0]
         finally:
-            server.close()
+            peer.close()
     return out
 
 
-def _idle_and_load(out: dict[str, Any], measure, n: int, loader: _Peer, load_s: float) -> None:
-    """The query protocol of both transports: warm up, ``n`` idle round trips, then round
-    trips while ``loader`` floods the server; fills ``idle``, ``load`` and ``load_info``."""
+def _idle_and_load(
+    out: dict[str, Any], measure, n: int, loader: _Peer, load_s: float, server_pid: int
+) -> None:
+    """The query protocol of every variant: warm up, ``n`` idle round trips, then round trips
+    while ``loader`` floods the server; fills ``idle``, ``load`` and ``load_info`` (with the CPU
+    the server and the loader used, in cores, and the server's CPU time per idle query)."""
     measure(20)
+    s0, c0 = _cpu_s(server_pid), time.process_time()
     out["idle"] = measure(n)
+    out["server_cpu_us"] = 1e6 * (_cpu_s(server_pid) - s0) / n
+    out["client_cpu_us"] = 1e6 * (time.process_time() - c0) / n
     try:
         loader.go()
-        t_end = time.monotonic() + load_s * 0.9
+        t0 = time.monotonic()
+        s0, l0 = _cpu_s(server_pid), _cpu_s(loader.proc.pid)
+        t_end = t0 + load_s * 0.9
         loaded: list[float] = []
         while time.monotonic() < t_end:
             loaded += measure(10)
+        dt = time.monotonic() - t0
+        server_cpu = (_cpu_s(server_pid) - s0) / dt
+        loader_cpu = (_cpu_s(loader.proc.pid) - l0) / dt
         out["load"] = loaded
         out["load_info"] = json.loads(loader.result())
+        out["load_info"]["server_cpu"] = server_cpu
+        out["load_info"]["loader_cpu"] = loader_cpu
     finally:
         loader.close()
 
@@ -571,7 +662,8 @@ def _tcp_queries(n: int, store_n: int, load_qps: float, load_s: float) -> dict[s
                     rtts.append(time.perf_counter() - t0)
                 return rtts
 
-            _idle_and_load(out, measure, n, _Peer("tcp-load", port, load_qps, load_s), load_s)
+            loader = _Peer("tcp-load", port, load_qps, load_s)
+            _idle_and_load(out, measure, n, loader, load_s, server.proc.pid)
             out["load_info"]["probe_timeouts"] = 0
             out["load_info"]["probe_refused"] = 0
     finally:
@@ -585,6 +677,10 @@ def _tcp_queries(n: int, store_n: int, load_qps: float, load_s: float) -> dict[s
 # --------------------------------------------------------------------------------------------
 
 
+#: The parts of the benchmark, for ``--only``.
+PARTS = ("frames", "features", "query")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``cans bench bus``."""
     parser.add_argument("--frames", type=int, default=60, help="RGB-D round trips per variant")
@@ -595,6 +691,95 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--store-size", type=int, default=2000, help="features in the store")
     parser.add_argument("--load-qps", type=float, default=2000.0, help="load, queries/s")
     parser.add_argument("--load-s", type=float, default=3.0, help="load duration, s")
+    parser.add_argument(
+        "--agent-max-qps",
+        type=float,
+        default=0.0,
+        help="rate limit of the query agent, queries/s (default: the manifest's "
+        "launch.agents.query.max_queries_per_s)",
+    )
+    parser.add_argument(
+        "--only",
+        action="append",
+        choices=PARTS,
+        help="run only this part (repeatable): frames, features or query",
+    )
+
+
+def _frame_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
+    from cans.agents import messages
+
+    frame = _frame_msg()
+    res["frame_bytes"] = len(messages.encode(frame))
+    hop = {
+        "zenoh_shm": _zenoh_pingpong(frame, args.frames, shm=True, router=False),
+        "zenoh_no_shm": _zenoh_pingpong(frame, args.frames, shm=False, router=False),
+        "zenoh_shm_router": _zenoh_pingpong(frame, args.frames, shm=True, router=True),
+        "tcp_msgpack": _tcp_pingpong(frame, args.frames),
+    }
+    h = res["frame_hop_ms"] = {
+        k: {"p50": 500 * _pct(v, 50), "p99": 500 * _pct(v, 99)} for k, v in hop.items()
+    }
+    res["ratios"].update(
+        {
+            "frame_hop_zenoh_shm_over_tcp": h["zenoh_shm"]["p50"] / h["tcp_msgpack"]["p50"],
+            "frame_hop_zenoh_no_shm_over_tcp": h["zenoh_no_shm"]["p50"] / h["tcp_msgpack"]["p50"],
+            "frame_hop_router_over_direct": h["zenoh_shm_router"]["p50"] / h["zenoh_shm"]["p50"],
+        }
+    )
+
+
+def _features_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
+    from cans.agents import messages
+
+    fm = _features_msg()
+    res["feature_msg_bytes"] = len(messages.encode(fm))
+    f = res["features"] = {
+        "zenoh": _zenoh_throughput(fm, args.feature_msgs),
+        "tcp_msgpack": _tcp_throughput(fm, args.feature_msgs),
+    }
+    res["ratios"]["features_zenoh_over_tcp"] = (
+        f["zenoh"]["msgs_per_s"] / f["tcp_msgpack"]["msgs_per_s"]
+    )
+
+
+def _query_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
+    common = (args.queries, args.store_size, args.load_qps, args.load_s)
+    runs = {
+        "zenoh_raw": _zenoh_queries(*common, server="raw"),
+        "zenoh": _zenoh_queries(*common, server="bus"),
+        "zenoh_query_agent": _zenoh_queries(*common, server="agent", max_qps=args.agent_max_qps),
+        "tcp_msgpack": _tcp_queries(*common),
+    }
+    res["query_reply_bytes"] = len(_raw_reply_bytes(args.store_size))
+    q = res["query_us"] = {
+        name: {
+            "idle_p50": 1e6 * _pct(r["idle"], 50),
+            "idle_p99": 1e6 * _pct(r["idle"], 99),
+            "load_p50": 1e6 * _pct(r["load"], 50),
+            "load_p99": 1e6 * _pct(r["load"], 99),
+            "server_cpu_us": r["server_cpu_us"],
+            "client_cpu_us": r["client_cpu_us"],
+            "load": r["load_info"],
+            "n_load_samples": len(r["load"]),
+        }
+        for name, r in runs.items()
+    }
+    res["ratios"].update(
+        {
+            "query_idle_p50_agent_over_raw": (
+                q["zenoh_query_agent"]["idle_p50"] / q["zenoh_raw"]["idle_p50"]
+            ),
+            "query_load_p50_agent_over_raw": (
+                q["zenoh_query_agent"]["load_p50"] / q["zenoh_raw"]["load_p50"]
+            ),
+            "query_idle_p50_zenoh_over_tcp": q["zenoh"]["idle_p50"] / q["tcp_msgpack"]["idle_p50"],
+            "query_load_p99_zenoh_over_tcp": q["zenoh"]["load_p99"] / q["tcp_msgpack"]["load_p99"],
+            "query_load_p99_agent_over_tcp": (
+                q["zenoh_query_agent"]["load_p99"] / q["tcp_msgpack"]["load_p99"]
+            ),
+        }
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -606,74 +791,47 @@ def main(args: argparse.Namespace) -> int:
             raise InputError(f"--{name.replace('_', '-')}: expected >= 1")
     if not (args.load_qps > 0 and args.load_s > 0):
         raise InputError("--load-qps and --load-s: expected > 0")
-    frame = _frame_msg()
-    from cans.agents import messages
-
-    frame_bytes = len(messages.encode(frame))
-    res: dict[str, Any] = {"frame_bytes": frame_bytes}
-    hop = {
-        "zenoh_shm": _zenoh_pingpong(frame, args.frames, shm=True, router=False),
-        "zenoh_no_shm": _zenoh_pingpong(frame, args.frames, shm=False, router=False),
-        "zenoh_shm_router": _zenoh_pingpong(frame, args.frames, shm=True, router=True),
-        "tcp_msgpack": _tcp_pingpong(frame, args.frames),
-    }
-    res["frame_hop_ms"] = {
-        k: {"p50": 500 * _pct(v, 50), "p99": 500 * _pct(v, 99)} for k, v in hop.items()
-    }
-    fm = _features_msg()
-    res["feature_msg_bytes"] = len(messages.encode(fm))
-    res["features"] = {
-        "zenoh": _zenoh_throughput(fm, args.feature_msgs),
-        "tcp_msgpack": _tcp_throughput(fm, args.feature_msgs),
-    }
-    zq = _zenoh_queries(args.queries, args.store_size, args.load_qps, args.load_s)
-    za = _zenoh_queries(args.queries, args.store_size, args.load_qps, args.load_s, agent=True)
-    tq = _tcp_queries(args.queries, args.store_size, args.load_qps, args.load_s)
-    res["query_us"] = {
-        name: {
-            "idle_p50": 1e6 * _pct(q["idle"], 50),
-            "idle_p99": 1e6 * _pct(q["idle"], 99),
-            "load_p50": 1e6 * _pct(q["load"], 50),
-            "load_p99": 1e6 * _pct(q["load"], 99),
-            "load": q["load_info"],
-            "n_load_samples": len(q["load"]),
-        }
-        for name, q in (("zenoh", zq), ("zenoh_query_agent", za), ("tcp_msgpack", tq))
-    }
-    h = res["frame_hop_ms"]
-    f = res["features"]
-    q = res["query_us"]
-    res["ratios"] = {
-        "frame_hop_zenoh_shm_over_tcp": h["zenoh_shm"]["p50"] / h["tcp_msgpack"]["p50"],
-        "frame_hop_zenoh_no_shm_over_tcp": h["zenoh_no_shm"]["p50"] / h["tcp_msgpack"]["p50"],
-        "frame_hop_router_over_direct": h["zenoh_shm_router"]["p50"] / h["zenoh_shm"]["p50"],
-        "features_zenoh_over_tcp": f["zenoh"]["msgs_per_s"] / f["tcp_msgpack"]["msgs_per_s"],
-        "query_idle_p50_zenoh_over_tcp": q["zenoh"]["idle_p50"] / q["tcp_msgpack"]["idle_p50"],
-        "query_load_p99_zenoh_over_tcp": q["zenoh"]["load_p99"] / q["tcp_msgpack"]["load_p99"],
-        "query_load_p99_agent_over_tcp": (
-            q["zenoh_query_agent"]["load_p99"] / q["tcp_msgpack"]["load_p99"]
-        ),
-    }
+    if not args.agent_max_qps >= 0:
+        raise InputError(f"--agent-max-qps: expected >= 0, got {args.agent_max_qps}")
+    parts = args.only or list(PARTS)
+    res: dict[str, Any] = {"ratios": {}}
+    if "frames" in parts:
+        _frame_part(args, res)
+    if "features" in parts:
+        _features_part(args, res)
+    if "query" in parts:
+        _query_part(args, res)
     res["cpus"] = os.cpu_count()
     res["loadavg_1min"] = os.getloadavg()[0]
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
-    print(f"RGB-D frame 640x480: {frame_bytes / 1e6:.2f} MB encoded; hop = round trip / 2")
-    for k, v in h.items():
-        print(f"  {k:<18} p50 {v['p50']:8.2f} ms   p99 {v['p99']:8.2f} ms")
-    print(f"FeaturesMsg of 30 features ({res['feature_msg_bytes']} B):")
-    for k, v in f.items():
-        print(f"  {k:<18} {v['msgs_per_s']:10.0f} msg/s ({v['received']}/{v['sent']} delivered)")
-    print(f"Range query on {args.store_size} features (round trip):")
-    for k, v in q.items():
-        ld = v["load"]
+    if "frame_hop_ms" in res:
         print(
-            f"  {k:<17} idle p50 {v['idle_p50']:7.0f} us p99 {v['idle_p99']:7.0f} us | "
-            f"load {ld['qps']:.0f} q/s ({ld['replies']}/{ld['sent']} answered, "
-            f"{ld['probe_timeouts']} probe timeouts, {ld['probe_refused']} refused): "
-            f"p50 {v['load_p50']:7.0f} us p99 {v['load_p99']:7.0f} us"
+            f"RGB-D frame 640x480: {res['frame_bytes'] / 1e6:.2f} MB encoded; hop = round trip / 2"
         )
+        for k, v in res["frame_hop_ms"].items():
+            print(f"  {k:<18} p50 {v['p50']:8.2f} ms   p99 {v['p99']:8.2f} ms")
+    if "features" in res:
+        print(f"FeaturesMsg of 30 features ({res['feature_msg_bytes']} B):")
+        for k, v in res["features"].items():
+            print(
+                f"  {k:<18} {v['msgs_per_s']:10.0f} msg/s ({v['received']}/{v['sent']} delivered)"
+            )
+    if "query_us" in res:
+        print(
+            f"Range query on {args.store_size} features (round trip; reply "
+            f"{res['query_reply_bytes']} B; server CPU per idle query; load CPU in cores):"
+        )
+        for k, v in res["query_us"].items():
+            ld = v["load"]
+            print(
+                f"  {k:<17} idle p50 {v['idle_p50']:6.0f} p99 {v['idle_p99']:6.0f} us "
+                f"(server {v['server_cpu_us']:4.0f} us) | load {ld['qps']:.0f} q/s "
+                f"({ld['replies']}/{ld['sent']} answered, {ld['probe_timeouts']} probe timeouts, "
+                f"{ld['probe_refused']} refused, CPU server {ld['server_cpu']:.2f} loader "
+                f"{ld['loader_cpu']:.2f}): p50 {v['load_p50']:6.0f} p99 {v['load_p99']:6.0f} us"
+            )
     print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in res["ratios"].items()))
     print(f"(load average {res['loadavg_1min']:.1f} on {res['cpus']} CPUs)")
     return 0

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import gc
 import math
+import re
 import sys
 from collections.abc import Iterable
 from typing import Annotated, Any, ClassVar, Literal
@@ -1004,8 +1005,52 @@ class RangeReplyMsg(BaseMessage):
 
     @classmethod
     def failure(cls, error: str) -> RangeReplyMsg:
-        """An error reply."""
-        return cls(error=str(error)[:4096] or "error")
+        """An error reply (its first 4096 characters; ``"error"`` if empty)."""
+        ids, cen, axes, quat, n_obs, values = _EMPTY_ARRAYS
+        text = str(error)[:4096] or "error"
+        return _reply_from_checked(text, ids, [], cen, axes, quat, n_obs, [], values, False)
+
+    @classmethod
+    def from_columns(
+        cls,
+        ids: np.ndarray,
+        kinds: list[str],
+        centroid_m: np.ndarray,
+        axes_m: np.ndarray,
+        quat_xyzw: np.ndarray,
+        n_obs: np.ndarray,
+        metric_names: list[str],
+        values: np.ndarray,
+        *,
+        truncated: bool = False,
+    ) -> RangeReplyMsg:
+        """A reply of ``n`` features, validated by hand when the columns are already in the
+        form the model keeps (much faster than the model for the replies of a query server).
+
+        Columns that are C-contiguous native ``int64`` (``ids``, ``n_obs``) and ``float64``
+        arrays of the field's shape, with ``kinds`` and ``metric_names`` lists, are checked
+        like the model checks them (ids and counts >= 0, known kinds, distinct valid names)
+        and **handed over**: they are made read-only in place, not copied, so the caller must
+        not keep writing to them (or to an array they view). Anything else goes through the
+        model (converted and copied, or refused with the model's ``ValidationError``).
+        """
+        cols = (ids, kinds, centroid_m, axes_m, quat_xyzw, n_obs, metric_names, values)
+        arrays = (ids, centroid_m, axes_m, quat_xyzw, n_obs, values)
+        if all(type(a) is np.ndarray and a.flags.c_contiguous for a in arrays):
+            for a in arrays:
+                a.setflags(write=False)
+            kinds_l = list(kinds) if isinstance(kinds, (list, tuple)) else kinds
+            names_l = (
+                list(metric_names) if isinstance(metric_names, (list, tuple)) else metric_names
+            )
+            reply = _reply_from_columns(
+                None, ids, kinds_l, centroid_m, axes_m, quat_xyzw, n_obs, names_l, values,
+                truncated,
+            )  # fmt: skip
+            if reply is not None:
+                return reply
+        names = "ids kinds centroid_m axes_m quat_xyzw n_obs metric_names values truncated".split()
+        return cls(**dict(zip(names, (*cols, truncated), strict=True)))
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
@@ -1092,6 +1137,276 @@ class HealthMsg(BaseMessage):
 
 
 # --------------------------------------------------------------------------------------------
+# Fast paths of the range query and its reply
+# --------------------------------------------------------------------------------------------
+#
+# A range query and its answer cross the bus on every query round trip, where pydantic's
+# validation costs several times the msgpack work. For these two kinds, :func:`decode` first
+# tries a hand-written check of the decoded map. It accepts only maps that are plainly valid
+# (exact types, the field's own dtype, every field present for a reply) and returns the same
+# message the model would build; on anything else it returns None and the model validates,
+# so a refusal always gets the model's wording. A test checks on valid, random and mutated
+# maps that the fast path never accepts what the model refuses and builds equal messages.
+
+_FEATURE_KINDS = frozenset(("ellipsoid", "prism"))
+_METRIC_RE = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
+_good_names: set[str] = set()  # names that passed MetricName (bounded, see _metric_name_ok)
+
+
+def _metric_name_ok(name: Any) -> bool:
+    """``name`` is a valid :data:`MetricName` (a str of at most 64 characters, the pattern)."""
+    if type(name) is not str:
+        return False
+    if name in _good_names:
+        return True
+    if len(name) > 64 or _METRIC_RE.fullmatch(name) is None:
+        return False
+    if len(_good_names) < 4096:
+        _good_names.add(name)
+    return True
+
+
+def _trusted(cls: type[BaseMessage], fields: dict[str, Any]) -> Any:
+    """An instance of ``cls`` holding ``fields`` (every field, in declaration order), which
+    already satisfy its schema. What ``model_construct`` does, minus its per-field work."""
+    m = cls.__new__(cls)
+    object.__setattr__(m, "__dict__", fields)
+    object.__setattr__(m, "__pydantic_fields_set__", set(fields))
+    object.__setattr__(m, "__pydantic_extra__", None)
+    object.__setattr__(m, "__pydantic_private__", None)
+    return m
+
+
+_QUERY_KEYS = frozenset(("kind", "schema_version", "bounds", "feature_kind", "limit"))
+
+
+def _fast_range_query(obj: dict[str, Any]) -> RangeQueryMsg | None:
+    """The :class:`RangeQueryMsg` of a decoded map (``kind`` and ``schema_version`` checked),
+    or None when the model must decide."""
+    if not _QUERY_KEYS.issuperset(obj):
+        return None
+    bounds = obj["bounds"] if "bounds" in obj else {}
+    if type(bounds) is not dict or len(bounds) > 64:
+        return None
+    for name, pair in bounds.items():
+        if type(pair) is not list or len(pair) != 2 or not _metric_name_ok(name):
+            return None
+        lo, hi = pair
+        tlo, thi = type(lo), type(hi)
+        if tlo is float:
+            if thi is float:
+                if lo > hi:
+                    return None
+            elif hi is not None:
+                return None
+        elif lo is not None or (thi is not float and hi is not None):
+            return None
+    kind = obj.get("feature_kind")
+    if kind is not None and (type(kind) is not str or kind not in _FEATURE_KINDS):
+        return None
+    limit = obj.get("limit", 1000)
+    if type(limit) is not int or not 1 <= limit <= MAX_QUERY_LIMIT:
+        return None
+    return _trusted(
+        RangeQueryMsg,
+        {
+            "schema_version": SCHEMA_VERSION,
+            "kind": "range_query",
+            "bounds": bounds,
+            "feature_kind": kind,
+            "limit": limit,
+        },
+    )
+
+
+_REPLY_KEYS = frozenset(("kind", "schema_version", *RangeReplyMsg.model_fields))
+_I64 = np.dtype("<i8")
+_F64 = np.dtype("<f8")
+
+
+def _fast_array(value: Any, name: str, dt: np.dtype, n: int, k: int | None) -> Any:
+    """The read-only array of a wire map of dtype ``name`` and shape exactly ``(n,)`` (``k``
+    None) or ``(n, k)``, else None."""
+    if type(value) is not dict or len(value) != 3 or value.get("dtype") != name:
+        return None
+    s, data = value.get("shape"), value.get("data")
+    if type(s) is not list or type(data) is not bytes:
+        return None
+    if k is None:
+        if len(s) != 1 or type(s[0]) is not int or s[0] != n or len(data) != n * dt.itemsize:
+            return None
+        return np.frombuffer(data, dtype=dt)
+    if len(s) != 2 or type(s[0]) is not int or type(s[1]) is not int or s[0] != n or s[1] != k:
+        return None
+    if len(data) != n * k * dt.itemsize:
+        return None
+    return np.frombuffer(data, dtype=dt).reshape(n, k)
+
+
+_good_name_lists: set[tuple[str, ...]] = set()  # metric_names that passed (bounded)
+
+
+def _names_ok(names: list[Any]) -> bool:
+    """``names`` are distinct valid metric names."""
+    try:
+        key = tuple(names)
+        if key in _good_name_lists:
+            return True
+    except TypeError:  # an unhashable item
+        return False
+    if not all(map(_metric_name_ok, names)) or len(set(names)) != len(names):
+        return False
+    if len(_good_name_lists) < 1024:
+        _good_name_lists.add(key)
+    return True
+
+
+def _nonneg_i64(a: np.ndarray) -> bool:
+    """Every entry of the C-contiguous native int64 array ``a`` is >= 0."""
+    if not _LITTLE:
+        return not (a < 0).any()
+    # The sign bit of a little-endian int64 is the top bit of its last byte: every 8th byte
+    # must be below 0x80 (one C-level pass over n bytes, cheaper than a numpy reduction).
+    return memoryview(a).cast("B")[7::8].tobytes().isascii()
+
+
+_I64N = np.dtype(np.int64)
+_F64N = np.dtype(np.float64)
+
+
+def _reply_from_columns(
+    error: Any,
+    ids: Any,
+    kinds: Any,
+    cen: Any,
+    axes: Any,
+    quat: Any,
+    n_obs: Any,
+    names: Any,
+    values: Any,
+    truncated: Any,
+    *,
+    arrays_ok: bool = False,
+) -> RangeReplyMsg | None:
+    """The reply holding these values when they satisfy :class:`RangeReplyMsg` as they are
+    (read-only C-contiguous arrays of the field's dtype and shape, exact types), else None.
+    ``arrays_ok``: the arrays are known to be read-only, C-contiguous, of the field's dtype
+    and of the shapes the lengths of ``kinds`` and ``names`` give (:func:`_fast_array`), and
+    ``ids`` and ``n_obs`` to be >= 0."""
+    if error is not None and (type(error) is not str or len(error) > 4096):
+        return None
+    if type(truncated) is not bool or type(kinds) is not list or type(names) is not list:
+        return None
+    n, m = len(kinds), len(names)
+    if m > 256 or (error is not None and (n or truncated)):
+        return None
+    for a, dt, shape in (
+        ()
+        if arrays_ok
+        else (
+            (ids, _I64N, (n,)),
+            (n_obs, _I64N, (n,)),
+            (cen, _F64N, (n, 3)),
+            (axes, _F64N, (n, 3)),
+            (quat, _F64N, (n, 4)),
+            (values, _F64N, (n, m)),
+        )
+    ):
+        if type(a) is not np.ndarray or a.shape != shape or (a.dtype is not dt and a.dtype != dt):
+            return None
+        flags = a.flags
+        if flags.writeable or not flags.c_contiguous:
+            return None
+    if not (arrays_ok or (_nonneg_i64(ids) and _nonneg_i64(n_obs))) or not _names_ok(names):
+        return None
+    try:
+        if not _FEATURE_KINDS.issuperset(kinds):
+            return None
+    except TypeError:  # an unhashable item
+        return None
+    return _reply_from_checked(error, ids, kinds, cen, axes, quat, n_obs, names, values, truncated)
+
+
+def _reply_from_checked(
+    error: str | None,
+    ids: np.ndarray,
+    kinds: list[str],
+    cen: np.ndarray,
+    axes: np.ndarray,
+    quat: np.ndarray,
+    n_obs: np.ndarray,
+    names: list[str],
+    values: np.ndarray,
+    truncated: bool,
+) -> RangeReplyMsg:
+    return _trusted(
+        RangeReplyMsg,
+        {
+            "schema_version": SCHEMA_VERSION,
+            "kind": "range_reply",
+            "error": error,
+            "ids": ids,
+            "kinds": kinds,
+            "centroid_m": cen,
+            "axes_m": axes,
+            "quat_xyzw": quat,
+            "n_obs": n_obs,
+            "metric_names": names,
+            "values": values,
+            "truncated": truncated,
+        },
+    )
+
+
+def _empty(*shape: int, dtype: Any = np.float64) -> np.ndarray:
+    a = np.zeros(shape, dtype)
+    a.flags.writeable = False
+    return a
+
+
+# The arrays of an error reply (read-only, so they can be shared): ids, centroid_m, axes_m,
+# quat_xyzw, n_obs, values.
+_EMPTY_ARRAYS = (
+    _empty(0, dtype=np.int64),
+    _empty(0, 3),
+    _empty(0, 3),
+    _empty(0, 4),
+    _empty(0, dtype=np.int64),
+    _empty(0, 0),
+)
+
+
+def _fast_range_reply(obj: dict[str, Any]) -> RangeReplyMsg | None:
+    """The :class:`RangeReplyMsg` of a decoded map holding every field (``kind`` and
+    ``schema_version`` checked), or None when the model must decide."""
+    if len(obj) != len(_REPLY_KEYS) or not _REPLY_KEYS.issuperset(obj) or not _LITTLE:
+        return None
+    kinds, names = obj["kinds"], obj["metric_names"]
+    if type(kinds) is not list or type(names) is not list:
+        return None
+    n, m = len(kinds), len(names)
+    ids = _fast_array(obj["ids"], "int64", _I64, n, None)
+    cen = _fast_array(obj["centroid_m"], "float64", _F64, n, 3)
+    axes = _fast_array(obj["axes_m"], "float64", _F64, n, 3)
+    quat = _fast_array(obj["quat_xyzw"], "float64", _F64, n, 4)
+    n_obs = _fast_array(obj["n_obs"], "int64", _I64, n, None)
+    values = _fast_array(obj["values"], "float64", _F64, n, m)
+    if any(a is None for a in (ids, cen, axes, quat, n_obs, values)):
+        return None
+    # >= 0 (see _nonneg_i64), on the wire bytes the arrays view
+    if not (obj["ids"]["data"][7::8].isascii() and obj["n_obs"]["data"][7::8].isascii()):
+        return None
+    return _reply_from_columns(
+        obj["error"], ids, kinds, cen, axes, quat, n_obs, names, values, obj["truncated"],
+        arrays_ok=True,
+    )  # fmt: skip
+
+
+#: Fast decoders by kind (see the notes above).
+_FAST_DECODE = {"range_query": _fast_range_query, "range_reply": _fast_range_reply}
+
+
+# --------------------------------------------------------------------------------------------
 # The union and the codec
 # --------------------------------------------------------------------------------------------
 
@@ -1143,6 +1458,22 @@ TOPIC_MESSAGES: dict[str, type[BaseMessage]] = {
 }
 
 
+def _is_array_field(field: Any) -> bool:
+    return any(isinstance(x, Array) for x in field.metadata)
+
+
+#: Per message class, its fields after ``kind`` and ``schema_version`` in declaration order,
+#: each with True when it is a (non-optional) array field.
+_WIRE_FIELDS: dict[type[BaseMessage], tuple[tuple[str, bool], ...]] = {
+    c: tuple(
+        (n, _is_array_field(f))
+        for n, f in c.model_fields.items()
+        if n not in ("kind", "schema_version")
+    )
+    for c in _CLASSES
+}
+
+
 def _to_wire(value: Any) -> Any:
     if isinstance(value, np.ndarray):
         return _array_to_wire(value)
@@ -1177,10 +1508,14 @@ def encode(msg: BaseMessage) -> bytes:
             f"encode: expected a message ({', '.join(c.__name__ for c in _CLASSES)}), "
             f"got {cls.__name__}"
         )
-    wire: dict[str, Any] = {"kind": msg.kind, "schema_version": msg.schema_version}  # type: ignore[attr-defined]
-    for name in cls.model_fields:
-        if name not in wire:
-            wire[name] = _to_wire(getattr(msg, name))
+    fields = msg.__dict__
+    wire: dict[str, Any] = {"kind": cls.KIND, "schema_version": fields["schema_version"]}
+    for name, is_array in _WIRE_FIELDS[cls]:
+        value = fields[name]
+        if is_array and type(value) is np.ndarray:  # the common case, without _to_wire's tests
+            wire[name] = _array_to_wire(value)
+        else:
+            wire[name] = _to_wire(value)
     try:
         # A Packer sized to the message up front is several times slower for large frames
         # (a fresh large allocation per call); the default growing buffer is faster.
@@ -1229,7 +1564,13 @@ def _decode(data: Any, max_bytes: int, expect: tuple[type[BaseMessage], ...]) ->
         raise DecodeError(f"message of {size} bytes exceeds max_bytes {max_bytes}", "oversized")
     if size == 0:
         raise DecodeError("empty message", "msgpack")
-    budget = _Budget(MAX_OBJECTS)
+    # Every msgpack object takes at least one byte, and the budget counts each container and
+    # each of its items once: a payload of at most MAX_OBJECTS / 2 bytes cannot exceed it, so
+    # the (per-container) counting hooks are needed only for larger payloads.
+    hooks: dict[str, Any] = {}
+    if 2 * size > MAX_OBJECTS:
+        budget = _Budget(MAX_OBJECTS)
+        hooks = {"list_hook": budget.list_hook, "object_hook": budget.object_hook}
     # The cyclic collector is paused while msgpack builds the containers: they hold no cycles,
     # and collections triggered by many fresh containers otherwise dominate the decode time.
     collect = gc.isenabled()
@@ -1246,8 +1587,7 @@ def _decode(data: Any, max_bytes: int, expect: tuple[type[BaseMessage], ...]) ->
             max_array_len=min(size, MAX_CONTAINER_LEN),
             max_map_len=min(size, MAX_CONTAINER_LEN),
             max_ext_len=0,
-            list_hook=budget.list_hook,
-            object_hook=budget.object_hook,
+            **hooks,
         )
     except DecodeError:
         raise
@@ -1276,6 +1616,14 @@ def _decode(data: Any, max_bytes: int, expect: tuple[type[BaseMessage], ...]) ->
             + f" is not supported (this build reads {SCHEMA_VERSION})",
             "version",
         )
+    fast = _FAST_DECODE.get(kind)
+    if fast is not None:
+        try:
+            msg = fast(obj)
+        except Exception:  # a fast path never decides a refusal: the model words it
+            msg = None
+        if msg is not None:
+            return msg
     try:
         return cls.model_validate(obj)
     except ValidationError as exc:

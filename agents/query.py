@@ -90,13 +90,19 @@ def load_sqlite_store(path: str | os.PathLike[str], config: Any = None) -> Any:
 
 
 @functools.lru_cache(maxsize=64)
-def _fixed_columns(metrics: tuple[str, ...]) -> tuple[list[int], list[int], list[int]] | None:
-    """Column numbers of ``x y z``, ``a b c`` and ``qx qy qz qw``, or None if one is missing."""
+def _layout(metrics: tuple[str, ...]) -> tuple[dict[str, int], tuple[Any, Any, Any] | None]:
+    """Column numbers by metric name, and how to take ``x y z``, ``a b c`` and ``qx qy qz qw``
+    out of a row table: a slice when the columns are consecutive, else a list of columns (None
+    if one of them is missing)."""
     col = {n: j for j, n in enumerate(metrics)}
     try:
-        return tuple([col[n] for n in names] for names in (_CENTROID, _AXES, _QUAT))  # type: ignore[return-value]
+        groups = [[col[n] for n in names] for names in (_CENTROID, _AXES, _QUAT)]
     except KeyError:
-        return None
+        return col, None
+    take = tuple(
+        slice(g[0], g[-1] + 1) if g == list(range(g[0], g[0] + len(g))) else g for g in groups
+    )
+    return col, take  # type: ignore[return-value]
 
 
 def _columns(store: Any, names: tuple[str, ...], values: np.ndarray, fill: list[float]):
@@ -116,35 +122,27 @@ def reply_from_store(store: Any, ids: np.ndarray, *, truncated: bool = False) ->
     """
     rows = store.get(np.asarray(ids, dtype=np.int64))
     vals = np.ascontiguousarray(rows.values, dtype=np.float64)
-    idx = _fixed_columns(tuple(store.metrics))
-    if idx is not None:  # the usual metrics: one gather each
-        cen, axe, qua = vals[:, idx[0]], vals[:, idx[1]], vals[:, idx[2]]
+    metrics = tuple(store.metrics)
+    _col, take = _layout(metrics)
+    if take is not None:  # the usual metrics: one copy each
+        cen, axe, qua = (np.ascontiguousarray(vals[:, t]) for t in take)
     else:
         nan = math.nan
         cen = _columns(store, _CENTROID, vals, [nan] * 3)
         axe = _columns(store, _AXES, vals, [nan] * 3)
         qua = _columns(store, _QUAT, vals, [0.0, 0.0, 0.0, 1.0])
-    fields = {
-        "ids": np.ascontiguousarray(rows.ids, dtype=np.int64),
-        "centroid_m": cen,
-        "axes_m": axe,
-        "quat_xyzw": qua,
-        "n_obs": np.ascontiguousarray(rows.n_obs, dtype=np.int64),
-        "values": vals,
-    }
-    for a in fields.values():  # read-only like validated ones (Store.get returns copies)
-        a.flags.writeable = False
-    if (fields["ids"] < 0).any() or (fields["n_obs"] < 0).any():
-        raise InputError("the store holds negative ids or observation counts")
-    # The rows come from the store, whose own checks the schema repeats; building the reply
-    # without re-validating every array saves most of a query's time (a test checks that the
-    # result equals a validated reply).
-    return RangeReplyMsg.model_construct(
-        kinds=list(rows.kinds),
-        metric_names=list(store.metrics),
+    # The rows are copies (Store.get), handed over to the reply, which checks them by hand
+    # (ids and counts >= 0, kinds, shapes) instead of through the model: several times faster.
+    return RangeReplyMsg.from_columns(
+        np.ascontiguousarray(rows.ids, dtype=np.int64),
+        list(rows.kinds),
+        cen,
+        axe,
+        qua,
+        np.ascontiguousarray(rows.n_obs, dtype=np.int64),
+        list(metrics),
+        vals,
         truncated=truncated,
-        error=None,
-        **fields,
     )
 
 
@@ -186,17 +184,23 @@ def answer_query(store: Any, request: Any) -> RangeReplyMsg:
     if not isinstance(request, RangeQueryMsg):
         got = "no payload" if request is None else type(request).__name__
         raise InputError(f"expected a range_query request, got {got}")
-    request.check_metrics(store.metrics)
-    m = len(store.metrics)
-    lo = np.full(m, np.nan)
-    hi = np.full(m, np.nan)
-    for name, (a, b) in request.intervals().items():
-        j = store.column(name)
-        lo[j] = a if math.isfinite(a) else np.nan
-        hi[j] = b if math.isfinite(b) else np.nan
+    col, _take = _layout(tuple(store.metrics))
+    nan = math.nan
+    lo = [nan] * len(col)
+    hi = [nan] * len(col)
+    isfinite = math.isfinite
+    for name, (a, b) in request.bounds.items():
+        j = col.get(name)
+        if j is None:
+            request.check_metrics(store.metrics)  # raises, naming every unknown metric
+        # None, NaN and infinities leave the side open (NaN is the store's "unbounded")
+        if a is not None and isfinite(a):
+            lo[j] = a
+        if b is not None and isfinite(b):
+            hi[j] = b
     if len(store) == 0:
         return reply_from_store(store, np.zeros(0, np.int64))
-    ids = store.search(lo, hi)
+    ids = store.search(np.array(lo), np.array(hi))
     if request.feature_kind is not None and ids.size:
         kinds = store.get(ids).kinds
         ids = ids[np.fromiter((k == request.feature_kind for k in kinds), bool, len(kinds))]
