@@ -257,20 +257,15 @@ def read_image(path: Path, kind: str, shape: tuple[int, int] | None = None) -> n
         buf = np.fromfile(path, dtype=np.uint8)
     except OSError as exc:
         raise DataError(f"{path}: cannot read {kind} image: {exc}") from exc
-    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
+    # an 8-bit RGB PNG is decoded straight into R G B order (the pixels BGR + cvtColor gives)
+    direct = _imread_rgb_flag(buf) if kind == "rgb" else None
+    flags = cv2.IMREAD_UNCHANGED if direct is None else direct
+    img = cv2.imdecode(buf, flags) if buf.size else None
     if img is None:
         raise DataError(f"{path}: cannot decode {kind} image (truncated or not an image)")
     if kind == "rgb":
-        if img.dtype != np.uint8:
-            raise DataError(f"{path}: colour image has dtype {img.dtype}, expected 8-bit")
-        if img.ndim == 2:
-            img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
-        elif img.shape[2] == 4:
-            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-        elif img.shape[2] == 3:
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-        else:
-            raise DataError(f"{path}: colour image has {img.shape[2]} channels, expected 3")
+        if direct is None:
+            img = _as_rgb(img, path)
     else:
         if img.ndim != 2:
             raise DataError(
@@ -284,6 +279,42 @@ def read_image(path: Path, kind: str, shape: tuple[int, int] | None = None) -> n
             f"{shape[1]}x{shape[0]} (width x height)"
         )
     return np.ascontiguousarray(img)
+
+
+def _as_rgb(img: np.ndarray, path: Path) -> np.ndarray:
+    """An image decoded with ``IMREAD_UNCHANGED`` as uint8 R G B (grey and alpha accepted)."""
+    import cv2
+
+    if img.dtype != np.uint8:
+        raise DataError(f"{path}: colour image has dtype {img.dtype}, expected 8-bit")
+    if img.ndim == 2:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    if img.shape[2] == 4:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    if img.shape[2] == 3:
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    raise DataError(f"{path}: colour image has {img.shape[2]} channels, expected 3")
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _imread_rgb_flag(buf: np.ndarray) -> int | None:
+    """OpenCV's ``IMREAD_COLOR_RGB`` when ``buf`` is a PNG whose header says 8-bit truecolour
+    RGB (colour type 2) and this OpenCV has the flag; None otherwise."""
+    import cv2
+
+    flag = getattr(cv2, "IMREAD_COLOR_RGB", None)
+    if (
+        flag is not None
+        and buf.size > 26
+        and buf[:8].tobytes() == _PNG_SIGNATURE
+        and buf[12:16].tobytes() == b"IHDR"
+        and int(buf[24]) == 8
+        and int(buf[25]) == 2
+    ):
+        return int(flag)
+    return None
 
 
 def _intrinsics_for(folder: Path) -> Intrinsics:
@@ -421,7 +452,6 @@ class TumSource(Source):
         shape = (intr.height, intr.width)
         rgb = read_image(self.path / self._rgb[n], "rgb", shape)
         raw = read_image(self.path / self._depth[n], "depth", shape)
-        depth = raw.astype(np.float32) / np.float32(intr.depth_scale)
         labels = None
         if self._labels_dir is not None:
             lab = read_image(self._labels_dir / (Path(self._rgb[n]).stem + ".png"), "labels", shape)
@@ -429,7 +459,9 @@ class TumSource(Source):
         if self._maps is not None:
             mx, my = self._maps
             rgb = cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-            depth = cv2.remap(depth, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+            # nearest neighbour picks source pixels, so remapping the raw units and converting
+            # afterwards gives the same depths, moving half the bytes (border 0 = invalid)
+            raw = cv2.remap(raw, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
             if labels is not None:
                 labels = cv2.remap(
                     labels,
@@ -439,6 +471,8 @@ class TumSource(Source):
                     borderMode=cv2.BORDER_CONSTANT,
                     borderValue=-1,
                 )
+        # one float32 pass: uint16 -> float32 is exact, then the float32 division
+        depth = np.divide(raw, np.float32(intr.depth_scale), dtype=np.float32)
         stamp = float(self._stamps[n])
         t = self._imu[:, 0]
         imu = self._imu[(t > prev_stamp) & (t <= stamp)]

@@ -20,6 +20,7 @@ from cans.imaging.tum import (
     TumSource,
     associate,
     interpolate_poses,
+    read_image,
     read_list,
     read_table,
     write_tum_folder,
@@ -463,3 +464,51 @@ def test_open3d_folder_reads_with_lists_and_camera_json(shared_data: Path, tmp_p
         d = f.depth_m[f.depth_m > 0]
         assert 0.95 <= d.min() and d.max() <= 2.71
         assert 0.85 < f.valid_depth_fraction < 0.89
+
+
+def test_undistorted_frames_equal_the_float_remap_of_converted_images(shared_data: Path) -> None:
+    """The reader remaps raw depth units and decodes 8-bit RGB PNGs straight to R G B; both
+    must give exactly the frames of decoding BGR + cvtColor and remapping float32 metres."""
+    folder = shared_data / "tum_fr1_desk"
+    _, rgb_names = read_list(folder / "rgb.txt")
+    _, depth_names = read_list(folder / "depth.txt")
+    with open_source(f"tum:{folder}", frames=3) as src:
+        frames = list(src)
+    intr = TumSource(folder).raw_intrinsics
+    K = intr.K
+    mx, my = cv2.initUndistortRectifyMap(
+        K, np.asarray(intr.distortion), None, K, (intr.width, intr.height), cv2.CV_32FC1
+    )
+    for f, rn, dn in zip(frames, rgb_names, depth_names, strict=False):
+        bgr = cv2.imread(str(folder / rn), cv2.IMREAD_UNCHANGED)
+        rgb = cv2.remap(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), mx, my, cv2.INTER_LINEAR)
+        metres = cv2.imread(str(folder / dn), cv2.IMREAD_UNCHANGED).astype(np.float32) / 5000
+        depth = cv2.remap(metres, mx, my, cv2.INTER_NEAREST)
+        np.testing.assert_array_equal(f.rgb, rgb)
+        np.testing.assert_array_equal(f.depth_m, depth)
+        assert f.depth_m.dtype == np.float32 and (f.depth_m == 0).any()  # the blank border
+
+
+@pytest.mark.parametrize("mode", ["L", "RGB", "RGBA", "RGB16"])
+def test_read_image_colour_variants(tmp_path: Path, mode: str) -> None:
+    rng = np.random.default_rng(7)
+    rgb = rng.integers(0, 256, (6, 9, 3), dtype=np.uint8)
+    path = tmp_path / "c.png"
+    if mode == "L":
+        cv2.imwrite(str(path), rgb[:, :, 0])
+        want = np.repeat(rgb[:, :, :1], 3, axis=2)
+    elif mode == "RGB":
+        cv2.imwrite(str(path), rgb[:, :, ::-1])
+        want = rgb
+    elif mode == "RGBA":
+        cv2.imwrite(str(path), np.dstack([rgb[:, :, ::-1], np.full((6, 9), 128, np.uint8)]))
+        want = rgb
+    else:
+        cv2.imwrite(str(path), rgb[:, :, ::-1].astype(np.uint16) * 257)
+        with pytest.raises(DataError, match="expected 8-bit"):
+            read_image(path, "rgb")
+        return
+    got = read_image(path, "rgb", (6, 9))
+    assert got.dtype == np.uint8 and got.flags.c_contiguous
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(got, np.array(Image.open(path).convert("RGB")))
