@@ -214,6 +214,18 @@ def key_pattern(robot: str, topic: str) -> str:
     return "/".join([KEY_PREFIX, robot, *_canonical(chunks)])
 
 
+def _cached_pattern(robot: str, topic: str) -> str:
+    """:func:`key_pattern`, remembered for str arguments (a query runs it on every call)."""
+    if isinstance(robot, str) and isinstance(topic, str):
+        return _remembered_pattern(robot, topic)
+    return key_pattern(robot, topic)
+
+
+@functools.lru_cache(maxsize=256)
+def _remembered_pattern(robot: str, topic: str) -> str:
+    return key_pattern(robot, topic)
+
+
 def health_topic(agent: str) -> str:
     """Return the health topic of an agent, ``health/<agent>``."""
     return f"{HEALTH}/{_check_name(agent, 'agent')}"
@@ -1123,13 +1135,14 @@ class ZenohBus(Bus):
         if not callable(handler):
             raise InputError(f"handler must be callable, got {type(handler).__name__}")
         qkey = key_pattern(self.robot, topic)
-        concrete = _is_concrete(qkey)
+        # Replies of a concrete queryable go out on its own key, parsed once here.
+        reply_ke = self._z.KeyExpr(qkey) if _is_concrete(qkey) else None
 
         def on_query(query: Any) -> None:
             with query:
                 key = str(query.key_expr)
                 try:
-                    self._serve(query, key, qkey if concrete else key, handler)
+                    self._serve(query, key, key if reply_ke is None else reply_ke, handler)
                 except Exception as exc:  # never raise into Zenoh's thread
                     self._count(key, f"callback:{type(exc).__name__}", str(exc), exc_info=True)
                     try:
@@ -1139,7 +1152,9 @@ class ZenohBus(Bus):
 
         return self._own(qkey, self._session.declare_queryable(qkey, on_query))
 
-    def _serve(self, query: Any, key: str, reply_key: str, handler: QueryHandler) -> None:
+    def _serve(self, query: Any, key: str, reply_key: Any, handler: QueryHandler) -> None:
+        """Decode, answer and reply to one query; ``reply_key`` is the queryable's own
+        ``zenoh.KeyExpr``, or (for a wildcard queryable) the query's key as a str."""
         payload = query.payload
         request = None
         if payload is not None:
@@ -1155,7 +1170,7 @@ class ZenohBus(Bus):
             return
         if answer is None:
             return
-        if not _is_concrete(reply_key):
+        if isinstance(reply_key, str) and not _is_concrete(reply_key):
             query.reply_err(b"the queryable's key expression is not concrete")
             return
         query.reply(reply_key, self._encode(answer), encoding=self._encoding)
@@ -1170,7 +1185,7 @@ class ZenohBus(Bus):
     ) -> list[Reply]:
         self._check_open()
         timeout = _check_timeout(timeout_s)
-        selector = key_pattern(self._robot_or_self(robot), topic)
+        selector = _cached_pattern(self._robot_or_self(robot), topic)
         kwargs: dict[str, Any] = {
             "timeout": timeout,
             "consolidation": self._z.ConsolidationMode.NONE,

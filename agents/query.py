@@ -373,6 +373,9 @@ class QueryAgent(Agent):
         spec = context.extras.get("agent_spec") or context.config.launch.agents.get(self.name)
         rate = 500.0 if spec is None else float(spec.max_queries_per_s)
         self._bucket = TokenBucket(rate, max(10.0, rate / 10))
+        self._overloaded = RangeReplyMsg.failure(
+            f"overloaded: more than {rate:g} queries/s; retry later"
+        )
 
     def setup(self) -> None:
         if self.context.store is None:
@@ -395,9 +398,7 @@ class QueryAgent(Agent):
         if not self._bucket.take():
             with self._lock:
                 self.counters["query_overloaded"] += 1
-            return RangeReplyMsg.failure(
-                f"overloaded: more than {self._bucket.rate:g} queries/s; retry later"
-            )
+            return self._overloaded  # immutable: the same reply every time
         with self._lock:
             self.counters["queries"] += 1
             try:
