@@ -29,6 +29,7 @@ __all__ = [
     "DIRS",
     "edge_weights",
     "fh_segment",
+    "fh_segment_work",
     "graph_weights",
     "quantised_keys_scale",
     "sorted_edges_quantised",
@@ -503,6 +504,13 @@ def _join(comp, nxt, size, a, b):  # pragma: no cover - compiled
 
 @njit(**_OPTS)
 def fh_segment(edges, valid, k, min_size):  # pragma: no cover - compiled
+    """:func:`fh_segment_work` with its own work space."""
+    h, w = valid.shape
+    return fh_segment_work(edges, valid, k, min_size, np.empty(4 * h * w, dtype=np.int32))
+
+
+@njit(**_OPTS)
+def fh_segment_work(edges, valid, k, min_size, work):  # pragma: no cover - compiled
     """Felzenszwalb–Huttenlocher merging over sorted packed edges; returns int32 labels (H, W).
 
     Two components C1, C2 joined by an edge of weight w merge when
@@ -511,7 +519,9 @@ def fh_segment(edges, valid, k, min_size):  # pragma: no cover - compiled
     arrive in increasing order). A second pass over the same order then merges every pair in
     which a component is smaller than ``min_size``. Labels are 0..n-1 in raster order of first
     appearance; invalid pixels get -1. **Overwrites** ``edges`` (the rejected edges are compacted
-    to its front for the second pass).
+    to its front for the second pass) and ``work``, any C-contiguous array of at least
+    ``16 H W`` bytes (the union-find state lives in it; the segmentation passes the spent weight
+    image, so no fresh memory has to be paged in).
 
     Components are kept by "quick-find" with union by size (every pixel stores its component
     id, the smaller side is relabelled through a circular member list: O(n log n) relabels in
@@ -527,11 +537,17 @@ def fh_segment(edges, valid, k, min_size):  # pragma: no cover - compiled
     offs = np.empty(4, dtype=np.int64)
     for d in range(4):
         offs[d] = DIRS[d][0] * w + DIRS[d][1]
-    comp = np.arange(npx, dtype=np.int32)
-    nxt = np.arange(npx, dtype=np.int32)
-    size = np.ones(npx, dtype=np.int32)
     kk = float32(k)
-    thr = np.full(npx, kk, dtype=np.float32)  # Int(C) + k/|C| per component id
+    ws = work.ravel().view(np.int32)
+    comp = ws[0:npx]
+    nxt = ws[npx : 2 * npx]
+    size = ws[2 * npx : 3 * npx]
+    thr = ws[3 * npx : 4 * npx].view(np.float32)  # Int(C) + k/|C| per component id
+    for p in range(npx):
+        comp[p] = p
+        nxt[p] = p
+        size[p] = 1
+        thr[p] = kk
     cand = np.empty(_BLOCK, dtype=np.uint64)
     ne = edges.shape[0]
     nrej = 0

@@ -254,7 +254,7 @@ def _segment_graph(
         edges = _fh.sorted_edges(out)
     else:
         edges = _fh.sorted_edges_quantised(out, _fh.quantised_keys_scale(np.float32(wmax)))
-    return _fh.fh_segment(edges, use, float(k), int(min_size))
+    return _fh.fh_segment_work(edges, use, float(k), int(min_size), out)  # out is spent
 
 
 # ----------------------------------------------------------------------------------------------
