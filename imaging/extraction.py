@@ -403,7 +403,8 @@ def extract_features(
         (H, W, C) channels whose mean and spread each feature carries (float32 or float64 read
         as they are).
     channel_names : sequence of str
-        Names of the C channels (``R G B L u v`` and GIS metric names).
+        Names of the C channels (``R G B L u v`` and GIS metric names); ignored without
+        ``channels``.
     predicates, extraction : config sections, optional
         P1–P9 thresholds and extraction parameters (Table V.1 defaults).
     patches : bool
@@ -444,12 +445,8 @@ def extract_features(
         names = []
         chan = np.zeros((h, w, 0))
     else:
-        chan = _float_image(channels, "channels", (None, None, None))
-        if chan.shape != (h, w, len(names)):
-            raise InputError(
-                f"channels: expected shape ({h}, {w}, {len(names)}) matching labels and "
-                f"channel_names, got {chan.shape}"
-            )
+        # the shape names labels' (H, W) and one plane per channel name
+        chan = _float_image(channels, "channels", (h, w, len(names)))
     p_flat = _flat(pts)
     c_flat = _flat(chan)
     stats, cmean_all = _region_stats(lab, val, p_flat, c_flat)
