@@ -5,19 +5,29 @@ channel-major float32 stacks ``(C, H, W)``, edge weights ``(4, H, W)`` for the f
 neighbours of every pixel (right, down, down-right, down-left), which with the four backward
 ones of the neighbours give the 8-connected grid.
 
-Speed notes (all exact to float32 rounding):
+Speed notes (what is exact and what is not):
 
-- The weights are computed row by row in loops that LLVM vectorises (``error_model="numpy"`` drops
-  the division-by-zero checks that would prevent it). The sigmoid needs one exponential per
-  channel and edge; it is evaluated as ``2**y`` with ``y`` split into an integer part (written into
-  the float's exponent bits) and a fraction in [-0.5, 0.5) (a degree-7 polynomial, relative error
+- :func:`graph_weights` streams the rows once: usable mask, the 2r + 1-tap Gaussian along rows
+  and columns (mask-normalised, exact division), and the weights of row i as soon as the smoothed
+  rows i and i + 1 exist, so no (C, H, W) stack is written. Equal to ``prepare_stack`` + cv2
+  smoothing + :func:`edge_weights` to float32 rounding (summation order); bit for bit at σ = 0.
+- The weights are computed in row loops that LLVM vectorises (``error_model="numpy"`` drops the
+  division-by-zero checks that would prevent it). The sigmoid needs one exponential per channel
+  and edge; it is evaluated as ``2**y`` with ``y`` split into an integer part (written into the
+  float's exponent bits) and a fraction in [-0.5, 0.5) (a degree-7 polynomial, relative error
   below 1e-9), so it vectorises too. Its error against float64 is at float32 rounding level.
-- Edges are sorted by an LSD radix sort on the bit patterns of the non-negative float32 weights
-  (two passes of 16 bits, weight and id packed in one 8-byte word). That orders them exactly as
-  a stable sort of the float32 values would, in O(E), where ``np.argsort`` takes several times
-  longer at 1.2 M edges.
-- Union-find with union by rank and path compression by halving (Tarjan & van Leeuwen 1984);
-  the size and threshold of a root share one cache line.
+- Sorting, two variants. :func:`sorted_edges` (exact): an LSD radix sort on the bit patterns of
+  the non-negative float32 weights, two passes of 16 bits with weight and id packed in one 8-byte
+  word; identical to a stable sort of the float32 values. :func:`sorted_edges_quantised` (the
+  default): one counting pass on a 17-bit logarithmic key (weights within 2**-13 of each other
+  may share a key and then keep their generation order), 40 % less time.
+- :func:`fh_segment_work`: quick-find with union by size and a branch-free block filter that
+  drops the edges already inside one component (two loads, no find loop); the second (min-size)
+  pass visits only the edges the first rejected; its state lives in the spent weight image.
+  Labels equal a plain sequential union-find over the same order.
+- Fast-math: the weight loops use it; the mask, the finiteness test (on bit patterns) and the
+  normalising division do not, and the sort key is computed without it, so counting and
+  scattering agree bit for bit. All kernels release the GIL (``nogil``).
 """
 
 from __future__ import annotations

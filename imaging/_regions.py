@@ -20,7 +20,7 @@ __all__ = [
 ]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def zhang_suen(mask):  # pragma: no cover - compiled
     """Thin a binary image to one-pixel-wide lines by Zhang & Suen's two-subiteration method.
 
@@ -99,7 +99,7 @@ def zhang_suen(mask):  # pragma: no cover - compiled
     return img[1:-1, 1:-1].astype(np.bool_)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def fill_from_neighbours(labels, fillable):  # pragma: no cover - compiled
     """Give every ``fillable`` pixel without a label the label of the nearest labelled pixel.
 
@@ -144,7 +144,7 @@ def fill_from_neighbours(labels, fillable):  # pragma: no cover - compiled
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def relabel_raster(labels):  # pragma: no cover - compiled
     """Renumber non-negative labels 0..n-1 in raster order of first appearance; -1 stays -1."""
     h, w = labels.shape
@@ -167,7 +167,7 @@ def relabel_raster(labels):  # pragma: no cover - compiled
     return out.reshape(h, w)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def adjacent_pairs(labels):  # pragma: no cover - compiled
     """Sorted unique pairs (a, b), a < b, of labels that touch in the 8-neighbourhood."""
     h, w = labels.shape
@@ -204,7 +204,7 @@ def adjacent_pairs(labels):  # pragma: no cover - compiled
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def region_means(labels, use, stack, n):  # pragma: no cover - compiled
     """Per-label sums of ``stack`` (C, H, W) over pixels with ``use``; returns (sums (n, C), counts)."""
     c, h, w = stack.shape
@@ -221,7 +221,7 @@ def region_means(labels, use, stack, n):  # pragma: no cover - compiled
     return sums, counts
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def prepare_stack(arr, idx, valid, big):  # pragma: no cover - compiled
     """Channel-major copy of channels ``idx`` of an (H, W, C) stack and the usable-pixel mask.
 
@@ -252,7 +252,7 @@ def prepare_stack(arr, idx, valid, big):  # pragma: no cover - compiled
     return out, use
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def normalise_smoothed(out, den, use):  # pragma: no cover - compiled
     """In place: ``out[k] /= den`` on usable pixels (mask-normalised smoothing), 0 elsewhere."""
     c, h, w = out.shape

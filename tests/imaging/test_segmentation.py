@@ -90,7 +90,7 @@ def brute_force_fh(
     """Felzenszwalb-Huttenlocher straight from the paper with plain lists (no tricks).
 
     Edges are taken by increasing weight (stable: insertion order on ties), or in insertion
-    order with ``presorted``. Int(C) is the largest weight merged into C."""
+    order with ``presorted``."""
     edges = list(weights.items())
     if not presorted:
         edges.sort(key=lambda kv: kv[1])
@@ -107,7 +107,8 @@ def brute_force_fh(
             for m in members[b]:
                 comp[m] = a
             members[a] += members.pop(b)
-            internal[a] = max(wt, internal[a], internal.pop(b))
+            internal[a] = wt  # Int(C): the weight that last merged C (the MST maximum if sorted)
+            internal.pop(b)
     for (p, q), _ in edges:
         a, b = comp[p], comp[q]
         if a != b and (len(members[a]) < min_size or len(members[b]) < min_size):
