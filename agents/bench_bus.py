@@ -12,18 +12,21 @@ something on a loaded machine:
 - ``features``: throughput of :class:`~cans.agents.messages.FeaturesMsg` of 30 features,
   encode and decode included, publisher with blocking congestion control (no drops).
 - ``query``: round trip of a :class:`~cans.agents.messages.RangeQueryMsg` answered by
-  :func:`cans.agents.query.answer_query` over a 2000-feature store, idle and while another
-  process sends a bounded open-loop load (``--load-qps`` for ``--load-s`` seconds); p50 and
-  p99. ``zenoh`` is the bare handler (its capacity), ``zenoh_query_agent`` the
-  :class:`~cans.agents.query.QueryAgent` whose rate limit refuses the excess at once (a refused
-  probe still counts as a round trip, and is counted as ``refused``). ``zenoh_raw`` is the
-  floor in the same run: a bare Zenoh queryable returning fixed bytes of the reply's size and a
-  bare ``session.get`` with the encoded query, no codec and no search. The load process shares
-  the machine's cores with the server and the probe: its CPU use (``loader_cpu``, cores) and the
-  server's (``server_cpu``) over the load phase are reported with each variant, and so is the
-  server's CPU time per idle query (``server_cpu_us``, from ``/proc``).
+  :func:`cans.agents.query.answer_query` over a 2000-feature store (about 40 matches, an
+  8.8 KB reply), idle and while another process sends a bounded open-loop load
+  (``--load-qps`` for ``--load-s`` seconds); p50 and p99 of the answered probes, which go out
+  at ``--probe-qps`` (spaced like a client's queries, not back to back). ``zenoh`` is the bare
+  handler (its capacity), ``zenoh_query_agent`` the :class:`~cans.agents.query.QueryAgent`
+  whose rate limit refuses the excess at once: refused probes are counted (with their own
+  p50), not mixed into the percentiles. ``zenoh_raw`` is the floor in the same run: a bare
+  Zenoh queryable returning fixed bytes of the reply's size and a bare ``session.get`` with the
+  encoded query, no codec and no search. The load process shares the machine's cores with the
+  server and the probe: its CPU use (``loader_cpu``, cores) and the server's (``server_cpu``)
+  over the load phase are reported with each variant, and so is the server's and the client's
+  CPU time per idle probe (``server_cpu_us`` from ``/proc``, ``client_cpu_us``).
 
-Run ``cans bench bus [--json] [--only query] [--load-qps Q] [--load-s S]``. Peers are
+Run ``cans bench bus [--json] [--only query] [--load-qps Q] [--load-s S] [--probe-qps P]
+[--agent-max-qps R]``. Peers are
 ``python -m cans.agents.bench_bus ROLE ...``.
 """
 
@@ -542,8 +545,38 @@ def _tcp_throughput(msg: Any, n: int) -> dict[str, float]:
         peer.close()
 
 
+class _Pacer:
+    """``wait()`` returns at most ``rate`` times a second (``rate`` 0: at once), so that the
+    probes arrive spaced like a client's queries rather than back to back."""
+
+    def __init__(self, rate: float) -> None:
+        self.period = 1.0 / rate if rate > 0 else 0.0
+        self.next = 0.0
+        self._event = threading.Event()
+
+    def wait(self) -> None:
+        if self.period:
+            now = time.perf_counter()
+            if self.next > now:
+                self._event.wait(self.next - now)
+                now = time.perf_counter()
+            self.next = max(self.next + self.period, now)
+
+
+#: A probe's round trip, seconds, and how it ended: ``ok`` (answered), ``refused`` (an
+#: ``overloaded`` reply) or ``failed`` (a timeout or an error reply: no latency).
+Probe = tuple[float, str]
+
+
 def _zenoh_queries(
-    n: int, store_n: int, load_qps: float, load_s: float, *, server: str = "bus", max_qps: float = 0
+    n: int,
+    store_n: int,
+    load_qps: float,
+    load_s: float,
+    pacer: _Pacer,
+    *,
+    server: str = "bus",
+    max_qps: float = 0,
 ) -> dict[str, Any]:
     """Query round trips over Zenoh. ``server``: ``raw`` (fixed bytes, bare ``session.get``),
     ``bus`` (the bare handler behind :class:`ZenohBus`) or ``agent`` (the QueryAgent)."""
@@ -560,8 +593,6 @@ def _zenoh_queries(
             peer = _Peer("zenoh-raw-query", ep, store_n)
         else:
             peer = _Peer("zenoh-query", ep, store_n, int(server == "agent"), max_qps)
-        refused = [0]
-        failures = [0]
         try:
             if not bus.wait_for_queryable(Topic.QUERY, 10):
                 raise TimeoutError("no queryable")
@@ -571,9 +602,10 @@ def _zenoh_queries(
             key = "cans/r0/kvdb/query"
             none, every = zenoh.ConsolidationMode.NONE, zenoh.QueryTarget.ALL
 
-            def measure_raw(count: int) -> list[float]:
-                rtts = []
+            def measure_raw(count: int) -> list[Probe]:
+                probes = []
                 for i in range(count):
+                    pacer.wait()
                     t0 = time.perf_counter()
                     got = list(
                         session.get(
@@ -582,45 +614,55 @@ def _zenoh_queries(
                         )
                     )  # fmt: skip
                     dt = time.perf_counter() - t0
-                    if len(got) == 1 and got[0].ok is not None:
-                        rtts.append(dt)
-                    else:
-                        failures[0] += 1
-                return rtts
+                    probes.append(
+                        (dt, "ok" if len(got) == 1 and got[0].ok is not None else "failed")
+                    )
+                return probes
 
-            def measure_bus(count: int) -> list[float]:
-                rtts = []
+            def measure_bus(count: int) -> list[Probe]:
+                probes = []
                 for i in range(count):
+                    pacer.wait()
                     t0 = time.perf_counter()
                     replies = bus.get(Topic.QUERY, queries[i % 17], timeout_s=2.0)
                     dt = time.perf_counter() - t0
-                    if len(replies) == 1 and replies[0].ok:
-                        rtts.append(dt)
-                        if replies[0].message.error is not None:  # "overloaded"
-                            refused[0] += 1
-                    else:  # a timeout (an error reply, or none): counted, not a latency
-                        failures[0] += 1
-                return rtts
+                    if len(replies) != 1 or not replies[0].ok:
+                        probes.append((dt, "failed"))
+                    elif replies[0].message.error is not None:  # "overloaded"
+                        probes.append((dt, "refused"))
+                    else:
+                        probes.append((dt, "ok"))
+                return probes
 
             measure = measure_raw if server == "raw" else measure_bus
             loader = _Peer("zenoh-load", ep, load_qps, load_s)
             _idle_and_load(out, measure, n, loader, load_s, peer.proc.pid)
-            out["load_info"]["probe_timeouts"] = failures[0]
-            out["load_info"]["probe_refused"] = refused[0]
         finally:
             peer.close()
     return out
+
+
+def _split(probes: list[Probe]) -> dict[str, Any]:
+    ok = [t for t, how in probes if how == "ok"]
+    refused = [t for t, how in probes if how == "refused"]
+    return {
+        "rtts": ok,
+        "refused": len(refused),
+        "failed": sum(how == "failed" for _, how in probes),
+        "refused_p50": _pct(refused, 50),
+    }
 
 
 def _idle_and_load(
     out: dict[str, Any], measure, n: int, loader: _Peer, load_s: float, server_pid: int
 ) -> None:
     """The query protocol of every variant: warm up, ``n`` idle round trips, then round trips
-    while ``loader`` floods the server; fills ``idle``, ``load`` and ``load_info`` (with the CPU
-    the server and the loader used, in cores, and the server's CPU time per idle query)."""
+    while ``loader`` floods the server; fills ``idle`` and ``load`` (answered probes, refused
+    and failed counts) and ``load_info`` (the loader's figures, with the CPU the server and the
+    loader used, in cores), and the server's and the client's CPU time per idle probe."""
     measure(20)
     s0, c0 = _cpu_s(server_pid), time.process_time()
-    out["idle"] = measure(n)
+    out["idle"] = _split(measure(n))
     out["server_cpu_us"] = 1e6 * (_cpu_s(server_pid) - s0) / n
     out["client_cpu_us"] = 1e6 * (time.process_time() - c0) / n
     try:
@@ -628,13 +670,13 @@ def _idle_and_load(
         t0 = time.monotonic()
         s0, l0 = _cpu_s(server_pid), _cpu_s(loader.proc.pid)
         t_end = t0 + load_s * 0.9
-        loaded: list[float] = []
+        loaded: list[Probe] = []
         while time.monotonic() < t_end:
             loaded += measure(10)
         dt = time.monotonic() - t0
         server_cpu = (_cpu_s(server_pid) - s0) / dt
         loader_cpu = (_cpu_s(loader.proc.pid) - l0) / dt
-        out["load"] = loaded
+        out["load"] = _split(loaded)
         out["load_info"] = json.loads(loader.result())
         out["load_info"]["server_cpu"] = server_cpu
         out["load_info"]["loader_cpu"] = loader_cpu
@@ -642,7 +684,9 @@ def _idle_and_load(
         loader.close()
 
 
-def _tcp_queries(n: int, store_n: int, load_qps: float, load_s: float) -> dict[str, Any]:
+def _tcp_queries(
+    n: int, store_n: int, load_qps: float, load_s: float, pacer: _Pacer
+) -> dict[str, Any]:
     from cans.agents import messages
 
     port = _free_port()
@@ -653,19 +697,18 @@ def _tcp_queries(n: int, store_n: int, load_qps: float, load_s: float) -> dict[s
             c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             queries = [_query(i) for i in range(17)]
 
-            def measure(count: int) -> list[float]:
-                rtts = []
+            def measure(count: int) -> list[Probe]:
+                probes = []
                 for i in range(count):
+                    pacer.wait()
                     t0 = time.perf_counter()
                     _send(c, messages.encode(queries[i % 17]))
                     messages.decode(_recv(c))
-                    rtts.append(time.perf_counter() - t0)
-                return rtts
+                    probes.append((time.perf_counter() - t0, "ok"))
+                return probes
 
             loader = _Peer("tcp-load", port, load_qps, load_s)
             _idle_and_load(out, measure, n, loader, load_s, server.proc.pid)
-            out["load_info"]["probe_timeouts"] = 0
-            out["load_info"]["probe_refused"] = 0
     finally:
         server.proc.kill()
         server.close()
@@ -691,6 +734,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--store-size", type=int, default=2000, help="features in the store")
     parser.add_argument("--load-qps", type=float, default=2000.0, help="load, queries/s")
     parser.add_argument("--load-s", type=float, default=3.0, help="load duration, s")
+    parser.add_argument(
+        "--probe-qps",
+        type=float,
+        default=200.0,
+        help="pace of the measured queries, queries/s (0: back to back)",
+    )
     parser.add_argument(
         "--agent-max-qps",
         type=float,
@@ -744,7 +793,7 @@ def _features_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
 
 
 def _query_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
-    common = (args.queries, args.store_size, args.load_qps, args.load_s)
+    common = (args.queries, args.store_size, args.load_qps, args.load_s, _Pacer(args.probe_qps))
     runs = {
         "zenoh_raw": _zenoh_queries(*common, server="raw"),
         "zenoh": _zenoh_queries(*common, server="bus"),
@@ -754,14 +803,22 @@ def _query_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
     res["query_reply_bytes"] = len(_raw_reply_bytes(args.store_size))
     q = res["query_us"] = {
         name: {
-            "idle_p50": 1e6 * _pct(r["idle"], 50),
-            "idle_p99": 1e6 * _pct(r["idle"], 99),
-            "load_p50": 1e6 * _pct(r["load"], 50),
-            "load_p99": 1e6 * _pct(r["load"], 99),
+            "idle_p50": 1e6 * _pct(r["idle"]["rtts"], 50),
+            "idle_p99": 1e6 * _pct(r["idle"]["rtts"], 99),
+            "load_p50": 1e6 * _pct(r["load"]["rtts"], 50),
+            "load_p99": 1e6 * _pct(r["load"]["rtts"], 99),
             "server_cpu_us": r["server_cpu_us"],
             "client_cpu_us": r["client_cpu_us"],
             "load": r["load_info"],
-            "n_load_samples": len(r["load"]),
+            "probes": {
+                phase: {
+                    "answered": len(r[phase]["rtts"]),
+                    "refused": r[phase]["refused"],
+                    "failed": r[phase]["failed"],
+                    "refused_p50": 1e6 * r[phase]["refused_p50"],
+                }
+                for phase in ("idle", "load")
+            },
         }
         for name, r in runs.items()
     }
@@ -791,8 +848,9 @@ def main(args: argparse.Namespace) -> int:
             raise InputError(f"--{name.replace('_', '-')}: expected >= 1")
     if not (args.load_qps > 0 and args.load_s > 0):
         raise InputError("--load-qps and --load-s: expected > 0")
-    if not args.agent_max_qps >= 0:
-        raise InputError(f"--agent-max-qps: expected >= 0, got {args.agent_max_qps}")
+    for name in ("agent_max_qps", "probe_qps"):
+        if not getattr(args, name) >= 0:
+            raise InputError(f"--{name.replace('_', '-')}: expected >= 0")
     parts = args.only or list(PARTS)
     res: dict[str, Any] = {"ratios": {}}
     if "frames" in parts:
@@ -824,13 +882,14 @@ def main(args: argparse.Namespace) -> int:
             f"{res['query_reply_bytes']} B; server CPU per idle query; load CPU in cores):"
         )
         for k, v in res["query_us"].items():
-            ld = v["load"]
+            ld, pi, pl = v["load"], v["probes"]["idle"], v["probes"]["load"]
             print(
                 f"  {k:<17} idle p50 {v['idle_p50']:6.0f} p99 {v['idle_p99']:6.0f} us "
-                f"(server {v['server_cpu_us']:4.0f} us) | load {ld['qps']:.0f} q/s "
-                f"({ld['replies']}/{ld['sent']} answered, {ld['probe_timeouts']} probe timeouts, "
-                f"{ld['probe_refused']} refused, CPU server {ld['server_cpu']:.2f} loader "
-                f"{ld['loader_cpu']:.2f}): p50 {v['load_p50']:6.0f} p99 {v['load_p99']:6.0f} us"
+                f"(server CPU {v['server_cpu_us']:4.0f} us/probe; {pi['refused']} refused, "
+                f"{pi['failed']} failed) | load {ld['qps']:.0f} q/s ({ld['replies']}/{ld['sent']} "
+                f"answered; CPU server {ld['server_cpu']:.2f} loader {ld['loader_cpu']:.2f}): "
+                f"p50 {v['load_p50']:6.0f} p99 {v['load_p99']:6.0f} us over {pl['answered']} "
+                f"answered probes ({pl['refused']} refused, {pl['failed']} failed)"
             )
     print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in res["ratios"].items()))
     print(f"(load average {res['loadavg_1min']:.1f} on {res['cpus']} CPUs)")
