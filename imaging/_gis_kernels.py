@@ -27,6 +27,12 @@ from numba import njit
 _FM = {"nsz", "arcp", "contract", "afn", "reassoc"}
 _JIT = {"cache": True, "nogil": True, "fastmath": _FM, "error_model": "numpy"}
 _INLINE = {**_JIT, "inline": "always"}
+# For the kernels computing in the fields' own precision (float32): no reassociation, so that the
+# differences of neighbouring values are taken first (exact for close float32 values) and not
+# rearranged into sums of large values that cancel.
+_FM32 = {"nsz", "arcp", "contract", "afn"}
+_JIT32 = {**_JIT, "fastmath": _FM32}
+_INLINE32 = {**_JIT32, "inline": "always"}
 
 # atan(a) ≈ a·P(a²) on [0, 1]; least-squares fit with minimax reweighting, max error 1.7e-6 rad.
 _A0 = 0.9999772313
@@ -148,6 +154,32 @@ def _jinv(xa, xb, xc, ya, yb, yc, jm, j, jp):
     return yrow * inv / 6.0, -xrow * inv / 6.0, -ycol * inv / 6.0, xcol * inv / 6.0, det
 
 
+@njit(**_INLINE32)
+def _d1n(a, b, c, jm, j, jp):
+    """:func:`_d1` in the fields' own precision (float32 for float32 fields)."""
+    ctr = b[j]
+    nw = a[jm] - ctr
+    n = a[j] - ctr
+    ne = a[jp] - ctr
+    w = b[jm] - ctr
+    e = b[jp] - ctr
+    sw = c[jm] - ctr
+    s = c[j] - ctr
+    se = c[jp] - ctr
+    return (ne + e + se) - (nw + w + sw), (sw + s + se) - (nw + n + ne)
+
+
+@njit(**_INLINE32)
+def _jinvn(xa, xb, xc, ya, yb, yc, jm, j, jp):
+    """:func:`_jinv` in the fields' own precision."""
+    xcol, xrow = _d1n(xa, xb, xc, jm, j, jp)
+    ycol, yrow = _d1n(ya, yb, yc, jm, j, jp)
+    det = (xcol * yrow - xrow * ycol) / np.float32(36.0)
+    inv = np.float32(1.0) / det if det != np.float32(0.0) else np.float32(0.0) * det
+    s6 = np.float32(1.0 / 6.0)
+    return yrow * inv * s6, -xrow * inv * s6, -ycol * inv * s6, xcol * inv * s6, det
+
+
 @njit(**_INLINE)
 def _and9(a, b, c, jm, j, jp):
     return a[jm] & a[j] & a[jp] & b[jm] & b[j] & b[jp] & c[jm] & c[j] & c[jp]
@@ -203,13 +235,17 @@ def _pq(xa, xb, xc, ya, yb, yc, ha, hb, hc, sok_, jm, j, jp):
     return (pp if good else 0.0), (qq if good else 0.0), good
 
 
-@njit(**_JIT)
+@njit(**_JIT32)
 def downslope(x, y, h, sok, k, ux, uy, dok):
     """The unit downslope vector ``u = −(p, q)/|(p, q)|`` (0 where flat or not ``dok``).
 
-    ``dok``: ``sok``, a regular Jacobian and finite p, q. Interior only, outputs zeroed.
+    ``dok``: ``sok``, a regular Jacobian and finite p, q. Computed in the fields' precision
+    (float32 for the camera terrain: the differences of neighbouring values are exact, the
+    vector is within a few float32 ulps of the float64 result). Interior only, outputs zeroed.
     """
     H, W = h.shape
+    s6 = np.float32(1.0 / 6.0)
+    zero = np.float32(0.0)
     for i in range(k, H - k):
         xa, xb, xc = x[i - k], x[i], x[i + k]
         ya, yb, yc = y[i - k], y[i], y[i + k]
@@ -217,9 +253,15 @@ def downslope(x, y, h, sok, k, ux, uy, dok):
         sok_, ux_, uy_, dok_ = sok[i], ux[i], uy[i], dok[i]
         for jj in range(W - 2 * k):
             jm, j, jp = _cols(jj, k)
-            pp, qq, good = _pq(xa, xb, xc, ya, yb, yc, ha, hb, hc, sok_, jm, j, jp)
+            b00, b01, b10, b11, det = _jinvn(xa, xb, xc, ya, yb, yc, jm, j, jp)
+            hcol, hrow = _d1n(ha, hb, hc, jm, j, jp)
+            pp = (hcol * b00 + hrow * b10) * s6
+            qq = (hcol * b01 + hrow * b11) * s6
+            good = sok_[j] & (det != zero) & math.isfinite(pp + qq)
+            pp = pp if good else zero * pp
+            qq = qq if good else zero * qq
             g2 = pp * pp + qq * qq
-            inv = -1.0 / math.sqrt(g2) if g2 > FLAT_G2 else 0.0
+            inv = np.float32(-1.0) / math.sqrt(g2) if g2 > FLAT_G2 else zero * g2
             ux_[j] = pp * inv
             uy_[j] = qq * inv
             dok_[j] = good
@@ -388,7 +430,7 @@ def _has(ux, uy, j):
     return np.float32(1.0) if ux[j] * ux[j] + uy[j] * uy[j] > np.float32(0.5) else np.float32(0.0)
 
 
-@njit(**_JIT)
+@njit(**_JIT32)
 def azimuth(
     x, y, ux, uy, dok, k, want_div, want_conv, want_hom, div, div_ok, conv, conv_ok, hom, hom_ok
 ):
@@ -454,10 +496,12 @@ def azimuth(
                     + (_has(uxc, uyc, jm) + _has(uxc, uyc, j) + _has(uxc, uyc, jp))
                 )
                 cnt9 += _has(uxb, uyb, j)
-                b00, b01, b10, b11, det = _jinv(xa, xb, xc, ya, yb, yc, jm, j, jp)
-                uxcol, uxrow = _d1(uxa, uxb, uxc, jm, j, jp)
-                uycol, uyrow = _d1(uya, uyb, uyc, jm, j, jp)
-                v = ((uxcol * b00 + uxrow * b10) + (uycol * b01 + uyrow * b11)) / 6.0
+                b00, b01, b10, b11, det = _jinvn(xa, xb, xc, ya, yb, yc, jm, j, jp)
+                uxcol, uxrow = _d1n(uxa, uxb, uxc, jm, j, jp)
+                uycol, uyrow = _d1n(uya, uyb, uyc, jm, j, jp)
+                v = ((uxcol * b00 + uxrow * b10) + (uycol * b01 + uyrow * b11)) * np.float32(
+                    1.0 / 6.0
+                )
                 good = okn & (cnt9 == 9.0) & math.isfinite(v)
                 div_[j] = v if good else 0.0
                 div_ok_[j] = good
