@@ -2,9 +2,10 @@
 
 Every cycle it collapses the buffer (:func:`cans.kvdb.ops.dbutil_cycle`: merge the entries per
 feature, update the matched features, add the new ones, re-sort or rebuild the indices that
-need it, commit to ``map.sqlite``), then prunes *tentative* features — seen once and not again
-for ``slam.prune_after_s`` seconds — so that one-off segmentation artefacts do not clutter the
-map, and merges duplicate ellipsoids (:func:`cans.slam.mapping.merge_duplicates`). At the end of a run it flushes the buffer, commits and writes ``map.json``.
+need it, commit to ``map.sqlite``), then merges duplicate ellipsoids
+(:func:`cans.slam.mapping.merge_duplicates`) and prunes *tentative* features — seen once and not again for ``slam.prune_after_s`` seconds — so that
+one-off segmentation artefacts do not clutter the map; the indices take the merges and the
+pruning in one step. At the end of a run it flushes the buffer, commits and writes ``map.json``.
 """
 
 from __future__ import annotations
@@ -63,7 +64,8 @@ class DbUtilAgent(Agent):
     def _on_buffer(self, key: str, msg) -> None:
         metrics = list(self.store.metrics)
         ok = [e for e in msg.entries if list(e.metric_names) == metrics]
-        self.counters["buffer_wrong_metrics"] += len(msg.entries) - len(ok)
+        if len(ok) < len(msg.entries):
+            self.counters["buffer_wrong_metrics"] += len(msg.entries) - len(ok)
         if not ok:
             return
         # one buffer chunk per message (the entries stay in message order); an entry the store
@@ -95,17 +97,21 @@ class DbUtilAgent(Agent):
         self.cycles += 1
         self.counters["added"] += res["added"]
         self.counters["updated"] += res["updated"]
-        self._prune(now_s)
-        reach = self.config.slam.merge_reach
-        if reach > 0:
-            pairs: list[tuple[int, int]] = []
-            merged = merge_duplicates(
-                self.store, reach=reach, colour_tol=self.config.slam.merge_colour_tol, log=pairs
-            )
-            if merged:
-                self.store.commit()
-                self.counters["merged"] += merged
-                self._log_merges(now_s, pairs)
+        # merges and pruning change the indices in one step (Store.deferred); their order does
+        # not matter: merges take confirmed features only (seen at least twice), pruning
+        # removes features seen once
+        with self.store.deferred():
+            reach = self.config.slam.merge_reach
+            if reach > 0:
+                pairs: list[tuple[int, int]] = []
+                merged = merge_duplicates(
+                    self.store, reach=reach, colour_tol=self.config.slam.merge_colour_tol, log=pairs
+                )
+                if merged:
+                    self.store.commit()
+                    self.counters["merged"] += merged
+                    self._log_merges(now_s, pairs)
+            self._prune(now_s)
         self.last_cycle = res
         return True
 

@@ -186,7 +186,9 @@ class SlamAgent(Agent):
         return w.mean(axis=0) if len(w) else None
 
     def _predict(self, msg) -> None:
-        frame = msg.to_frame()
+        # the message's arrays as they are (its schema checked them; the odometry checks them
+        # again): an RGBDFrame would validate and clean the depth image a second time
+        stamp_s = float(msg.stamp_s)
         imu = [m.samples for m in self.imu.drain()]
         gyro = self._gyro_mean(imu)
         if self.ukf is None:
@@ -197,26 +199,27 @@ class SlamAgent(Agent):
                 T0 = initial_pose(
                     self.config.slam.initial_attitude, np.vstack(imu) if imu else None
                 )
-            self.ukf = PoseUKF(self.config.slam, T0, frame.stamp_s)
+            self.ukf = PoseUKF(self.config.slam, T0, stamp_s)
             self.vo = VisualOdometry(
-                frame.intrinsics, motion_prior_m=self.config.slam.odometry_motion_prior_m
+                msg.intrinsics.to_intrinsics(),
+                motion_prior_m=self.config.slam.odometry_motion_prior_m,
             )
         motion = self.config.slam.motion
         T_inc = None
         if motion in ("auto", "odometry"):
-            res = self.vo.step(frame.rgb, frame.depth_m)
+            res = self.vo.step(msg.rgb, msg.depth_m)
             if res.ok and res.reference != "none":
                 T_inc = res.T_prev_curr
             else:
                 self.counters["odometry_failures"] += 1
         if T_inc is not None:
-            self.ukf.predict(frame.stamp_s, T_prev_curr=T_inc)
+            self.ukf.predict(stamp_s, T_prev_curr=T_inc)
             self.counters["predict_odometry"] += 1
         elif gyro is not None and motion in ("auto", "imu"):
-            self.ukf.predict(frame.stamp_s, gyro_rps=gyro)
+            self.ukf.predict(stamp_s, gyro_rps=gyro)
             self.counters["predict_gyro"] += 1
         else:
-            self.ukf.predict(frame.stamp_s)
+            self.ukf.predict(stamp_s)
             self.counters["predict_constant_velocity"] += 1
         self._publish_state()
 
@@ -290,9 +293,11 @@ class SlamAgent(Agent):
             if n in ("x", "y", "z"):
                 sig[:, j] = np.hypot(sig[:, j], pos_sigma)
         finite = np.all(np.isfinite(values), axis=1)
-        self.counters["buffer_skipped_missing_metric"] += int((~finite).sum())
         keep = np.flatnonzero(finite & np.all(np.isfinite(sig) & (sig >= 0), axis=1))
-        self.counters["buffer_skipped_bad_sigma"] += int(finite.sum() - len(keep))
+        if not finite.all():
+            self.counters["buffer_skipped_missing_metric"] += int((~finite).sum())
+        if len(keep) < finite.sum():
+            self.counters["buffer_skipped_bad_sigma"] += int(finite.sum() - len(keep))
         if len(keep):
             msg = buffer_message(fm.stamp_s, metrics, fids[keep], [cam.kinds[i] for i in obs[keep]],
                                  values[keep], sig[keep])  # fmt: skip

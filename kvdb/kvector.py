@@ -312,8 +312,10 @@ class KVector:
         return self.insert(new_values, rows)
 
     def _delete(self, v: np.ndarray, r: np.ndarray) -> None:
-        vlo = key_lo(v, self.key_dtype)
-        vhi = key_hi(v, self.key_dtype)
+        if self.key_dtype == np.float64:
+            vlo = vhi = v
+        else:  # key_lo and key_hi in one compiled call
+            vlo, vhi = K.f32_key_bounds(v, v)
         nd, ns, ndyn, missing = K.kv_delete(
             self.ys,
             self.rows,

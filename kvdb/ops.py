@@ -411,6 +411,8 @@ def rebuild(store: Store) -> None:
 def dbutil_cycle(store: Store, buffer: Buffer, *, fuse: bool = True, weights=None) -> dict:
     """One database utility cycle (Fig. IV.4): collapse, update, add, re-sort, commit.
 
+    The indices take the cycle's updates and additions together (:meth:`Store.deferred`).
+
     The buffer is emptied. Matched ids that were removed meanwhile are added as new
     features. Returns ``{"collapsed", "updated", "added", "resorted", "committed"}``
     (counts, and the names of the indices re-sorted).
@@ -420,9 +422,12 @@ def dbutil_cycle(store: Store, buffer: Buffer, *, fuse: bool = True, weights=Non
             f"buffer metrics {list(buffer.metrics)} differ from store metrics {list(store.metrics)}"
         )
     col = collapse_buffer(buffer, store.config, weights)
-    updated = update_database(store, col, fuse=fuse)
-    new_rows = np.flatnonzero((col.ids < 0) | ((col.ids >= 0) & ~np.isin(col.ids, updated)))
-    added = add_to_database(store, col, new_rows)
+    # the table takes the updates and the additions first, then every index the whole batch
+    # in one step (Store.deferred): one static build or one dynamic insert per index
+    with store.deferred():
+        updated = update_database(store, col, fuse=fuse)
+        new_rows = np.flatnonzero((col.ids < 0) | ((col.ids >= 0) & ~np.isin(col.ids, updated)))
+        added = add_to_database(store, col, new_rows)
     buffer.clear()
     resorted = resort(store)
     committed = store.commit() if store.config.commit_every_cycle else 0

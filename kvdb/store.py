@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import os
 import re
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,7 @@ __all__ = ["KINDS", "Rows", "Store", "StoreStats"]
 #: Feature kinds and their codes in the table.
 KINDS = ("ellipsoid", "prism")
 _KIND_CODE = {k: i for i, k in enumerate(KINDS)}
+_KIND_NAMES = np.array(KINDS, dtype=object)
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _Q0 = np.zeros(1, dtype=np.int64)  # the query selection of a single query
 _SMALL_BATCH = 32  # batches up to this many queries are planned on Python lists
@@ -176,6 +178,11 @@ class Store:
         self._backend: Any = None
         self._dirty: list[np.ndarray] = []
         self._deleted: list[np.ndarray] = []
+        # deferred index upkeep (:meth:`deferred`): nesting depth, the indexed values of the
+        # rows changed or removed since it began (row -> (m,) values), the rows added
+        self._defer = 0
+        self._pend_old: dict[int, np.ndarray] = {}
+        self._pend_new: set[int] = set()
         self._build_indices()
 
     @classmethod
@@ -307,7 +314,13 @@ class Store:
         if need <= cap:
             return
         dead = self._n_rows - self._n_alive
-        if dead > 0 and dead >= self._n_rows // 2 and self._n_alive + extra <= cap:
+        # (no compaction while index upkeep is deferred: it would renumber the pending rows)
+        if (
+            dead > 0
+            and dead >= self._n_rows // 2
+            and self._n_alive + extra <= cap
+            and not self._defer
+        ):
             self._compact()
             return
         new_cap = max(need, 2 * cap)
@@ -512,6 +525,118 @@ class Store:
             else:
                 self.stats.dynamic_inserts["nd"] = self.stats.dynamic_inserts.get("nd", 0) + b
 
+    @contextmanager
+    def deferred(self) -> Iterator[Store]:
+        """Defer the index upkeep of the adds, updates and removals inside the block to its end.
+
+        Thesis Fig. IV.4 applies a cycle's buffer to the database and then re-sorts: inside
+        ``with store.deferred():`` the table changes at once (``get``, ``rows``, ``nearest`` and
+        ``commit`` see every change) while the indices wait; at the end of the outermost block
+        every index takes the whole batch in one step under the rules of section IV.F — one
+        static build from the table when the batch's changes (a move counts twice) would reach
+        the allowance threshold or its new values leave the extremes of the last build,
+        otherwise one delete and one insert into the dynamic part. A search (or ``rebuild``,
+        ``resort``, ``allowance``) inside the block first brings the indices up to date, so
+        results stay exact throughout. The table is not compacted inside the block.
+        """
+        self._defer += 1
+        try:
+            yield self
+        finally:
+            self._defer -= 1
+            if self._defer == 0:
+                self._flush()
+
+    def _remember(self, rows: np.ndarray) -> None:
+        # the indexed values of rows about to change or go (first time in this deferral only;
+        # rows added in it are not in the indices yet)
+        pend, new = self._pend_old, self._pend_new
+        fresh = [r for r in rows.tolist() if r not in pend and r not in new]
+        if fresh:
+            old = self._values[fresh]
+            for r, v in zip(fresh, old, strict=True):
+                pend[r] = v
+
+    def _flush(self) -> None:
+        """Apply the deferred changes to every index (see :meth:`deferred`)."""
+        if not self._pend_old and not self._pend_new:
+            return
+        m = len(self.metrics)
+        old_rows = np.fromiter(self._pend_old.keys(), dtype=np.int32, count=len(self._pend_old))
+        old_vals = np.array(list(self._pend_old.values()), dtype=np.float64).reshape(-1, m)
+        new_rows = np.array(sorted(self._pend_new), dtype=np.int32)
+        self._pend_old = {}
+        self._pend_new = set()
+        alive = self._alive[old_rows]
+        mv_rows, mv_old = old_rows[alive], old_vals[alive]  # moved (or untouched) rows
+        mv_new = self._values[mv_rows]
+        rm_rows, rm_old = old_rows[~alive], old_vals[~alive]  # removed rows
+        ad_rows = new_rows[self._alive[new_rows]]  # added rows still alive
+        ad_vals = self._values[ad_rows]
+        changed = mv_old != mv_new
+        # deletes: moved rows (where the metric changed) and removed rows, at their indexed
+        # values; inserts: moved rows and added rows, at their values in the table
+        del_vals = np.vstack([mv_old, rm_old])
+        del_rows = np.concatenate([mv_rows, rm_rows])
+        del_mask = np.vstack([changed, np.ones((rm_rows.shape[0], m), dtype=bool)])
+        ins_vals = np.vstack([mv_new, ad_vals])
+        ins_rows = np.concatenate([mv_rows, ad_rows])
+        ins_mask = np.vstack([changed, np.ones((ad_rows.shape[0], m), dtype=bool)])
+        del_all = del_mask.all(axis=0)
+        ins_all = ins_mask.all(axis=0)
+        n_del_j = del_mask.sum(axis=0)
+        n_ins_j = ins_mask.sum(axis=0)
+        vmin = np.where(ins_mask, ins_vals, np.inf).min(axis=0) if ins_rows.shape[0] else None
+        vmax = np.where(ins_mask, ins_vals, -np.inf).max(axis=0) if ins_rows.shape[0] else None
+        live = None
+        for j, name in enumerate(self.metrics):
+            n_del, n_ins = int(n_del_j[j]), int(n_ins_j[j])
+            if n_del + n_ins == 0:
+                continue
+            kv = self._kv[j]
+            if n_ins and kv._breaks(n_del + n_ins, float(vmin[j]), float(vmax[j]), True):
+                if live is None:
+                    live = self._live_rows()
+                kv._build(self._values[live, j], live, presorted=False)
+                self.stats.static_rebuilds[name] += 1
+                continue
+            if n_del:
+                if del_all[j]:
+                    kv._delete(np.ascontiguousarray(del_vals[:, j]), del_rows)
+                else:
+                    c = del_mask[:, j]
+                    kv._delete(np.ascontiguousarray(del_vals[c, j]), del_rows[c])
+            if n_ins:
+                if ins_all[j]:
+                    iv, ir = np.ascontiguousarray(ins_vals[:, j]), ins_rows
+                else:
+                    c = ins_mask[:, j]
+                    iv, ir = np.ascontiguousarray(ins_vals[c, j]), ins_rows[c]
+                # the rules were checked above for the deletes and inserts together
+                kv._insert_dynamic(iv, ir)
+                self.stats.dynamic_inserts[name] = self.stats.dynamic_inserts.get(name, 0) + n_ins
+        if self._nd is not None:
+            d = self._nd_dims
+            dc = del_mask[:, d].any(axis=1)
+            ic = ins_mask[:, d].any(axis=1)
+            n_del, n_ins = int(dc.sum()), int(ic.sum())
+            ins_c = np.ascontiguousarray(ins_vals[ic][:, d])
+            if n_ins and self._nd.needs_rebuild(ins_c, n_del + n_ins):
+                if live is None:
+                    live = self._live_rows()
+                self._nd._build(np.ascontiguousarray(self._nd_source(live)), live)
+                self.stats.static_rebuilds["nd"] += 1
+            elif n_del + n_ins:
+                if n_del:
+                    self._nd.delete(np.ascontiguousarray(del_vals[dc][:, d]), del_rows[dc])
+                if n_ins:
+                    if self._nd.insert(ins_c, ins_rows[ic]):
+                        self.stats.static_rebuilds["nd"] += 1
+                    else:
+                        self.stats.dynamic_inserts["nd"] = (
+                            self.stats.dynamic_inserts.get("nd", 0) + n_ins
+                        )
+
     def rebuild(
         self,
         metrics: Sequence[str] | None = None,
@@ -536,6 +661,7 @@ class Store:
         from_table : bool
             Sort again from the table rather than merge the sorted parts.
         """
+        self._flush()
         if metrics is None:
             if compact and self._n_rows > self._n_alive:
                 self._compact()
@@ -564,6 +690,7 @@ class Store:
 
         Thesis Fig. IV.4 "re-sort database". Returns the names of the rebuilt indices.
         """
+        self._flush()
         thr = self.config.allowance_threshold
         todo = [n for j, n in enumerate(self.metrics) if self._kv[j].allowance >= thr > 0]
         if self._nd is not None and self._nd.allowance >= thr > 0:
@@ -574,6 +701,7 @@ class Store:
 
     def allowance(self) -> dict[str, float]:
         """The allowance A of eq. 4.14 of every index (metric names and ``"nd"``)."""
+        self._flush()
         out = {n: self._kv[j].allowance for j, n in enumerate(self.metrics)}
         if self._nd is not None:
             out["nd"] = self._nd.allowance
@@ -581,6 +709,7 @@ class Store:
 
     def nbytes(self) -> dict[str, int]:
         """Bytes held: ``table`` (every column, allocated capacity) and ``index``."""
+        self._flush()
         table = sum(
             getattr(self, n).nbytes
             for n in ("_values", "_sigmas", "_ids", "_kinds", "_n_obs", "_last_seen", "_alive")
@@ -642,7 +771,10 @@ class Store:
         self._n_rows += n
         self._n_alive += n
         self._next_id += n
-        self._index_insert(rows, v)
+        if self._defer:
+            self._pend_new.update(rows.tolist())
+        else:
+            self._index_insert(rows, v)
         if self._backend is not None:
             self._dirty.append(ids)
         return ids
@@ -662,6 +794,11 @@ class Store:
         ls = None if last_seen is None else self._check_last_seen(last_seen, n, 0.0)
         rows = self._lookup_rows(i).astype(np.int32)
         if n == 0:
+            return
+        if self._defer:
+            self._remember(rows)
+            self._values[rows] = v
+            self._set_rest(i, rows, s, no, ls)
             return
         old = self._values[rows]
         changed = old != v
@@ -708,6 +845,9 @@ class Store:
                     self.stats.dynamic_inserts["nd"] = self.stats.dynamic_inserts.get(
                         "nd", 0
                     ) + int(c.sum())
+        self._set_rest(i, rows, s, no, ls)
+
+    def _set_rest(self, ids, rows, s, no, ls) -> None:
         if s is not None:
             self._sigmas[rows] = s
         if no is not None:
@@ -715,7 +855,7 @@ class Store:
         if ls is not None:
             self._last_seen[rows] = ls
         if self._backend is not None:
-            self._dirty.append(i)
+            self._dirty.append(ids)
 
     def remove(self, ids) -> None:
         """Remove features ``ids`` (their ids are never given out again)."""
@@ -723,11 +863,14 @@ class Store:
         rows = self._lookup_rows(i).astype(np.int32)
         if i.shape[0] == 0:
             return
-        old = self._values[rows]
-        for j in range(len(self.metrics)):
-            self._kv[j]._delete(np.ascontiguousarray(old[:, j]), rows)
-        if self._nd is not None:
-            self._nd.delete(np.ascontiguousarray(old[:, self._nd_dims]), rows)
+        if self._defer:
+            self._remember(rows)
+        else:
+            old = self._values[rows]
+            for j in range(len(self.metrics)):
+                self._kv[j]._delete(np.ascontiguousarray(old[:, j]), rows)
+            if self._nd is not None:
+                self._nd.delete(np.ascontiguousarray(old[:, self._nd_dims]), rows)
         self._alive[rows] = False
         self._n_alive -= i.shape[0]
         if self._backend is not None:
@@ -739,7 +882,7 @@ class Store:
         rows = self._lookup_rows(i)
         return Rows(
             ids=i.copy(),
-            kinds=tuple(KINDS[c] for c in self._kinds[rows]),
+            kinds=tuple(_KIND_NAMES[self._kinds[rows]].tolist()),
             values=self._values[rows],
             sigmas=self._sigmas[rows],
             n_obs=self._n_obs[rows],
@@ -795,6 +938,8 @@ class Store:
         a = self._as_bounds(lo, "lo", 0)
         b = self._as_bounds(hi, "hi", 0)
         los, his, bounded = self._open_bounds(a[None, :], b[None, :], True)
+        if self._pend_old or self._pend_new:
+            self._flush()
         if self._n_alive > 0 and bounded.shape[0] > 0 and self._n_rows > self.config.scan_work:
             return self._ids[self._search_one(los, his, bounded)]
         return self._search_flat(los, his, bounded)[0]
@@ -830,7 +975,10 @@ class Store:
     def search_many_flat(self, lo, hi) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`search_many` as one flat id array and offsets (q + 1,): query ``i`` is
         ``ids[off[i]:off[i + 1]]`` (the fastest form for big batches)."""
-        return self._search_flat(*self._check_bounds(lo, hi, None))
+        bounds = self._check_bounds(lo, hi, None)
+        if self._pend_old or self._pend_new:
+            self._flush()
+        return self._search_flat(*bounds)
 
     def _search_flat(
         self, los: np.ndarray, his: np.ndarray, bounded: np.ndarray

@@ -136,13 +136,14 @@ def merge_duplicates(
     if merges:
         # the store in one update and one removal: the final state of the pairwise merges
         keep = sorted(changed - gone)
-        if keep:
-            store.update(
-                ids[keep],
-                vals[keep],
-                np.array([new_sig[k] for k in keep]),
-                n_obs=nobs[keep].astype(np.int64),
-                last_seen=last[keep],
-            )
-        store.remove(ids[sorted(gone)])
+        with store.deferred():  # the indices take both in one step
+            if keep:
+                store.update(
+                    ids[keep],
+                    vals[keep],
+                    np.array([new_sig[k] for k in keep]),
+                    n_obs=nobs[keep].astype(np.int64),
+                    last_seen=last[keep],
+                )
+            store.remove(ids[sorted(gone)])
     return merges

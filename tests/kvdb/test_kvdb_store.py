@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
@@ -194,6 +196,60 @@ def test_remove_everything_and_compaction_keep_ids():
     assert s.add(_workload(rng, 1), None, "prism").tolist() == [100]
 
 
+def test_deferred_upkeep_takes_a_batch_in_one_step_per_index():
+    rng = np.random.default_rng(22)
+    cfg = KvdbConfig(allowance_threshold=0.1, nd_metrics=["x", "y", "z"])
+    s = Store(METRICS, cfg)
+    s.add(_workload(rng, 600), None, "ellipsoid")
+    model = {int(i): v for i, v in zip(s.ids(), s.get(s.ids()).values, strict=True)}
+    inner = np.clip(_workload(rng, 8), [1, 1, 0.2, 5, -90, -90], [19, 19, 2.8, 95, 90, 90])
+
+    def check():
+        for _ in range(30):
+            c = rng.uniform([0, 0, 0, 0, -100, -100], [20, 20, 3, 100, 100, 100])
+            lo, hi = c - [4, 4, 1, 30, 60, 60], c + [4, 4, 1, 30, 60, 60]
+            assert s.search(lo, hi).tolist() == _truth(model, lo, hi)
+
+    # a small batch (4 moves, 8 adds, 3 removals: 19 changes into 600) stays dynamic, and the
+    # table sees every change at once while the indices wait
+    base = dict(s.stats.static_rebuilds)
+    with s.deferred():
+        ids = s.add(inner, None, "prism")
+        model.update({int(i): v for i, v in zip(ids, inner, strict=True)})
+        mv = s.ids()[:4]
+        v = np.clip(s.get(mv).values + 0.05, 1, 19)
+        s.update(mv, v)
+        model.update({int(i): r for i, r in zip(mv, v, strict=True)})
+        s.update(ids[:2], inner[:2] + 0.1)  # rows added in the same block, moved again
+        model.update({int(i): r for i, r in zip(ids[:2], inner[:2] + 0.1, strict=True)})
+        s.remove([int(ids[2]), 10, 11])  # one added in the block, two older
+        for i in (int(ids[2]), 10, 11):
+            del model[i]
+        assert np.array_equal(s.get(mv).values, v) and len(s) == len(model)
+        assert s.stats.dynamic_inserts.get("x", 0) == 0  # nothing applied yet
+    assert s.stats.static_rebuilds == base
+    assert s.stats.dynamic_inserts["x"] == 4 + 7 and s.stats.dynamic_inserts["nd"] == 4 + 7
+    check()
+    # a big batch: one static build per index, however many calls made it
+    with s.deferred():
+        for k in range(6):
+            mv = s.ids()[20 + 10 * k : 30 + 10 * k]
+            v = _workload(rng, 10)
+            s.update(mv, v)
+            model.update({int(i): r for i, r in zip(mv, v, strict=True)})
+        with s.deferred():  # nested: applied when the outer block ends
+            s.remove(s.ids()[100:103])
+        for i in list(model)[100:103]:
+            del model[i]
+        assert s.stats.static_rebuilds == base
+        check()  # a search inside the block brings the indices up to date first
+        s.remove(s.ids()[200:202])
+        for i in list(model)[200:202]:
+            del model[i]
+    assert all(s.stats.static_rebuilds[k] == base[k] + 1 for k in base)
+    check()
+
+
 coords = st.floats(0, 10, allow_nan=False, width=32)
 
 
@@ -205,6 +261,24 @@ class StoreMachine(RuleBasedStateMachine):
         cfg = KvdbConfig(allowance_threshold=0.3, nd_metrics=["x", "y"], nd_load=2.0)
         self.store = Store(["x", "y", "c"], cfg)
         self.model: dict[int, np.ndarray] = {}
+        self.deferrals = contextlib.ExitStack()
+        self.depth = 0
+
+    @precondition(lambda self: self.depth < 2)
+    @rule()
+    def begin_deferred(self):
+        self.deferrals.enter_context(self.store.deferred())
+        self.depth += 1
+
+    @precondition(lambda self: self.depth > 0)
+    @rule()
+    def end_deferred(self):
+        self.deferrals.close()  # leaves every open block (the indices catch up)
+        self.depth = 0
+        assert not self.store._pend_old and not self.store._pend_new
+
+    def teardown(self):
+        self.deferrals.close()
 
     @rule(rows=st.lists(st.tuples(coords, coords, coords), min_size=1, max_size=6))
     def add(self, rows):
