@@ -551,8 +551,9 @@ def fh_segment_work(edges, valid, k, min_size, work):  # pragma: no cover - comp
     ws = work.ravel().view(np.int32)
     comp = ws[0:npx]
     nxt = ws[npx : 2 * npx]
-    size = ws[2 * npx : 3 * npx]
-    thr = ws[3 * npx : 4 * npx].view(np.float32)  # Int(C) + k/|C| per component id
+    rec = ws[2 * npx : 4 * npx]  # per component id: |C| and Int(C) + k/|C| side by side
+    size = rec[0::2]
+    thr = rec.view(np.float32)[1::2]
     for p in range(npx):
         comp[p] = p
         nxt[p] = p
