@@ -574,54 +574,62 @@ def curvatures(p, q, r, s, t, dok, codes):
 # Channel kernels (cans.imaging.channels)
 
 
-@njit(**_JIT)
-def depth_valid(depth, dmin, dmax, dvalid):
-    """``dvalid = depth > 0 and dmin <= depth <= dmax`` (depth float32, finite, >= 0)."""
-    H, W = depth.shape
-    for i in range(H):
-        for j in range(W):
-            z = depth[i, j]
-            dvalid[i, j] = (z > 0.0) & (z >= dmin) & (z <= dmax)
-
-
 @njit(cache=True, nogil=True, error_model="numpy")
-def decimate(depth, dvalid, n, dd, vd, blur):
-    """Block means of the depth on the n×n grid; a block with an invalid pixel is invalid.
+def decimate(depth, dmin, dmax, n, dvalid, dd, vd, blur):
+    """Depth validity and block means of the depth on the n×n grid, in one pass.
 
-    ``dd`` float32 (hd, wd) mean depth (0 where invalid), ``vd`` bool validity, ``blur`` float32
-    (hd, wd, 2) the inputs of the mask-normalised smoothing: ``(dd · vd, vd)``. Strict IEEE
-    order (no fast-math): for n = 2 the sum is ``((a + b) + (c + d)) / 4`` as OpenCV's
-    ``INTER_AREA`` computes it, so the grid is the one ``cv2.resize`` gives.
+    ``dvalid`` bool (H, W): ``depth > 0`` and ``dmin <= depth <= dmax`` (depth float32, finite,
+    >= 0). ``dd`` float32 (hd, wd) the mean depth of each whole block (0 where a pixel of it is
+    invalid), ``vd`` bool its validity, ``blur`` float32 (hd, wd, 2) the inputs of the
+    mask-normalised smoothing: ``(dd · vd, vd)``. Strict IEEE order (no fast-math): for n = 2
+    the sum is ``((a + b) + (c + d)) / 4`` as OpenCV's ``INTER_AREA`` computes it, so the grid is
+    the one ``cv2.resize`` gives. Each block row is tested for validity and then averaged while
+    its depth rows are still in cache.
     """
+    H, W = depth.shape
     hd, wd = dd.shape
     inv = np.float32(1.0 / (n * n))
     zero = np.float32(0.0)
-    for bi in range(hd):
+    one = np.float32(1.0)
+    for bi in range(hd + 1):
         i0 = bi * n
-        for bj in range(wd):
-            j0 = bj * n
-            if n == 2:
-                acc = (depth[i0, j0] + depth[i0, j0 + 1]) + (
-                    depth[i0 + 1, j0] + depth[i0 + 1, j0 + 1]
-                )
-                ok = (
-                    dvalid[i0, j0]
-                    & dvalid[i0, j0 + 1]
-                    & dvalid[i0 + 1, j0]
-                    & dvalid[i0 + 1, j0 + 1]
-                )
-            else:
+        i1 = min(i0 + n, H) if bi < hd else H
+        for i in range(i0, i1):
+            d = depth[i]
+            v = dvalid[i]
+            for j in range(W):
+                z = d[j]
+                v[j] = (z > zero) & (z >= dmin) & (z <= dmax)
+        if bi == hd:
+            break
+        if n == 2:
+            da, db = depth[i0], depth[i0 + 1]
+            va, vb = dvalid[i0], dvalid[i0 + 1]
+            dd_, vd_, bl = dd[bi], vd[bi], blur[bi]
+            for bj in range(wd):
+                j0 = np.uint64(2 * bj)
+                j1 = np.uint64(2 * bj + 1)
+                acc = (da[j0] + da[j1]) + (db[j0] + db[j1])
+                ok = va[j0] & va[j1] & vb[j0] & vb[j1]
+                z = acc * inv if ok else zero
+                dd_[bj] = z
+                vd_[bj] = ok
+                bl[bj, 0] = z
+                bl[bj, 1] = one if ok else zero
+        else:
+            for bj in range(wd):
+                j0 = bj * n
                 acc = zero
                 ok = True
                 for a in range(n):
                     for b in range(n):
                         acc += depth[i0 + a, j0 + b]
                         ok &= dvalid[i0 + a, j0 + b]
-            z = acc * inv if ok else zero
-            dd[bi, bj] = z
-            vd[bi, bj] = ok
-            blur[bi, bj, 0] = z
-            blur[bi, bj, 1] = np.float32(1.0) if ok else zero
+                z = acc * inv if ok else zero
+                dd[bi, bj] = z
+                vd[bi, bj] = ok
+                blur[bi, bj, 0] = z
+                blur[bi, bj, 1] = one if ok else zero
 
 
 @njit(**_JIT)

@@ -289,6 +289,12 @@ def _unpack(frame: Any, need_rgb: bool, need_depth: bool) -> tuple[Any, Any, Int
 _BASE_SOURCES = ("X", "Y", "Z", "R", "G", "B", "L", "u", "v")
 
 
+def _depth_valid(depth: np.ndarray, cfg: ChannelConfig, dvalid: np.ndarray) -> None:
+    """``dvalid`` = depth > 0 and inside the configured range (in place)."""
+    lo, hi = np.float32(cfg.depth_min_m), np.float32(cfg.depth_max_m)
+    np.logical_and(depth > 0, (depth >= lo) & (depth <= hi), out=dvalid)
+
+
 def _gis_grid(
     depth: np.ndarray,
     dvalid: np.ndarray,
@@ -303,8 +309,9 @@ def _gis_grid(
     mask-normalised Gaussian of ``gis_smoothing_px`` (only valid points contribute; invalid stay
     invalid). Depth edges are tested on the unsmoothed block depths, the limit scaled by n.
 
-    Returns ``values`` float32 (G, hd, wd) (0 where invalid, limits applied), ``valid`` bool of
-    the same shape and the grid maps of :func:`_grid` (rowmap, colmap, rowin, colin).
+    Fills ``dvalid`` (bool (H, W), the depth validity) in the same pass over the depth. Returns
+    ``values`` float32 (G, hd, wd) (0 where invalid, limits applied), ``valid`` bool of the same
+    shape and the grid maps of :func:`_grid` (rowmap, colmap, rowin, colin).
     """
     n = cfg.gis_decimation
     H, W = depth.shape
@@ -312,6 +319,7 @@ def _gis_grid(
     xd, yd, *maps = _grid(intr.fx, intr.fy, intr.cx, intr.cy, W, H, n)
     if hd == 0 or wd == 0:
         # No whole block: every GIS pixel is invalid (rowin or colin is all False).
+        _depth_valid(depth, cfg, dvalid)
         shape = (len(names), 1, 1)
         return np.zeros(shape, dtype=np.float32), np.zeros(shape, dtype=np.bool_), tuple(maps)
     vals = np.zeros((len(names), hd, wd), dtype=np.float32)
@@ -319,7 +327,8 @@ def _gis_grid(
     dd = np.empty((hd, wd), dtype=np.float32)
     vd = np.empty((hd, wd), dtype=np.bool_)
     blur = np.empty((hd, wd, 2), dtype=np.float32)
-    _k.decimate(depth, dvalid, n, dd, vd, blur)
+    dmin, dmax = np.float32(cfg.depth_min_m), np.float32(cfg.depth_max_m)
+    _k.decimate(depth, dmin, dmax, n, dvalid, dd, vd, blur)
     if cfg.gis_smoothing_px > 0:
         # Both planes (depth · valid, valid) in one call; their ratio is the normalised mean.
         blur = cv2.GaussianBlur(
@@ -415,7 +424,11 @@ def compute_channels(
     if need_depth:
         depth = np.ascontiguousarray(depth)
         dvalid = np.empty((H, W), dtype=np.bool_)
-        _k.depth_valid(depth, np.float32(cfg.depth_min_m), np.float32(cfg.depth_max_m), dvalid)
+        if gis:
+            # The depth validity is computed by the decimation kernel, in the same pass.
+            gvals, goks, maps = _gis_grid(depth, dvalid, intr, gis, cfg)
+        else:
+            _depth_valid(depth, cfg, dvalid)
         for c, n in enumerate(want):
             if n in ("X", "Y", "Z"):
                 masks[c] = dvalid
@@ -423,7 +436,6 @@ def compute_channels(
         depth = np.zeros((H, W), dtype=np.float32)
         dvalid = np.zeros((H, W), dtype=np.bool_)
     if gis:
-        gvals, goks, maps = _gis_grid(depth, dvalid, intr, gis, cfg)
         for g, n in enumerate(gis):
             masks[want.index(n)] = _upsampled_mask(goks[g], dvalid, maps)
     else:

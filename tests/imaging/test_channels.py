@@ -277,3 +277,126 @@ def test_real_tum_frames(shared_data) -> None:
         assert conv.min() >= -100 - 1e-3 and conv.max() <= 100 + 1e-3
         rough = ch["surface_roughness"][ch.mask("surface_roughness")]
         assert rough.min() >= 1 - 1e-5
+
+
+def straightforward_channels(rgb, depth, intr, names, cfg):
+    """The channels by the plain formulas, one numpy/OpenCV call per step (no fused kernels)."""
+    from cans.imaging.gis import gis_metrics
+
+    H, W = depth.shape
+    ok = (depth > 0) & (depth >= cfg.depth_min_m) & (depth <= cfg.depth_max_m)
+    depth = np.where(ok, depth, np.float32(0.0))
+    xn = ((np.arange(W, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx))[None, :]
+    yn = ((np.arange(H, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy))[:, None]
+    luv = cv2.cvtColor(rgb, cv2.COLOR_RGB2Luv)
+    planes = {"X": (xn * depth, ok), "Y": (yn * depth, ok), "Z": (depth, ok)}
+    for c, n in enumerate("RGB"):
+        planes[n] = (rgb[:, :, c].astype(np.float32), np.ones((H, W), bool))
+    for c, n in enumerate("Luv"):
+        planes[n] = (luv[:, :, c].astype(np.float32), np.ones((H, W), bool))
+    n = cfg.gis_decimation
+    hd, wd = H // n, W // n
+    m = ok[: hd * n, : wd * n].astype(np.float32)
+    num = cv2.resize(depth[: hd * n, : wd * n] * m, (wd, hd), interpolation=cv2.INTER_AREA)
+    den = cv2.resize(m, (wd, hd), interpolation=cv2.INTER_AREA)
+    vd = den > np.float32(1.0 - 1e-4)
+    dd = np.zeros_like(num)
+    np.divide(num, den, out=dd, where=vd)
+    s = cfg.gis_smoothing_px
+    mv = vd.astype(np.float32)
+    snum = cv2.GaussianBlur(dd * mv, (0, 0), s, borderType=cv2.BORDER_REPLICATE)
+    sden = cv2.GaussianBlur(mv, (0, 0), s, borderType=cv2.BORDER_REPLICATE)
+    zs = np.zeros_like(dd)
+    np.divide(snum, sden, out=zs, where=vd & (sden > 1e-6))
+    c0 = (n - 1) / 2.0
+    xd = ((np.arange(wd) * n + c0 - intr.cx) / intr.fx).astype(np.float32)[None, :]
+    yd = ((np.arange(hd) * n + c0 - intr.cy) / intr.fy).astype(np.float32)[:, None]
+    gis = [g for g in names if g in GIS_METRICS]
+    res = gis_metrics(
+        xd * zs,
+        yd * zs,
+        -zs,
+        vd,
+        gis,
+        step=cfg.gis_step_px,
+        max_step=np.float32(cfg.gis_max_depth_step * n) * dd,
+        edge_field=-dd,
+    )
+    for g, (vals, vok) in res.items():
+        up = np.zeros((H, W), np.float32)
+        upok = np.zeros((H, W), bool)
+        up[: hd * n, : wd * n] = np.repeat(np.repeat(vals, n, axis=0), n, axis=1)
+        upok[: hd * n, : wd * n] = np.repeat(np.repeat(vok, n, axis=0), n, axis=1)
+        upok &= ok
+        planes[g] = (np.where(upok, up, np.float32(0.0)), upok)
+    for g, lim in cfg.limits.items():
+        if g in planes:
+            vals, vok = planes[g]
+            vals = np.clip(vals, lim.lo, lim.hi)
+            vals[np.abs(vals) <= lim.noise] = 0.0
+            planes[g] = (np.where(vok, vals, np.float32(0.0)), vok)
+    return np.stack([planes[g][0] for g in names], axis=2), np.stack(
+        [planes[g][1] for g in names], axis=2
+    )
+
+
+def bumpy_frame(h: int, w: int, seed: int = 4):
+    """A ball in front of a tilted plane, with holes and noise: edges, flats and curvature."""
+    intr = Intrinsics(fx=1.3 * w, fy=1.3 * w, cx=w / 2 - 0.3, cy=h / 2 + 0.2, width=w, height=h)
+    rng = np.random.default_rng(seed)
+    ball = sphere_depth(0.25, 1.2, intr)
+    rr, cc = np.mgrid[0:h, 0:w]
+    plane = (1.8 + 0.004 * rr + 0.001 * cc).astype(np.float32)
+    depth = np.where((ball > 0) & (ball < plane), ball, plane).astype(np.float32)
+    depth += rng.normal(0, 1e-3, depth.shape).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.01] = 0.0
+    depth[5:9, 10:17] = 0.0
+    rgb = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    return rgb, depth, intr
+
+
+@pytest.mark.parametrize(("h", "w", "decimation"), [(96, 128, 2), (101, 121, 2), (100, 125, 3)])
+def test_fused_path_matches_the_straightforward_formulas(h: int, w: int, decimation: int) -> None:
+    rgb, depth, intr = bumpy_frame(h, w)
+    cfg = ChannelConfig(gis_decimation=decimation)
+    four = list(ImagingConfig().gis_metrics)
+    base = ["X", "Y", "Z", "R", "G", "B", "L", "u", "v"]
+    for names in (base + four, ["slope_azimuth_homogeneity", "Z", "u", "X", *four[:2]]):
+        ch = compute_channels((rgb, depth, intr), names, cfg)
+        want, want_ok = straightforward_channels(rgb, depth, intr, names, cfg)
+        np.testing.assert_array_equal(ch.channel_valid, want_ok)
+        assert np.array_equal(ch.valid, want_ok.all(axis=2))
+        gis = [names.index(g) for g in names if g in GIS_METRICS]
+        rest = [c for c in range(len(names)) if c not in gis]
+        np.testing.assert_array_equal(ch.data[:, :, rest], want[:, :, rest])
+        if w % 16 == 0 and decimation == 2:
+            # The 2×2 block means are summed in OpenCV's order and the smoothing of the pair
+            # (depth · valid, valid) in one call equals two calls when the grid width leaves no
+            # tail to OpenCV's vector loop: the same metrics, bit for bit.
+            np.testing.assert_array_equal(ch.data, want)
+            continue
+        # Otherwise the sums differ in the last bit here and there, which the azimuth indices
+        # (directions of near-flat gradients) amplify to a few 1e-4.
+        for c in gis:
+            atol = (
+                5e-3
+                if names[c] in ("slope_azimuth_convergence", "slope_azimuth_divergence")
+                else 1e-4
+            )
+            np.testing.assert_allclose(
+                ch.data[:, :, c], want[:, :, c], rtol=1e-4, atol=atol, err_msg=names[c]
+            )
+
+
+def test_masks_are_lazy_shared_and_read_only() -> None:
+    rgb, depth, intr = bumpy_frame(60, 80)
+    names = ["X", "Z", "R", "v", "surface_roughness", "slope_azimuth_convergence"]
+    ch = compute_channels((rgb, depth, intr), names)
+    assert ch.mask("X") is ch.mask("Z") and ch.mask("R") is ch.mask("v")
+    assert ch.mask("surface_roughness") is ch.mask("surface_roughness")
+    for m in ch.masks:
+        assert m.dtype == bool and m.shape == (60, 80) and not m.flags.writeable
+    assert ch.mask("R").all()
+    assert np.array_equal(ch.valid, np.logical_and.reduce(ch.masks))
+    with pytest.raises(ValueError):
+        ch.mask("Z")[0, 0] = False

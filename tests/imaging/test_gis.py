@@ -464,3 +464,71 @@ def test_metrics_are_invariant_under_rotation_and_mirror_of_the_image(transform:
         assert ma.sum() > 1000, name
         scale = max(1.0, float(np.abs(va[ma]).max()))
         np.testing.assert_allclose(t(va)[mb], vb[mb], rtol=1e-3, atol=1e-4 * scale, err_msg=name)
+
+
+def test_float32_atan2_approximation_matches_numpy() -> None:
+    rng = np.random.default_rng(2)
+    y = np.abs(rng.normal(size=20000)).astype(np.float32)
+    x = rng.normal(size=20000).astype(np.float32)
+    y[:4] = [0.0, 1.0, 0.0, 0.0]
+    x[:4] = [-1.0, 0.0, 2.0, 0.0]
+    got = _gis_kernels.atan2_pos32(y, x)
+    assert got.dtype == np.float32
+    assert np.max(np.abs(got - np.arctan2(y.astype(np.float64), x))) < 2.5e-6
+    assert got[3] == 0.0  # atan2(0, 0): no division by zero, no NaN
+
+
+def evans_young_d1(f: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Evans–Young first derivatives (per pixel) on the interior [k:-k, k:-k], float64."""
+    f = f.astype(np.float64)
+    H_, W_ = f.shape
+
+    def at(di: int, dj: int) -> np.ndarray:
+        return f[k + di : H_ - k + di, k + dj : W_ - k + dj]
+
+    fc = (at(-k, k) + at(0, k) + at(k, k) - at(-k, -k) - at(0, -k) - at(k, -k)) / (6 * k)
+    fr = (at(k, -k) + at(k, 0) + at(k, k) - at(-k, -k) - at(-k, 0) - at(-k, k)) / (6 * k)
+    return fc, fr
+
+
+def test_float32_azimuth_path_matches_the_float64_formulas() -> None:
+    # The kernels compute the downslope field and the divergence in float32 (the fields'
+    # precision) for speed; a straightforward float64 evaluation of the same formulas on the same
+    # float32 point cloud (a saddle-shaped paraboloid) must agree to float32 rounding.
+    x, y, h, ok = (
+        a.astype(np.float32) if a.dtype != bool else a for a in paraboloid(0.8, -0.5, 0.3)
+    )
+    k = 1
+    names = ["slope_azimuth_divergence", "slope_azimuth_convergence", "slope_azimuth_homogeneity"]
+    out = gis_metrics(x, y, h, ok, names, step=k)
+    # p, q by the chain rule in float64.
+    xc, xr = evans_young_d1(x, k)
+    yc, yr = evans_young_d1(y, k)
+    hc, hr = evans_young_d1(h, k)
+    det = xc * yr - xr * yc
+    p = (hc * yr - hr * yc) / det
+    q = (hr * xc - hc * xr) / det
+    g = np.hypot(p, q)
+    g_safe = np.where(g > 0, g, 1.0)
+    ux = np.zeros_like(x, dtype=np.float64)
+    uy = np.zeros_like(ux)
+    ux[k:-k, k:-k] = np.where(g > 0, -p / g_safe, 0.0)
+    uy[k:-k, k:-k] = np.where(g > 0, -q / g_safe, 0.0)
+    uxc, uxr = evans_young_d1(ux, k)
+    uyc, uyr = evans_young_d1(uy, k)
+    # div u = d(ux)/dx + d(uy)/dy with [d/dx, d/dy] = [d/dc, d/dr] J^-1.
+    div = np.zeros_like(ux)
+    div[k:-k, k:-k] = (uxc * yr - uxr * yc) / det + (uyr * xc - uyc * xr) / det
+    conv_bf, hom_bf = brute_force_azimuth(x.astype(np.float64), y.astype(np.float64), ux, uy, k)
+    inner = np.zeros_like(ok)
+    inner[3 * k : -3 * k, 3 * k : -3 * k] = True
+    got, m = out["slope_azimuth_divergence"]
+    use = m & inner
+    assert use.sum() > 0.8 * inner.sum()
+    assert_close(got, div, use, 2e-4, 1e-4, "divergence")
+    # (The brute force does not skip flat neighbours: compare where the stencil has none, i.e.
+    # where the divergence is valid.)
+    got, m = out["slope_azimuth_convergence"]
+    assert_close(got, conv_bf, m & use, 0, 1e-3, "convergence")
+    got, m = out["slope_azimuth_homogeneity"]
+    assert_close(got, hom_bf, m & use, 0, 1e-6, "homogeneity")
