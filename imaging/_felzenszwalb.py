@@ -239,8 +239,8 @@ def graph_weights(
     produced into a ring of 2r + 1 horizontally smoothed rows and two smoothed rows, which stay
     in cache; the weights of row i are computed as soon as the smoothed rows i and i + 1 exist
     (parameters and the -1 convention as in :func:`edge_weights`) into ``out`` (4, H, W).
-    Returns ``(use, n, wmax)``: the usable mask (H, W), the number of usable edges and their
-    largest weight (0 if none). ``arr`` must be C-contiguous.
+    Returns ``(use, n, wmax)``: the usable mask (H, W), the number of usable edges with a
+    finite weight and the largest of those weights (0 if none). ``arr`` must be C-contiguous.
     """
     h, w, _ = arr.shape
     nc = idx.shape[0]
@@ -326,17 +326,21 @@ def graph_weights(
                 else:
                     _row_abs(ra, rb, o, wk)
             ub = ua if di == 0 else use[i]
-            _row_mask(ua[j0 : j0 + m], ub[j0 + dj : j0 + dj + m], o)
+            va = ua[j0 : j0 + m]
+            vb = ub[j0 + dj : j0 + dj + m]
+            ne_row = 0
+            for t in range(m):  # mask, count and largest finite weight in one select loop
+                ok = va[t] & vb[t]
+                v = o[t] if ok else float32(-1.0)
+                o[t] = v
+                good = ok & (v >= float32(0.0)) & (v < np.inf)
+                ne_row += good
+                wmax = max(wmax, v if good else float32(0.0))
+            n_edges += ne_row
             if dj == 1:
                 orow[w - 1] = -1.0
             elif dj == -1:
                 orow[0] = -1.0
-            ob = o.view(np.uint32)
-            ne_row = 0
-            for t in range(m):
-                ne_row += ob[t] < _FINITE_POS
-                wmax = max(wmax, o[t])
-            n_edges += ne_row
     return use, n_edges, wmax
 
 
