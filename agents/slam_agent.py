@@ -27,7 +27,7 @@ from cans.agents.messages import BufferEntry, BufferEntryMsg, FeaturesMsg, SlamS
 from cans.config.errors import InputError
 from cans.slam.association import centroid_gate, globalise_values
 from cans.slam.odometry import VisualOdometry
-from cans.slam.ukf import PoseUKF, SlamState
+from cans.slam.ukf import PoseUKF, SlamState, quat_from_matrix
 
 __all__ = ["SlamAgent", "buffer_message", "initial_pose"]
 
@@ -105,9 +105,7 @@ def buffer_message(
 
 
 def _tum_line(stamp_s: float, T: np.ndarray) -> str:
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
-    if q[3] < 0:
-        q = -q
+    q = quat_from_matrix(T[:3, :3])  # scalar part >= 0
     p = T[:3, 3]
     return (
         f"{stamp_s:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} "

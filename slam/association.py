@@ -24,13 +24,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from cans.config.errors import InputError
 from cans.config.kvdb import KvdbConfig
 from cans.config.validation import check_array
 from cans.imaging.features import Feature
 from cans.kvdb.ops import define_search_range
+from cans.slam.ukf import _quat_from_matrix
 
 __all__ = [
     "Association",
@@ -66,7 +66,7 @@ def _quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
 def _rotate_quats(R: np.ndarray, q: np.ndarray) -> np.ndarray:
     """World quaternions (n, 4) ``R · q_i``, unit, scalar last and >= 0."""
     qn = q / np.linalg.norm(q, axis=1, keepdims=True)
-    out = _quat_mul(Rotation.from_matrix(R).as_quat(), qn)
+    out = _quat_mul(_quat_from_matrix(np.ascontiguousarray(R)), qn)
     out /= np.linalg.norm(out, axis=1, keepdims=True)
     out[out[:, 3] < 0] *= -1.0
     return out

@@ -38,7 +38,14 @@ from cans.config.errors import InputError
 from cans.config.slam import SlamConfig
 from cans.config.validation import check_array
 
-__all__ = ["PoseUKF", "SlamState", "rotation_mean", "state_add", "state_residual"]
+__all__ = [
+    "PoseUKF",
+    "SlamState",
+    "quat_from_matrix",
+    "rotation_mean",
+    "state_add",
+    "state_residual",
+]
 
 DIM_X = 12
 _P, _V, _TH, _W = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
@@ -90,6 +97,48 @@ def _log(R: np.ndarray) -> np.ndarray:
     if axis @ w < 0:
         axis = -axis
     return th * axis
+
+
+@njit(cache=True)
+def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) of a rotation matrix, scalar part >= 0.
+
+    Shepperd's method (Shepperd 1978, "Quaternion from rotation matrix", J. Guidance and
+    Control 1(3)): the largest of the four squared components decides the formula, which keeps
+    the division well conditioned for every rotation.
+    """
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    q = np.empty(4)
+    k = 0
+    if R[1, 1] > R[k, k]:
+        k = 1
+    if R[2, 2] > R[k, k]:
+        k = 2
+    if tr >= R[k, k]:
+        q[0] = R[2, 1] - R[1, 2]
+        q[1] = R[0, 2] - R[2, 0]
+        q[2] = R[1, 0] - R[0, 1]
+        q[3] = 1.0 + tr
+    else:
+        i = k
+        j = (i + 1) % 3
+        m = (j + 1) % 3
+        q[i] = 1.0 - tr + 2.0 * R[i, i]
+        q[j] = R[j, i] + R[i, j]
+        q[m] = R[m, i] + R[i, m]
+        q[3] = R[m, j] - R[j, m]
+    q /= np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if q[3] < 0:
+        q = -q
+    return q
+
+
+def quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """(4,) unit quaternion ``x y z w`` (scalar last, ``w >= 0``) of the (3, 3) rotation ``R``
+    (compiled; the same quaternion as scipy's ``Rotation.from_matrix(R).as_quat()`` up to
+    its sign and rounding)."""
+    M = check_array(R, "R", shape=(3, 3), finite=True)
+    return _quat_from_matrix(np.ascontiguousarray(M))
 
 
 @njit(cache=True)
@@ -232,7 +281,7 @@ class SlamState:
     @property
     def quat_xyzw(self) -> np.ndarray:
         """(4,) camera orientation in the world, scalar last."""
-        return Rotation.from_matrix(self.T_world_camera[:3, :3]).as_quat()
+        return _quat_from_matrix(np.ascontiguousarray(self.T_world_camera[:3, :3]))
 
 
 class PoseUKF:
@@ -326,7 +375,7 @@ class PoseUKF:
         if T_prev_curr is not None:
             u = check_array(T_prev_curr, "T_prev_curr", shape=(4, 4), finite=True)
             self._motion = ("odometry", u)
-            mean_dR = Rotation.from_matrix(u[:3, :3])
+            mean_dR = Rotation.from_quat(_quat_from_matrix(np.ascontiguousarray(u[:3, :3])))
         elif gyro_rps is not None:
             w = check_array(gyro_rps, "gyro_rps", shape=(3,), finite=True)
             self._motion = ("gyro", w)

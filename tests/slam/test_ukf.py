@@ -145,3 +145,21 @@ def test_nees_is_consistent_on_a_simulated_run():
     inside = np.mean((per_step > lo) & (per_step < hi))
     assert inside >= 0.85, (inside, per_step)
     assert 4.5 < nees.mean() < 7.5, nees.mean()
+
+
+def test_quaternion_of_a_matrix_is_scipys():
+    from cans.slam.ukf import quat_from_matrix
+
+    rng = np.random.default_rng(9)
+    vecs = list(rng.normal(size=(200, 3)))
+    # near pi about each axis and the identity: every branch of the method
+    vecs += [np.array(v) * (np.pi - 1e-9) for v in np.eye(3)] + [np.zeros(3), [1e-12, 0, 0]]
+    for v in vecs:
+        R = Rotation.from_rotvec(v).as_matrix()
+        q = quat_from_matrix(R)
+        want = Rotation.from_matrix(R).as_quat()
+        want = want if want[3] >= 0 else -want
+        assert q[3] >= 0 and np.allclose(q, want, atol=1e-12) or np.allclose(q, -want, atol=1e-12)
+        assert np.allclose(Rotation.from_quat(q).as_matrix(), R, atol=1e-12)
+    with pytest.raises(InputError, match="R"):
+        quat_from_matrix(np.eye(4))
