@@ -184,17 +184,23 @@ def _prepare_row(arr, bits, idx, valid, big, i, use, prow, r):  # pragma: no cov
     # fastmath cannot assume away.
     _, w, _ = arr.shape
     nc = idx.shape[0]
+    row = arr[i]
+    brow = bits[i]
+    vrow = valid[i]
+    urow = use[i]
     for j in range(w):
-        ok = valid[i, j]
+        px = row[j]
+        pb = brow[j]
+        ok = vrow[j]
         if ok:
             for t in range(nc):
-                if (bits[i, j, idx[t]] & uint32(0x7F800000)) == uint32(0x7F800000):
+                if (pb[idx[t]] & uint32(0x7F800000)) == uint32(0x7F800000):
                     ok = False
                     break
-        use[i, j] = ok
+        urow[j] = ok
         if ok:
             for t in range(nc):
-                prow[t, r + j] = min(max(arr[i, j, idx[t]], -big), big)
+                prow[t, r + j] = min(max(px[idx[t]], -big), big)
             prow[nc, r + j] = float32(1.0)
         else:
             for t in range(nc + 1):
