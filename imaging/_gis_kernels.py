@@ -597,7 +597,8 @@ def decimate(depth, dmin, dmax, n, dvalid, dd, vd, blur):
         for i in range(i0, i1):
             d = depth[i]
             v = dvalid[i]
-            for j in range(W):
+            for jj in range(W):
+                j = np.uint64(jj)
                 z = d[j]
                 v[j] = (z > zero) & (z >= dmin) & (z <= dmax)
         if bi == hd:
