@@ -12,7 +12,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rodrigues(w0: float, w1: float, w2: float) -> np.ndarray:
     R = np.eye(3)
     th = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
@@ -39,7 +39,7 @@ def _rodrigues(w0: float, w1: float, w2: float) -> np.ndarray:
     return R
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def refine_pose(
     T_cw: np.ndarray,
     X: np.ndarray,
@@ -69,6 +69,9 @@ def refine_pose(
     T = T_cw.copy()
     n = X.shape[0]
     sp = 1.0 / pixel_sigma
+    Ju = np.empty(6)
+    Jv = np.empty(6)
+    Jz = np.empty(6)
     for _ in range(iters):
         A = np.zeros((6, 6))
         g = np.zeros(6)
@@ -92,9 +95,13 @@ def refine_pose(
             gu0, gu1, gu2 = a, 0.0, -a * x * iz
             gv0, gv1, gv2 = 0.0, b, -b * y * iz
             gz0, gz1, gz2 = 0.0, 0.0, wz[i]
-            Ju = np.array([y * gu2 - z * gu1, z * gu0 - x * gu2, x * gu1 - y * gu0, gu0, gu1, gu2])
-            Jv = np.array([y * gv2 - z * gv1, z * gv0 - x * gv2, x * gv1 - y * gv0, gv0, gv1, gv2])
-            Jz = np.array([y * gz2 - z * gz1, z * gz0 - x * gz2, x * gz1 - y * gz0, gz0, gz1, gz2])
+            # rows of the (3, 6) Jacobian in arrays allocated once per call (same arithmetic)
+            Ju[0], Ju[1], Ju[2] = y * gu2 - z * gu1, z * gu0 - x * gu2, x * gu1 - y * gu0
+            Ju[3], Ju[4], Ju[5] = gu0, gu1, gu2
+            Jv[0], Jv[1], Jv[2] = y * gv2 - z * gv1, z * gv0 - x * gv2, x * gv1 - y * gv0
+            Jv[3], Jv[4], Jv[5] = gv0, gv1, gv2
+            Jz[0], Jz[1], Jz[2] = y * gz2 - z * gz1, z * gz0 - x * gz2, x * gz1 - y * gz0
+            Jz[3], Jz[4], Jz[5] = gz0, gz1, gz2
             for r in range(6):
                 g[r] += w * (Ju[r] * ru + Jv[r] * rv + Jz[r] * rz)
                 for c in range(r, 6):
