@@ -14,8 +14,9 @@ Speed notes (what is exact and what is not):
 - The weights are computed in row loops that LLVM vectorises (``error_model="numpy"`` drops the
   division-by-zero checks that would prevent it). The sigmoid needs one exponential per channel
   and edge; it is evaluated as ``2**y`` with ``y`` split into an integer part (written into the
-  float's exponent bits) and a fraction in [-0.5, 0.5) (a degree-7 polynomial, relative error
-  below 1e-9), so it vectorises too. Its error against float64 is at float32 rounding level.
+  float's exponent bits) and a fraction in [-0.5, 0.5) (a degree-5 polynomial, relative error
+  2.5e-7 in float32, a few float32 ulps), so it vectorises too; each sigmoid term is then within
+  1e-7 of float64.
 - Sorting, two variants. :func:`sorted_edges` (exact): an LSD radix sort on the bit patterns of
   the non-negative float32 weights, two passes of 16 bits with weight and id packed in one 8-byte
   word; identical to a stable sort of the float32 values. :func:`sorted_edges_quantised` (the
@@ -82,31 +83,21 @@ def _row_sigmoid(a, b, out, buf_f, buf_i, ln_a, neg_om, c, cz, lc, wk):  # pragm
         y = max(min(y, float32(125.0)), float32(-125.0))
         n = np.floor(y + float32(0.5))
         f = y - n
-        p = float32(1.0) + f * (
+        # degree-5 fit of 2**f on [-0.5, 0.5] (Chebyshev nodes): relative error 2.5e-7
+        p = float32(1.0000001) + f * (
             float32(0.6931472)
             + f
             * (
-                float32(0.2402265)
-                + f
-                * (
-                    float32(0.05550411)
-                    + f
-                    * (
-                        float32(0.009618129)
-                        + f
-                        * (
-                            float32(0.001333355)
-                            + f * (float32(0.0001540353) + f * float32(1.5252734e-05))
-                        )
-                    )
-                )
+                float32(0.24022107)
+                + f * (float32(0.05550327) + f * (float32(0.009676047) + f * float32(0.0013400442)))
             )
         )
         buf_f[t] = p
         buf_i[m + t] = (int32(n) + int32(127)) << int32(23)
     for t in range(m):
         e = buf_f[t] * buf_f[m + t]
-        out[t] += wk * (c / (float32(1.0) + e) - cz)
+        # S >= 0 (S(0) = 0, increasing); rounding must not make a weight negative (= dropped)
+        out[t] += wk * max(c / (float32(1.0) + e) - cz, float32(0.0))
 
 
 @njit(**_OPTS)

@@ -508,6 +508,28 @@ def test_constant_image_is_one_label(method):
     assert np.all(lab == 0)
 
 
+def test_sigmoid_weight_of_equal_pixels_is_zero_not_negative():
+    # Table III.6's levels (10, 150, 200): in float32, C / (1 + P e^(Omega L / 2)) - C Z rounds
+    # to about -2e-7; a negative weight would mark the edge as dropped, splitting flat regions
+    from cans.config.imaging import SigmoidLevels
+    from cans.imaging.segmentation import _sigmoid_arrays
+
+    lv = SigmoidLevels(noise=10.0, saturation=150.0, range_L=200.0)
+    p = solve_sigmoid(10.0, 150.0, 200.0)
+    _, ln_a, _, cs, czs, _ = _sigmoid_arrays([p])
+    raw = np.float32(cs[0]) / (np.float32(1) + np.float32(np.exp(ln_a[0]))) - czs[0]
+    assert raw < 0  # the rounding this guards against
+    img = np.full((12, 15, 1), 77.0, np.float32)
+    cfg = SegmentationConfig(
+        channels=["R"], weights=[1.0], sigmoid={"R": lv}, k=1e-6, sigma=0.5, min_size=1
+    )
+    assert np.all(segment(img, None, cfg) == 0)
+    out = np.empty((4, 12, 15), np.float32)
+    fhk.edge_weights(img.transpose(2, 0, 1).copy(), np.ones(1, np.float32),
+                     *_sigmoid_arrays([p]), np.ones((12, 15), bool), out)  # fmt: skip
+    assert np.all(out[0, :, :-1] == 0.0)
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_all_invalid_gives_all_minus_one(method):
     img = np.random.default_rng(0).random((10, 12, 3)).astype(np.float32)

@@ -14,7 +14,8 @@ from cans.imaging.sigmoid import SigmoidParams, solve_sigmoid
 
 def _s(x, C, P, Z, Omega, L):
     """Eq. 3.19 written out independently of the module."""
-    return C * (1.0 / (1.0 + P * np.exp(-Omega * (np.asarray(x, float) - L / 2.0))) - Z)
+    with np.errstate(over="ignore"):  # P e^(...) -> inf is the limit S -> -C Z, not an error
+        return C * (1.0 / (1.0 + P * np.exp(-Omega * (np.asarray(x, float) - L / 2.0))) - Z)
 
 
 def test_xyz_row_of_tables_iii7_and_v1_in_millimetres():
