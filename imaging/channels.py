@@ -318,9 +318,10 @@ def _gis_grid(
     hd, wd = H // n, W // n
     xd, yd, *maps = _grid(intr.fx, intr.fy, intr.cx, intr.cy, W, H, n)
     if hd == 0 or wd == 0:
-        # No whole block: every GIS pixel is invalid (rowin or colin is all False).
+        # No whole block: every GIS pixel is invalid (rowin or colin is all False). The planes
+        # still cover every index the clamped maps give, so the kernels read inside them.
         _depth_valid(depth, cfg, dvalid)
-        shape = (len(names), 1, 1)
+        shape = (len(names), max(hd, 1), max(wd, 1))
         return np.zeros(shape, dtype=np.float32), np.zeros(shape, dtype=np.bool_), tuple(maps)
     vals = np.zeros((len(names), hd, wd), dtype=np.float32)
     oks = np.zeros((len(names), hd, wd), dtype=np.bool_)

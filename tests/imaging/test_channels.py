@@ -400,3 +400,21 @@ def test_masks_are_lazy_shared_and_read_only() -> None:
     assert np.array_equal(ch.valid, np.logical_and.reduce(ch.masks))
     with pytest.raises(ValueError):
         ch.mask("Z")[0, 0] = False
+
+
+@pytest.mark.parametrize(("h", "w"), [(1, 9), (9, 1), (3, 3), (5, 7)])
+def test_images_smaller_than_the_gis_stencil(h: int, w: int) -> None:
+    intr = Intrinsics(fx=10.0, fy=10.0, cx=w / 2, cy=h / 2, width=w, height=h)
+    rgb = np.full((h, w, 3), 9, np.uint8)
+    depth = np.full((h, w), 1.5, np.float32)
+    for names in (
+        None,
+        ["X", "Y", "Z", "R", "G", "B", "L", "u", "v", *ImagingConfig().gis_metrics],
+    ):
+        ch = compute_channels((rgb, depth, intr), names, ChannelConfig(gis_decimation=2))
+        assert np.isfinite(ch.data).all()
+        assert ch.mask("Z").all()
+        for name in GIS_METRICS:
+            if name in ch:
+                assert not ch.mask(name).any(), name
+                assert np.all(ch[name] == 0), name

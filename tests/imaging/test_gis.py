@@ -532,3 +532,13 @@ def test_float32_azimuth_path_matches_the_float64_formulas() -> None:
     assert_close(got, conv_bf, m & use, 0, 1e-3, "convergence")
     got, m = out["slope_azimuth_homogeneity"]
     assert_close(got, hom_bf, m & use, 0, 1e-6, "homogeneity")
+
+
+def test_every_kernel_releases_the_gil() -> None:
+    # Imaging runs in a thread next to SLAM: every compiled kernel must be nogil.
+    from numba.core.registry import CPUDispatcher
+
+    kernels = {n: f for n, f in vars(_gis_kernels).items() if isinstance(f, CPUDispatcher)}
+    assert {"downslope", "azimuth", "roughness", "fill_stack_canonical"} <= set(kernels)
+    for name, f in kernels.items():
+        assert f.targetoptions.get("nogil") is True, name
