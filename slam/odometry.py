@@ -261,6 +261,11 @@ class VisualOdometry:
             raise InputError(
                 f"prediction_inlier_fraction: expected 0..1, got {prediction_inlier_fraction!r}"
             )
+        r = max(int(round(self.min_corner_distance / 2)), 1)
+        disc = np.full((2 * r + 1, 2 * r + 1), 255, np.uint8)
+        cv2.circle(disc, (r, r), r, 0, -1)
+        dy, dx = np.nonzero(disc == 0)
+        self._disc = (dy.astype(np.int32) - r, dx.astype(np.int32) - r)
         self.reset()
 
     # -- state ------------------------------------------------------------------------------
@@ -334,11 +339,15 @@ class VisualOdometry:
         # Shi-Tomasi on the half-resolution image (4x cheaper), refined on the full image
         small = cv2.pyrDown(grey)
         mask = np.full(small.shape, 255, np.uint8)
-        r = max(int(round(self.min_corner_distance / 2)), 1)
         if len(self._uv):
+            # a filled disc of radius min_corner_distance / 2 around every tracked corner: the
+            # pixels cv2.circle fills around an integer centre, stamped at every centre at once
             pts = np.rint(self._uv / 2).astype(np.int32)
-            for u, v in pts:
-                cv2.circle(mask, (int(u), int(v)), r, 0, -1)
+            dy, dx = self._disc
+            rr = (pts[:, 1:2] + dy[None, :]).ravel()
+            cc = (pts[:, 0:1] + dx[None, :]).ravel()
+            inside = (rr >= 0) & (rr < mask.shape[0]) & (cc >= 0) & (cc < mask.shape[1])
+            mask[rr[inside], cc[inside]] = 0
         corners = cv2.goodFeaturesToTrack(
             small,
             maxCorners=int(limit),
