@@ -418,3 +418,17 @@ def test_images_smaller_than_the_gis_stencil(h: int, w: int) -> None:
             if name in ch:
                 assert not ch.mask(name).any(), name
                 assert np.all(ch[name] == 0), name
+
+
+def test_threads_give_the_serial_results() -> None:
+    # The kernels release the GIL and share only read-only cached rays: frames computed in
+    # concurrent threads equal the serial results.
+    from concurrent.futures import ThreadPoolExecutor
+
+    frames = [bumpy_frame(96, 128, seed) for seed in range(6)]
+    names = ["X", "Y", "Z", "R", "G", "B", "L", "u", "v", *ImagingConfig().gis_metrics]
+    serial = [compute_channels(f, names).data for f in frames]
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        threaded = list(pool.map(lambda f: compute_channels(f, names).data, frames * 2))
+    for k, data in enumerate(threaded):
+        np.testing.assert_array_equal(data, serial[k % len(frames)])
