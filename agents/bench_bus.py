@@ -24,6 +24,10 @@ something on a loaded machine:
   server and the probe: its CPU use (``loader_cpu``, cores) and the server's (``server_cpu``)
   over the load phase are reported with each variant, and so is the server's and the client's
   CPU time per idle probe (``server_cpu_us`` from ``/proc``, ``client_cpu_us``).
+- ``breakdown``: the steps of that round trip in one process, back to back (process CPU time,
+  medians): the query's encode and decode, the answer (``Store.search``, ``Store.get``, the
+  reply's columns), the reply's encode and decode, with the pydantic model's decode as the peer
+  of the hand-written one. Warm caches make these the floor of each step.
 
 Run ``cans bench bus [--json] [--only query] [--load-qps Q] [--load-s S] [--probe-qps P]
 [--agent-max-qps R]``. Peers are
@@ -721,7 +725,7 @@ def _tcp_queries(
 
 
 #: The parts of the benchmark, for ``--only``.
-PARTS = ("frames", "features", "query")
+PARTS = ("frames", "features", "query", "breakdown")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -751,7 +755,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--only",
         action="append",
         choices=PARTS,
-        help="run only this part (repeatable): frames, features or query",
+        help="run only this part (repeatable): frames, features, query or breakdown",
     )
 
 
@@ -789,6 +793,68 @@ def _features_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
     }
     res["ratios"]["features_zenoh_over_tcp"] = (
         f["zenoh"]["msgs_per_s"] / f["tcp_msgpack"]["msgs_per_s"]
+    )
+
+
+def _cpu_us(fn, number: int = 2000, repeat: int = 5) -> float:
+    """Median over ``repeat`` rounds of the process CPU time of one ``fn()``, microseconds."""
+    rounds = []
+    for _ in range(repeat):
+        t0 = time.process_time()
+        for _ in range(number):
+            fn()
+        rounds.append((time.process_time() - t0) / number)
+    return 1e6 * sorted(rounds)[repeat // 2]
+
+
+def _breakdown_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
+    """The steps of a query round trip in one process, back to back (warm caches: the floor of
+    each step; in a real round trip each costs more), with the model's decode as the peer."""
+    import numpy as np
+
+    from cans.agents import messages
+    from cans.agents.query import answer_query, reply_from_store
+
+    store = _store(args.store_size)
+    queries = [_query(i) for i in range(17)]
+    qbytes = [messages.encode(q) for q in queries]
+    replies = [answer_query(store, q) for q in queries]
+    rbytes = [messages.encode(r) for r in replies]
+    lo = np.full(len(store.metrics), np.nan)
+    hi = lo.copy()
+    lo[:2], hi[:2] = (-0.5, -1.0), (0.5, 1.0)
+    ids = store.search(lo, hi)
+    i = [0]
+
+    def nxt() -> int:
+        i[0] = (i[0] + 1) % 17
+        return i[0]
+
+    def model_decode(data: bytes) -> Any:
+        saved, messages._FAST_DECODE = messages._FAST_DECODE, {}
+        try:
+            return messages.decode(data)
+        finally:
+            messages._FAST_DECODE = saved
+
+    steps = {
+        "client_encode_query": lambda: messages.encode(queries[nxt()]),
+        "server_decode_query": lambda: messages.decode(qbytes[nxt()]),
+        "server_decode_query_model": lambda: model_decode(qbytes[nxt()]),
+        "server_answer_query": lambda: answer_query(store, queries[nxt()]),
+        "store_search": lambda: store.search(lo, hi),
+        "store_get": lambda: store.get(ids),
+        "reply_from_store": lambda: reply_from_store(store, ids),
+        "server_encode_reply": lambda: messages.encode(replies[nxt()]),
+        "client_decode_reply": lambda: messages.decode(rbytes[nxt()]),
+        "client_decode_reply_model": lambda: model_decode(rbytes[nxt()]),
+    }
+    b = res["breakdown_us"] = {name: _cpu_us(fn) for name, fn in steps.items()}
+    res["ratios"]["decode_query_fast_over_model"] = (
+        b["server_decode_query"] / b["server_decode_query_model"]
+    )
+    res["ratios"]["decode_reply_fast_over_model"] = (
+        b["client_decode_reply"] / b["client_decode_reply_model"]
     )
 
 
@@ -859,6 +925,8 @@ def main(args: argparse.Namespace) -> int:
         _features_part(args, res)
     if "query" in parts:
         _query_part(args, res)
+    if "breakdown" in parts:
+        _breakdown_part(args, res)
     res["cpus"] = os.cpu_count()
     res["loadavg_1min"] = os.getloadavg()[0]
     if args.json:
@@ -876,6 +944,10 @@ def main(args: argparse.Namespace) -> int:
             print(
                 f"  {k:<18} {v['msgs_per_s']:10.0f} msg/s ({v['received']}/{v['sent']} delivered)"
             )
+    if "breakdown_us" in res:
+        print("Query round trip steps in one process, back to back (CPU us):")
+        for k, v in res["breakdown_us"].items():
+            print(f"  {k:<26} {v:8.1f}")
     if "query_us" in res:
         print(
             f"Range query on {args.store_size} features (round trip; reply "

@@ -1035,20 +1035,31 @@ class RangeReplyMsg(BaseMessage):
         model (converted and copied, or refused with the model's ``ValidationError``).
         """
         cols = (ids, kinds, centroid_m, axes_m, quat_xyzw, n_obs, metric_names, values)
-        arrays = (ids, centroid_m, axes_m, quat_xyzw, n_obs, values)
-        if all(type(a) is np.ndarray and a.flags.c_contiguous for a in arrays):
-            for a in arrays:
-                a.setflags(write=False)
-            kinds_l = list(kinds) if isinstance(kinds, (list, tuple)) else kinds
-            names_l = (
-                list(metric_names) if isinstance(metric_names, (list, tuple)) else metric_names
+        if isinstance(kinds, (list, tuple)) and isinstance(metric_names, (list, tuple)):
+            n, m = len(kinds), len(metric_names)
+            layout = (
+                (ids, _I64N, (n,)),
+                (n_obs, _I64N, (n,)),
+                (centroid_m, _F64N, (n, 3)),
+                (axes_m, _F64N, (n, 3)),
+                (quat_xyzw, _F64N, (n, 4)),
+                (values, _F64N, (n, m)),
             )
-            reply = _reply_from_columns(
-                None, ids, kinds_l, centroid_m, axes_m, quat_xyzw, n_obs, names_l, values,
-                truncated,
-            )  # fmt: skip
-            if reply is not None:
-                return reply
+            if all(
+                type(a) is np.ndarray
+                and a.shape == shape
+                and (a.dtype is dt or a.dtype == dt)
+                and a.flags.c_contiguous
+                for a, dt, shape in layout
+            ):
+                for a, _, _ in layout:
+                    a.setflags(write=False)
+                reply = _reply_from_columns(
+                    None, ids, list(kinds), centroid_m, axes_m, quat_xyzw, n_obs,
+                    list(metric_names), values, truncated,
+                )  # fmt: skip
+                if reply is not None:
+                    return reply
         names = "ids kinds centroid_m axes_m quat_xyzw n_obs metric_names values truncated".split()
         return cls(**dict(zip(names, (*cols, truncated), strict=True)))
 
@@ -1286,13 +1297,12 @@ def _reply_from_columns(
     values: Any,
     truncated: Any,
     *,
-    arrays_ok: bool = False,
+    signs_ok: bool = False,
 ) -> RangeReplyMsg | None:
     """The reply holding these values when they satisfy :class:`RangeReplyMsg` as they are
-    (read-only C-contiguous arrays of the field's dtype and shape, exact types), else None.
-    ``arrays_ok``: the arrays are known to be read-only, C-contiguous, of the field's dtype
-    and of the shapes the lengths of ``kinds`` and ``names`` give (:func:`_fast_array`), and
-    ``ids`` and ``n_obs`` to be >= 0."""
+    (exact types), else None. The caller has checked that the arrays are read-only,
+    C-contiguous, of the field's dtype and of the shapes the lengths of ``kinds`` and
+    ``names`` give; ``signs_ok``: ``ids`` and ``n_obs`` are known to be >= 0 as well."""
     if error is not None and (type(error) is not str or len(error) > 4096):
         return None
     if type(truncated) is not bool or type(kinds) is not list or type(names) is not list:
@@ -1300,24 +1310,7 @@ def _reply_from_columns(
     n, m = len(kinds), len(names)
     if m > 256 or (error is not None and (n or truncated)):
         return None
-    for a, dt, shape in (
-        ()
-        if arrays_ok
-        else (
-            (ids, _I64N, (n,)),
-            (n_obs, _I64N, (n,)),
-            (cen, _F64N, (n, 3)),
-            (axes, _F64N, (n, 3)),
-            (quat, _F64N, (n, 4)),
-            (values, _F64N, (n, m)),
-        )
-    ):
-        if type(a) is not np.ndarray or a.shape != shape or (a.dtype is not dt and a.dtype != dt):
-            return None
-        flags = a.flags
-        if flags.writeable or not flags.c_contiguous:
-            return None
-    if not (arrays_ok or (_nonneg_i64(ids) and _nonneg_i64(n_obs))) or not _names_ok(names):
+    if not (signs_ok or (_nonneg_i64(ids) and _nonneg_i64(n_obs))) or not _names_ok(names):
         return None
     try:
         if not _FEATURE_KINDS.issuperset(kinds):
@@ -1398,7 +1391,7 @@ def _fast_range_reply(obj: dict[str, Any]) -> RangeReplyMsg | None:
         return None
     return _reply_from_columns(
         obj["error"], ids, kinds, cen, axes, quat, n_obs, names, values, obj["truncated"],
-        arrays_ok=True,
+        signs_ok=True,
     )  # fmt: skip
 
 
