@@ -175,23 +175,17 @@ def _prepare_row(arr, bits, idx, valid, big, i, use, prow, r):  # pragma: no cov
     # fastmath cannot assume away.
     _, w, _ = arr.shape
     nc = idx.shape[0]
-    row = arr[i]
-    brow = bits[i]
-    vrow = valid[i]
-    urow = use[i]
     for j in range(w):
-        px = row[j]
-        pb = brow[j]
-        ok = vrow[j]
+        ok = valid[i, j]
         if ok:
             for t in range(nc):
-                if (pb[idx[t]] & uint32(0x7F800000)) == uint32(0x7F800000):
+                if (bits[i, j, idx[t]] & uint32(0x7F800000)) == uint32(0x7F800000):
                     ok = False
                     break
-        urow[j] = ok
+        use[i, j] = ok
         if ok:
             for t in range(nc):
-                prow[t, r + j] = min(max(px[idx[t]], -big), big)
+                prow[t, r + j] = min(max(arr[i, j, idx[t]], -big), big)
             prow[nc, r + j] = float32(1.0)
         else:
             for t in range(nc + 1):
@@ -237,7 +231,8 @@ def graph_weights(
     in cache; the weights of row i are computed as soon as the smoothed rows i and i + 1 exist
     (parameters and the -1 convention as in :func:`edge_weights`) into ``out`` (4, H, W).
     Returns ``(use, n, wmax)``: the usable mask (H, W), the number of usable edges with a
-    finite weight and the largest of those weights (0 if none). ``arr`` must be C-contiguous.
+    finite weight and the largest weight (0 if none; inf if a weight overflowed). ``arr`` must
+    be C-contiguous.
     """
     h, w, _ = arr.shape
     nc = idx.shape[0]
@@ -323,21 +318,17 @@ def graph_weights(
                 else:
                     _row_abs(ra, rb, o, wk)
             ub = ua if di == 0 else use[i]
-            va = ua[j0 : j0 + m]
-            vb = ub[j0 + dj : j0 + dj + m]
-            ne_row = 0
-            for t in range(m):  # mask, count and largest finite weight in one select loop
-                ok = va[t] & vb[t]
-                v = o[t] if ok else float32(-1.0)
-                o[t] = v
-                good = ok & (v >= float32(0.0)) & (v < np.inf)
-                ne_row += good
-                wmax = max(wmax, v if good else float32(0.0))
-            n_edges += ne_row
+            _row_mask(ua[j0 : j0 + m], ub[j0 + dj : j0 + dj + m], o)
             if dj == 1:
                 orow[w - 1] = -1.0
             elif dj == -1:
                 orow[0] = -1.0
+            ob = o.view(np.uint32)
+            ne_row = 0
+            for t in range(m):
+                ne_row += ob[t] < _FINITE_POS
+                wmax = max(wmax, o[t])
+            n_edges += ne_row
     return use, n_edges, wmax
 
 

@@ -253,6 +253,9 @@ def _segment_graph(
     if edge_order == "exact":
         edges = _fh.sorted_edges(out)
     else:
+        if not np.isfinite(wmax):  # a weight overflowed (huge W): scale by the finite ones
+            fin = out[np.isfinite(out)]
+            wmax = float(fin.max()) if fin.size else 0.0
         edges = _fh.sorted_edges_quantised(out, _fh.quantised_keys_scale(np.float32(wmax)))
     return _fh.fh_segment_work(edges, use, float(k), int(min_size), out)  # out is spent
 

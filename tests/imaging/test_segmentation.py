@@ -530,6 +530,22 @@ def test_sigmoid_weight_of_equal_pixels_is_zero_not_negative():
     assert np.all(out[0, :, :-1] == 0.0)
 
 
+@pytest.mark.parametrize("order", ["exact", "quantised"])
+def test_overflowing_weights_drop_their_edges(order):
+    # W = 1e30 on a step of 1e10: the weights across the step overflow to inf (dropped edges),
+    # the small ones inside each half still order and merge
+    rng = np.random.default_rng(4)
+    img = rng.normal(0, 1e-6, (10, 16, 1)).astype(np.float32)
+    img[:, 8:] += 1e10
+    cfg = SegmentationConfig(
+        channels=["R"], weights=[1e30], difference="absolute", k=1e30, sigma=0.0, min_size=1,
+        edge_order=order,
+    )  # fmt: skip
+    lab = segment(img, None, cfg)
+    assert lab.max() == 1
+    assert np.all(lab[:, :8] == 0) and np.all(lab[:, 8:] == 1)
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_all_invalid_gives_all_minus_one(method):
     img = np.random.default_rng(0).random((10, 12, 3)).astype(np.float32)
