@@ -64,14 +64,15 @@ def feature_arrays(msg: FeaturesMsg, metrics) -> FeatureArrays:
     recs = msg.features
     n, m = len(recs), len(names)
     fixed = np.empty((n, 10))
-    for i, r in enumerate(recs):
-        fixed[i, :3] = r.centroid_m
-        fixed[i, 3:6] = r.axes_m
-        fixed[i, 6:] = r.quat_xyzw
     if n:
+        fixed[:, :3] = [r.centroid_m for r in recs]
+        fixed[:, 3:6] = [r.axes_m for r in recs]
+        fixed[:, 6:] = [r.quat_xyzw for r in recs]
         fixed[:, 6:] /= np.linalg.norm(fixed[:, 6:], axis=1, keepdims=True)
     other = [name for name in names if name not in _FIXED]
-    means = np.array([[r.means.get(c, np.nan) for c in other] for r in recs]).reshape(n, len(other))
+    # dict lookups through map() (in C): the per-frame cost is mostly these lookups
+    nan = [np.nan] * len(other)
+    means = np.array([list(map(r.means.get, other, nan)) for r in recs]).reshape(n, len(other))
     values = np.empty((n, m))
     j_other = 0
     for j, name in enumerate(names):
@@ -80,7 +81,8 @@ def feature_arrays(msg: FeaturesMsg, metrics) -> FeatureArrays:
         else:
             values[:, j] = means[:, j_other]
             j_other += 1
-    sigmas = np.array([[r.sigmas.get(c, 0.0) for c in names] for r in recs], dtype=float)
+    zero = [0.0] * m
+    sigmas = np.array([list(map(r.sigmas.get, names, zero)) for r in recs], dtype=float)
     return FeatureArrays(
         kinds=tuple(r.kind for r in recs),
         values=values,

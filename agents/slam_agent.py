@@ -184,8 +184,8 @@ class SlamAgent(Agent):
         return w.mean(axis=0) if len(w) else None
 
     def _predict(self, msg) -> None:
-        # the message's arrays as they are (its schema checked them; the odometry checks them
-        # again): an RGBDFrame would validate and clean the depth image a second time
+        # the message's arrays as they are: its schema checked dtypes, shapes and that the
+        # depth is finite and >= 0 (an RGBDFrame would scan and clean the depth image again)
         stamp_s = float(msg.stamp_s)
         imu = [m.samples for m in self.imu.drain()]
         gyro = self._gyro_mean(imu)
@@ -205,7 +205,7 @@ class SlamAgent(Agent):
         motion = self.config.slam.motion
         T_inc = None
         if motion in ("auto", "odometry"):
-            res = self.vo.step(msg.rgb, msg.depth_m)
+            res = self.vo.step_clean(msg.rgb, msg.depth_m)  # the schema checked them
             if res.ok and res.reference != "none":
                 T_inc = res.T_prev_curr
             else:

@@ -453,6 +453,34 @@ class VisualOdometry:
         shape = (self.intrinsics.height, self.intrinsics.width)
         rgb = check_rgb_image(rgb, "rgb", shape)
         depth = check_depth_image(depth_m, "depth_m", shape)
+        return self._track(rgb, depth)
+
+    def step_clean(self, rgb: np.ndarray, depth_m: np.ndarray) -> OdometryResult:
+        """:meth:`step` for images that already meet its contract with clean depth.
+
+        For a decoded ``RGBDFrameMsg``, whose schema checks exactly that: ``rgb`` uint8
+        (H, W, 3) and ``depth_m`` float32 (H, W) C-contiguous with the intrinsics' size, every
+        depth finite and >= 0 (0 = invalid). Only dtypes and shapes are checked here: the scan
+        of every depth pixel for NaN and negative values that :meth:`step` makes is skipped.
+        """
+        shape = (self.intrinsics.height, self.intrinsics.width)
+        if (
+            not isinstance(rgb, np.ndarray)
+            or not isinstance(depth_m, np.ndarray)
+            or rgb.dtype != np.uint8
+            or rgb.shape != (*shape, 3)
+            or depth_m.dtype != np.float32
+            or depth_m.shape != shape
+            or not (rgb.flags.c_contiguous and depth_m.flags.c_contiguous)
+        ):
+            raise InputError(
+                f"step_clean: expected uint8 {(*shape, 3)} and float32 {shape} C-contiguous "
+                "images (use step for anything else)"
+            )
+        return self._track(rgb, depth_m)
+
+    def _track(self, rgb: np.ndarray, depth: np.ndarray) -> OdometryResult:
+        shape = (self.intrinsics.height, self.intrinsics.width)
         grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         pyr = grey
         if not self._started:

@@ -91,6 +91,27 @@ def test_same_input_same_output(synthetic_frames):
     np.testing.assert_array_equal(first, vo.T_world_curr)
 
 
+def test_step_clean_is_step_for_clean_images(synthetic_frames):
+    frames = synthetic_frames[:6]
+    a = VisualOdometry(frames[0].intrinsics)
+    b = VisualOdometry(frames[0].intrinsics)
+    for f in frames:
+        ra = a.step(f.rgb, f.depth_m)
+        rb = b.step_clean(np.ascontiguousarray(f.rgb), np.ascontiguousarray(f.depth_m))
+        np.testing.assert_array_equal(ra.T_prev_curr, rb.T_prev_curr)
+        assert (ra.ok, ra.inliers) == (rb.ok, rb.inliers)
+    np.testing.assert_array_equal(a.T_world_curr, b.T_world_curr)
+    f = frames[0]
+    for rgb, depth in (
+        (f.rgb, f.depth_m.astype(np.float64)),
+        (f.rgb[:, :, :1], f.depth_m),
+        (f.rgb.astype(np.float32), f.depth_m),
+        (f.rgb, np.asfortranarray(f.depth_m)),
+    ):
+        with pytest.raises(InputError, match="step_clean"):
+            b.step_clean(rgb, depth)
+
+
 def _assert_failed(res):
     assert not res.ok
     assert res.reference == "none"
