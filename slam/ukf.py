@@ -243,6 +243,78 @@ def _rotation_mean(rotvecs: np.ndarray, weights: np.ndarray, iterations: int) ->
     return _log(mean)
 
 
+class _ManifoldSigmaPoints(MerweScaledSigmaPoints):
+    """filterpy's scaled sigma points (Van der Merwe 2004) with the 2n ``x ⊞ ±U[k]`` built in
+    one compiled call; the same points as the base class with ``subtract = _sigma_subtract``."""
+
+    def sigma_points(self, x, P):
+        x = np.asarray(x, dtype=np.float64)
+        n = self.n
+        if x.shape != (n,):
+            raise ValueError(f"expected size(x) {n}, but size is {np.size(x)}")
+        lambda_ = self.alpha**2 * (n + self.kappa) - n
+        U = self.sqrt((lambda_ + n) * np.atleast_2d(P))
+        return _sigma_kernel(x, np.ascontiguousarray(U, dtype=np.float64))
+
+
+@njit(cache=True)
+def _sigma_kernel(x: np.ndarray, U: np.ndarray) -> np.ndarray:
+    n = x.shape[0]
+    sigmas = np.empty((2 * n + 1, n))
+    sigmas[0] = x
+    for k in range(n):
+        u = U[k].copy()
+        sigmas[k + 1] = _state_add(x, u)  # subtract(x, -U[k]) = x ⊞ U[k]
+        sigmas[n + k + 1] = _state_add(x, -u)  # subtract(x, U[k]) = x ⊞ (−U[k])
+    return sigmas
+
+
+class _PoseFilter(UnscentedKalmanFilter):
+    """filterpy's UKF with the process model applied to every sigma point in one compiled call
+    (the model is :meth:`PoseUKF._fx`, whose arguments it reads from ``fx_batch``)."""
+
+    fx_batch = None  # (code, T_inc, w_in, R_ref, new_ref, odo_rate) of the current predict
+
+    def compute_process_sigmas(self, dt, fx=None, **fx_args):
+        if fx is not None or fx_args or self.fx_batch is None:
+            return super().compute_process_sigmas(dt, fx, **fx_args)
+        sigmas = self.points_fn.sigma_points(self.x, self.P)
+        self.sigmas_f = _fx_all(sigmas, *self.fx_batch, float(dt))
+
+
+@njit(cache=True)
+def _fx_all(sigmas, code, T_inc, w_in, R_ref, new_ref, odo_rate, dt):
+    out = np.empty_like(sigmas)
+    for i in range(sigmas.shape[0]):
+        out[i] = _fx_kernel(sigmas[i].copy(), code, T_inc, w_in, R_ref, new_ref, odo_rate, dt)
+    return out
+
+
+def _state_transform(sigmas, Wm, Wc, noise_cov=None, mean_fn=None, residual_fn=None):
+    """filterpy's ``unscented_transform`` for the state (mean :func:`_x_mean`, residual
+    :func:`state_residual`) in one compiled call: the same sums in the same order."""
+    x, P = _ut_kernel(np.ascontiguousarray(sigmas), Wm, Wc)
+    if noise_cov is not None:
+        P += noise_cov
+    return x, P
+
+
+@njit(cache=True)
+def _ut_kernel(sigmas, Wm, Wc):
+    k, n = sigmas.shape
+    x = np.zeros(n)
+    for i in range(k):
+        x += Wm[i] * sigmas[i]
+    x[6:9] = _rotation_mean(np.ascontiguousarray(sigmas[:, 6:9]), Wm, 5)
+    P = np.zeros((n, n))
+    for i in range(k):
+        y = _state_residual(sigmas[i].copy(), x)
+        for a in range(n):
+            for b in range(n):
+                P[a, b] += Wc[i] * (y[a] * y[b])
+    return x, P
+
+
 def _x_mean(sigmas: np.ndarray, Wm: np.ndarray) -> np.ndarray:
     x = Wm @ sigmas
     x[_TH] = _rotation_mean(np.ascontiguousarray(sigmas[:, _TH]), Wm, 5)
@@ -309,10 +381,10 @@ class PoseUKF:
             if T_world_camera is None
             else check_array(T_world_camera, "T_world_camera", shape=(4, 4), finite=True)
         )
-        points = MerweScaledSigmaPoints(
+        points = _ManifoldSigmaPoints(
             DIM_X, alpha=0.1, beta=2.0, kappa=0.0, subtract=_sigma_subtract
         )
-        self._ukf = UnscentedKalmanFilter(
+        self._ukf = _PoseFilter(
             dim_x=DIM_X,
             dim_z=3,
             dt=1.0 / 30.0,
@@ -390,8 +462,17 @@ class PoseUKF:
         self._new_ref_m = self._new_ref.as_matrix()
         if self._motion[0] == "odometry":
             self._odo_rate = mean_dR.as_rotvec()
+        kind, u = self._motion
+        self._ukf.fx_batch = (
+            _MOTION_CODES[kind],
+            u if kind == "odometry" else _EYE4,
+            u if kind == "gyro" else _ZERO3,
+            self._R_ref_m,
+            self._new_ref_m,
+            self._odo_rate,
+        )
         self._ukf.Q = self._Q(dt)
-        self._ukf.predict(dt=dt)
+        self._ukf.predict(dt=dt, UT=_state_transform)
         self.R_ref = self._new_ref
         self.stamp_s = t
         self._reset_attitude()

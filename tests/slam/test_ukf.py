@@ -163,3 +163,33 @@ def test_quaternion_of_a_matrix_is_scipys():
         assert np.allclose(Rotation.from_quat(q).as_matrix(), R, atol=1e-12)
     with pytest.raises(InputError, match="R"):
         quat_from_matrix(np.eye(4))
+
+
+def test_compiled_sigma_points_and_transform_equal_filterpys():
+    from filterpy.kalman import MerweScaledSigmaPoints, unscented_transform
+
+    from cans.slam.ukf import _ManifoldSigmaPoints, _state_transform, _x_mean
+
+    rng = np.random.default_rng(10)
+    x = _random_state(rng)
+    A = rng.normal(size=(12, 12)) * 0.05
+    P = A @ A.T + np.eye(12) * 1e-4
+    ref = MerweScaledSigmaPoints(12, alpha=0.1, beta=2.0, kappa=0.0, subtract=_sigma_subtract)
+    fast = _ManifoldSigmaPoints(12, alpha=0.1, beta=2.0, kappa=0.0, subtract=_sigma_subtract)
+    s_ref, s_fast = ref.sigma_points(x, P), fast.sigma_points(x, P)
+    np.testing.assert_allclose(s_fast, s_ref, rtol=0, atol=1e-14)
+    Q = np.eye(12) * 1e-3
+    xr, Pr = unscented_transform(s_ref, ref.Wm, ref.Wc, Q, _x_mean, state_residual)
+    xf, Pf = _state_transform(s_ref, ref.Wm, ref.Wc, Q)
+    np.testing.assert_allclose(xf, xr, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(Pf, Pr, rtol=1e-9, atol=1e-15)
+    # the filter's batched process model is its per-point one
+    f = PoseUKF(SlamConfig())
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec([0.02, -0.01, 0.03]).as_matrix()
+    T[:3, 3] = [0.004, 0.001, -0.002]
+    f.predict(1 / 30, T_prev_curr=T)
+    per_point = np.array([f._fx(s, 1 / 30) for s in s_ref])
+    from cans.slam.ukf import _fx_all
+
+    np.testing.assert_array_equal(_fx_all(s_ref, *f._ukf.fx_batch, 1 / 30), per_point)
