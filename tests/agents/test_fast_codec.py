@@ -403,3 +403,22 @@ def test_failure_equals_the_model(text) -> None:
     got = M.RangeReplyMsg.failure(text)
     assert_same_message(got, want)
     assert M.decode(M.encode(got)) == want
+
+
+@pytest.mark.parametrize("cls", [M.RangeQueryMsg, M.RangeReplyMsg])
+def test_trusted_messages_are_what_model_construct_builds(cls) -> None:
+    # _trusted mirrors pydantic's model_construct without its per-field work: a pydantic
+    # upgrade that changes what an instance holds must show here.
+    sample = M.RangeQueryMsg(bounds={"x": [0.0, 1.0]}) if cls is M.RangeQueryMsg else None
+    sample = sample or M.RangeReplyMsg.from_columns(*_columns(3))
+    fields = dict(sample.__dict__)
+    a, b = M._trusted(cls, dict(fields)), cls.model_construct(**fields)
+    assert cls.__pydantic_post_init__ is None
+    for attr in (
+        "__dict__",
+        "__pydantic_fields_set__",
+        "__pydantic_extra__",
+        "__pydantic_private__",
+    ):
+        assert getattr(a, attr) == getattr(b, attr) or attr == "__dict__"
+    assert a == b and list(a.__dict__) == list(cls.model_fields)
