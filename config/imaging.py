@@ -186,6 +186,11 @@ class SegmentationConfig(Section):
         description="graph: order of the edges; 'exact' sorts by the float32 weight, 'quantised' "
         "(faster) by a 17-bit logarithmic key, equal keys within 1.2e-4 of the weight",
     )
+    connectivity: Literal[8, 4] = Field(
+        8,
+        description="graph: pixel grid, 8 (edges to the right, lower, lower-right and lower-left "
+        "neighbours) or 4 (right and lower only)",
+    )
     kmeans_clusters: int = Field(50, ge=2, le=1000, description="k-means seed points")
     kmeans_attempts: int = Field(10, ge=1, le=100, description="k-means repetitions")
     watershed_channel: ChannelName = Field(  # type: ignore[valid-type]

@@ -1,9 +1,10 @@
 """Numba kernels of the graph segmentation (Felzenszwalb & Huttenlocher 2004, thesis eqs. 3.16–3.19).
 
 Private: :func:`cans.imaging.segmentation.segment` validates the input and calls these. Layout:
-channel-major float32 stacks ``(C, H, W)``, edge weights ``(4, H, W)`` for the four forward
-neighbours of every pixel (right, down, down-right, down-left), which with the four backward
-ones of the neighbours give the 8-connected grid.
+channel-major float32 stacks ``(C, H, W)``, edge weights ``(D, H, W)`` for the first D forward
+neighbours of every pixel (right, down, down-right, down-left): D = 4 with the four backward
+ones of the neighbours gives the 8-connected grid, D = 2 (right, down) the 4-connected one. The
+kernels take D from the shape of the weight array.
 
 Speed notes (what is exact and what is not):
 
@@ -111,6 +112,8 @@ def _row_mask(va, vb, out):  # pragma: no cover - compiled
 def edge_weights(chm, wts, sigmoid, ln_a, neg_om, cs, czs, lcs, valid, out):  # pragma: no cover
     """Fill ``out[d, i, j]`` with the weight of the edge from (i, j) to its d-th forward neighbour.
 
+    ``out`` is (D, H, W): D = 4 directions (8-connected grid) or 2 (right and down: 4-connected).
+
     ``sigmoid[k]`` selects eq. 3.19 for channel k (parameters ``ln_a`` = ln(P) + Omega L / 2,
     ``neg_om`` = -Omega, ``cs`` = C, ``czs`` = C Z, ``lcs`` = L, the clamp) or the absolute
     difference of eq. 3.17. Edges that leave the image or touch a pixel where ``valid`` is false
@@ -123,7 +126,7 @@ def edge_weights(chm, wts, sigmoid, ln_a, neg_om, cs, czs, lcs, valid, out):  # 
     vf = valid.ravel()
     buf_i = np.empty(2 * w, dtype=np.int32)
     buf_f = buf_i.view(np.float32)
-    for d in range(4):
+    for d in range(out.shape[0]):
         di = DIRS[d][0]
         dj = DIRS[d][1]
         j0 = max(0, -dj)
@@ -229,12 +232,14 @@ def graph_weights(
     divided by the smoothed mask on usable pixels (``smooth(M * use) / smooth(use)``). Rows are
     produced into a ring of 2r + 1 horizontally smoothed rows and two smoothed rows, which stay
     in cache; the weights of row i are computed as soon as the smoothed rows i and i + 1 exist
-    (parameters and the -1 convention as in :func:`edge_weights`) into ``out`` (4, H, W).
+    (parameters and the -1 convention as in :func:`edge_weights`) into ``out`` (D, H, W), D = 4
+    (8-connected) or 2 (4-connected: right and down only).
     Returns ``(use, n, wmax)``: the usable mask (H, W), the number of usable edges with a
     finite weight and the largest weight (0 if none; inf if a weight overflowed). ``arr`` must
     be C-contiguous.
     """
     h, w, _ = arr.shape
+    nd = out.shape[0]
     nc = idx.shape[0]
     nt = taps.shape[0]
     r = (nt - 1) // 2
@@ -293,7 +298,7 @@ def graph_weights(
         a_rows = sbuf[ia % 2]
         b_rows = sbuf[i % 2]
         ua = use[ia]
-        for d in range(4):
+        for d in range(nd):
             di = DIRS[d][0]
             dj = DIRS[d][1]
             orow = out[d, ia]
@@ -367,7 +372,7 @@ def _radix_histograms(weights):  # pragma: no cover - compiled
 @njit(**_OPTS)
 def _sort_counted(weights, hist, stats):  # pragma: no cover - compiled
     # the scatter passes of sorted_edges; hist is turned into bucket offsets
-    _, h, w = weights.shape
+    nd, h, w = weights.shape
     npx = h * w
     bits = weights.ravel().view(np.uint32)
     n = stats[0]
@@ -379,7 +384,7 @@ def _sort_counted(weights, hist, stats):  # pragma: no cover - compiled
             total += c
     a1 = np.empty(n, dtype=np.uint64)
     pos = hist[0]
-    for d in range(4):
+    for d in range(nd):
         base = d * npx
         for p in range(npx):
             v = bits[base + p]
@@ -438,13 +443,13 @@ def sorted_edges_quantised(weights, scale):  # pragma: no cover - compiled
     float weight travels in the packed word. The order equals ``np.argsort(keys, kind="stable")``
     of the edge list in generation order. NaN, infinite and negative weights are dropped.
     """
-    _, h, w = weights.shape
+    nd, h, w = weights.shape
     npx = h * w
     wf = weights.ravel()
     bits = wf.view(np.uint32)
     pos = np.zeros(_Q_BUCKETS, dtype=np.int32)
     n = 0
-    for t in range(4 * npx):
+    for t in range(nd * npx):
         if bits[t] < _FINITE_POS:
             pos[_qkey(wf[t], scale)] += 1
             n += 1
@@ -454,7 +459,7 @@ def sorted_edges_quantised(weights, scale):  # pragma: no cover - compiled
         pos[b] = total
         total += c
     out = np.empty(n, dtype=np.uint64)
-    for d in range(4):
+    for d in range(nd):
         base = d * npx
         for p in range(npx):
             v = bits[base + p]

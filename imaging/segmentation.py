@@ -203,6 +203,7 @@ def _segment_graph(
     min_size: int,
     sigmoids: Sequence[SigmoidParams | None] | None = None,
     edge_order: str = "quantised",
+    connectivity: int = 8,
 ) -> np.ndarray:
     """Felzenszwalb–Huttenlocher segmentation of a checked stack (for :func:`segment`).
 
@@ -229,6 +230,9 @@ def _segment_graph(
     edge_order : {"quantised", "exact"}
         Edges sorted by a 17-bit logarithmic key of the weight (equal keys within 2**-13 of the
         weight keep their generation order) or exactly by the float32 weight.
+    connectivity : {8, 4}
+        Grid: edges to the right, lower, lower-right and lower-left neighbours (8-connected) or to
+        the right and lower ones only (4-connected).
 
     Returns
     -------
@@ -245,7 +249,8 @@ def _segment_graph(
     params = list(sigmoids) if sigmoids is not None else [None] * c
     is_sig, ln_a, neg_om, cs, czs, lcs = _sigmoid_arrays(params)
     wts = np.asarray(weights, dtype=np.float32)
-    out = np.empty((4, h, w), dtype=np.float32)
+    work = np.empty((4, h, w), dtype=np.float32)  # also the union-find's work space (16 H W B)
+    out = work[: 4 if connectivity == 8 else 2]
     use, _, wmax = _fh.graph_weights(
         np.ascontiguousarray(arr), idx, valid, _BIG, _gaussian_taps(sigma), wts,
         is_sig, ln_a, neg_om, cs, czs, lcs, out,
@@ -257,7 +262,7 @@ def _segment_graph(
             fin = out[np.isfinite(out)]
             wmax = float(fin.max()) if fin.size else 0.0
         edges = _fh.sorted_edges_quantised(out, _fh.quantised_keys_scale(np.float32(wmax)))
-    return _fh.fh_segment_work(edges, use, float(k), int(min_size), out)  # out is spent
+    return _fh.fh_segment_work(edges, use, float(k), int(min_size), work)  # out is spent
 
 
 # ----------------------------------------------------------------------------------------------
@@ -649,6 +654,7 @@ def segment(
             min_size=config.min_size,
             sigmoids=sigmoids,
             edge_order=config.edge_order,
+            connectivity=config.connectivity,
         )
     sel, use = _usable(stack, idx, mask)
     if not use.any():

@@ -293,11 +293,12 @@ def test_fused_weights_equal_the_separate_stages(shape, sigma, mode):
         np.testing.assert_array_equal(got, ref)  # no smoothing: bit for bit
 
 
+@pytest.mark.parametrize("connectivity", [8, 4])
 @pytest.mark.parametrize(
     ("seed", "order"),
     [(0, "exact"), (1, "exact"), (2, "exact"), (0, "quantised"), (1, "quantised")],
 )
-def test_fh_kernel_equals_brute_force_reference(seed, order):
+def test_fh_kernel_equals_brute_force_reference(seed, order, connectivity):
     rng = np.random.default_rng(seed)
     h, w = 9, 11
     vals = rng.integers(0, 6, (h, w)).astype(np.float32) * 3.0
@@ -310,10 +311,14 @@ def test_fh_kernel_equals_brute_force_reference(seed, order):
         sigma=0.0,
         min_size=4,
         edge_order=order,
+        connectivity=connectivity,
     )
     got = segment(vals[..., None], valid, cfg)
+    # 4-connected: right and down only; 8-connected: also down-right and down-left
+    dirs = {8: [(0, 1), (1, 0), (1, 1), (1, -1)], 4: [(0, 1), (1, 0)]}[connectivity]
+    assert list(fhk.DIRS[: len(dirs)]) == dirs
     weights = {}  # insertion order = the kernel's generation order: direction, then raster
-    for di, dj in fhk.DIRS:
+    for di, dj in dirs:
         for i in range(h):
             for j in range(w):
                 ii, jj = i + di, j + dj
@@ -324,8 +329,9 @@ def test_fh_kernel_equals_brute_force_reference(seed, order):
     assert ari(got[valid], ref[valid]) == 1.0
 
 
+@pytest.mark.parametrize("nd", [4, 2])
 @pytest.mark.parametrize("order", ["exact", "quantised"])
-def test_fh_on_float_weights_equals_brute_force_in_the_same_order(order):
+def test_fh_on_float_weights_equals_brute_force_in_the_same_order(order, nd):
     # sigmoid weights of a noisy scene (almost no ties): the kernels' sort + union-find against
     # np.argsort (stable) of the documented keys + the plain reference FH above
     from cans.imaging.segmentation import _BIG, _gaussian_taps, _sigmoid_arrays
@@ -335,13 +341,13 @@ def test_fh_on_float_weights_equals_brute_force_in_the_same_order(order):
     h, w = ch.shape[:2]
     valid = np.random.default_rng(3).random((h, w)) > 0.05
     params = [solve_sigmoid(0.12, 0.4, 0.5)] * 3 + [solve_sigmoid(30, 150, 180)] * 3
-    out = np.empty((4, h, w), np.float32)
+    out = np.empty((nd, h, w), np.float32)  # nd = 4: 8-connected grid, 2: 4-connected
     use, _, wmax = fhk.graph_weights(
         ch, np.arange(6), valid, _BIG, _gaussian_taps(0.5), np.ones(6, np.float32),
         *_sigmoid_arrays(params), out,
     )  # fmt: skip
     vals, pairs = [], []
-    for d, (di, dj) in enumerate(fhk.DIRS):
+    for d, (di, dj) in enumerate(fhk.DIRS[:nd]):
         for i in range(h):
             for j in range(w):
                 if out[d, i, j] >= 0:
