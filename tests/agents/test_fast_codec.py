@@ -414,11 +414,8 @@ def test_trusted_messages_are_what_model_construct_builds(cls) -> None:
     fields = dict(sample.__dict__)
     a, b = M._trusted(cls, dict(fields)), cls.model_construct(**fields)
     assert cls.__pydantic_post_init__ is None
-    for attr in (
-        "__dict__",
-        "__pydantic_fields_set__",
-        "__pydantic_extra__",
-        "__pydantic_private__",
-    ):
-        assert getattr(a, attr) == getattr(b, attr) or attr == "__dict__"
+    for attr in ("__pydantic_fields_set__", "__pydantic_extra__", "__pydantic_private__"):
+        assert getattr(a, attr) == getattr(b, attr), attr
+    assert list(a.__dict__) == list(b.__dict__)
+    assert all(a.__dict__[k] is b.__dict__[k] for k in a.__dict__)
     assert a == b and list(a.__dict__) == list(cls.model_fields)
