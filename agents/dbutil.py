@@ -97,21 +97,23 @@ class DbUtilAgent(Agent):
         self.cycles += 1
         self.counters["added"] += res["added"]
         self.counters["updated"] += res["updated"]
-        # merges and pruning change the indices in one step (Store.deferred); their order does
-        # not matter: merges take confirmed features only (seen at least twice), pruning
-        # removes features seen once
+        # merges and pruning change the indices in one step (Store.deferred) and go to the
+        # file in one commit; their order does not matter: merges take confirmed features only
+        # (seen at least twice), pruning removes features seen once
+        pairs: list[tuple[int, int]] = []
         with self.store.deferred():
             reach = self.config.slam.merge_reach
+            merged = 0
             if reach > 0:
-                pairs: list[tuple[int, int]] = []
                 merged = merge_duplicates(
                     self.store, reach=reach, colour_tol=self.config.slam.merge_colour_tol, log=pairs
                 )
-                if merged:
-                    self.store.commit()
-                    self.counters["merged"] += merged
-                    self._log_merges(now_s, pairs)
-            self._prune(now_s)
+            pruned = self._prune(now_s)
+            if merged or pruned:
+                self.store.commit()
+        if merged:
+            self.counters["merged"] += merged
+            self._log_merges(now_s, pairs)  # after their commit
         self.last_cycle = res
         return True
 
@@ -128,16 +130,17 @@ class DbUtilAgent(Agent):
                     + "\n"
                 )
 
-    def _prune(self, now_s: float) -> None:
+    def _prune(self, now_s: float) -> int:
+        """Remove the tentative features gone stale (uncommitted); returns how many."""
         horizon = self.config.slam.prune_after_s
         if horizon <= 0 or len(self.store) == 0:
-            return
+            return 0
         rows = self.store.rows()
         stale = rows.ids[(rows.n_obs <= 1) & (rows.last_seen < now_s - horizon)]
         if len(stale):
             self.store.remove(stale)
-            self.store.commit()
             self.counters["pruned"] += len(stale)
+        return len(stale)
 
     def finish(self) -> None:
         with self._lock:
