@@ -185,6 +185,9 @@ class Supervisor:
         self._frames = 0
         self._first_state: float | None = None
         self._last_state: float | None = None
+        self._imaged = 0  # imaging/features messages seen, and when the first and last came
+        self._first_imaged: float | None = None
+        self._last_imaged: float | None = None
         self._t0 = 0.0
         self.bus: Any = None
         self.reason = ""
@@ -239,6 +242,14 @@ class Supervisor:
                 self._first_state = time.monotonic()
             self._last_state = time.monotonic()
             self._last_stamp = float(msg.stamp_s)
+
+    def _on_features(self, _key: str, _msg: Any) -> None:
+        with self._lock:
+            self._imaged += 1
+            now = time.monotonic()
+            if self._first_imaged is None:
+                self._first_imaged = now
+            self._last_imaged = now
 
     # -- processes -----------------------------------------------------------------------------
     def _command(self, a: AgentProc) -> list[str]:
@@ -516,6 +527,7 @@ class Supervisor:
             self.bus.subscribe_liveliness(self._on_token)
             self.bus.subscribe("health/*", self._on_health)
             self.bus.subscribe(Topic.STATE, self._on_state)
+            self.bus.subscribe(Topic.FEATURES, self._on_features)
             now = time.monotonic()
             for a in self.agents.values():
                 self._spawn(a, now)
@@ -605,6 +617,12 @@ class Supervisor:
                 if self._first_state is not None and self._last_state is not None
                 else 0.0
             )
+            imaged = self._imaged
+            imaged_span = (
+                self._last_imaged - self._first_imaged
+                if self._first_imaged is not None and self._last_imaged is not None
+                else 0.0
+            )
         n_features = _write_map_json(self.out_dir, self.config)
         stage_medians = _merge_timing(self.out_dir)
         dropped = {}
@@ -623,6 +641,10 @@ class Supervisor:
             "wall_s": round(wall, 3),
             "fps": round(frames / wall, 3) if wall > 0 else 0.0,
             "fps_while_running": round((frames - 1) / span, 3) if span > 0 else 0.0,
+            "imaging_frames": imaged,
+            "imaging_fps_while_running": (
+                round((imaged - 1) / imaged_span, 3) if imaged_span > 0 else 0.0
+            ),
             "features": n_features,
             "stage_ms_median": stage_medians,
             "dropped_messages": dropped,

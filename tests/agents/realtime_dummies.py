@@ -14,7 +14,7 @@ import numpy as np
 
 from cans.agents.agent import Agent
 from cans.agents.bus import Topic
-from cans.agents.messages import TOPIC_MESSAGES, GoalMsg
+from cans.agents.messages import TOPIC_MESSAGES, FeaturesMsg, GoalMsg
 
 HERE = Path(__file__).resolve().parent
 
@@ -106,6 +106,29 @@ class FiniteSource(_Logged):
             return False  # publish once someone listens (the runner retries after idle_s)
         self.n += 1
         self.bus.publish(Topic.GOAL, GoalMsg(position_m=np.array([float(self.n), 0.0, 0.0])))
+        return True
+
+
+class FiniteImaging(_Logged):
+    """Publishes 20 empty feature sets on ``imaging/features``, then sets ``finished``."""
+
+    name = "featsrc"
+    outputs = (Topic.FEATURES,)
+    total = 20
+
+    def __init__(self, bus, context) -> None:
+        super().__init__(bus, context)
+        self.n = 0
+        self.finished = False
+
+    def step(self, now_s: float) -> bool:
+        if self.n >= self.total:
+            self.finished = True
+            return False
+        if self.n == 0 and not self.bus.wait_for_subscriber(Topic.FEATURES, 0.0):
+            return False
+        self.bus.publish(Topic.FEATURES, FeaturesMsg.from_features(0.1 * self.n, self.n, []))
+        self.n += 1
         return True
 
 

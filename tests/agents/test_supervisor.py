@@ -176,6 +176,17 @@ def test_end_of_source_stops_the_run(tmp_path, endpoint):
     assert 1 <= int(fin["echo"][1]) <= 20
 
 
+def test_the_summary_counts_frames_through_imaging(tmp_path, endpoint):
+    agents = {"featsrc": dummy("FiniteImaging", trigger="rate", rate_hz=50.0)}
+    proc, out = _run(tmp_path, endpoint, agents, stop_order=["featsrc"], finish_agent="featsrc")
+    assert proc.wait(60) == 0, launch_log(out)
+    import json
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["imaging_frames"] == 20
+    assert 0 < summary["imaging_fps_while_running"] <= 60  # paced at 50 Hz
+
+
 def _wait_pid_exit(pid: int, timeout: float) -> bool:
     """Wait for a process that is not our child to exit (pidfd: an event, not a poll)."""
     import select
