@@ -158,3 +158,41 @@ def refine_pose(
         if np.sqrt(np.sum(dx * dx)) < 1e-8:
             break
     return T
+
+
+@njit(cache=True, nogil=True)
+def depth_at(
+    depth: np.ndarray, uv: np.ndarray, max_depth: float, check_edges: bool, edge: float
+) -> np.ndarray:
+    """Depth (m, float64) at the pixels nearest to ``uv`` (n, 2), NaN where outside the image,
+    invalid (not finite, <= 0 or beyond ``max_depth``) or, with ``check_edges``, on a depth
+    edge: fewer than 20 valid depths in the 5 × 5 neighbourhood (clamped at the border) or a
+    spread of them larger than ``edge`` times the depth."""
+    h, w = depth.shape
+    n = uv.shape[0]
+    z = np.full(n, np.nan)
+    for i in range(n):
+        c = int(np.rint(uv[i, 0]))
+        r = int(np.rint(uv[i, 1]))
+        if c < 0 or c >= w or r < 0 or r >= h:
+            continue
+        zi = np.float64(depth[r, c])
+        if not (np.isfinite(zi) and zi > 0 and zi <= max_depth):
+            continue
+        if check_edges:
+            cnt = 0
+            lo = np.inf
+            hi = -np.inf
+            for dr in range(-2, 3):
+                rr = min(max(r + dr, 0), h - 1)
+                for dc in range(-2, 3):
+                    cc = min(max(c + dc, 0), w - 1)
+                    v = np.float64(depth[rr, cc])
+                    if np.isfinite(v) and v > 0:
+                        cnt += 1
+                        lo = min(lo, v)
+                        hi = max(hi, v)
+            if cnt < 20 or not (hi - lo <= edge * max(zi, 1e-6)):
+                continue
+        z[i] = zi
+    return z

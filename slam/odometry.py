@@ -45,7 +45,7 @@ import numpy as np
 
 from cans.config.errors import InputError
 from cans.imaging.frames import Intrinsics, check_depth_image, check_rgb_image
-from cans.slam._odometry_kernels import refine_pose
+from cans.slam._odometry_kernels import depth_at, refine_pose
 
 __all__ = ["OdometryResult", "VisualOdometry"]
 
@@ -294,29 +294,13 @@ class VisualOdometry:
 
     def _depth_at(self, depth: np.ndarray, uv: np.ndarray, check_edges: bool) -> np.ndarray:
         """Depth (m) at pixels ``uv`` (nearest), NaN where invalid or (optionally) on an edge."""
-        h, w = depth.shape
-        col = np.rint(uv[:, 0]).astype(np.intp)
-        row = np.rint(uv[:, 1]).astype(np.intp)
-        inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
-        z = np.full(len(uv), np.nan)
-        if not inside.any():
-            return z
-        c, r = col[inside], row[inside]
-        zi = depth[r, c].astype(np.float64)
-        good = np.isfinite(zi) & (zi > 0) & (zi <= self.max_depth)
-        if check_edges:
-            off = np.arange(-2, 3)
-            rr = np.clip(r[:, None, None] + off[None, :, None], 0, h - 1)
-            cc = np.clip(c[:, None, None] + off[None, None, :], 0, w - 1)
-            patch = depth[rr, cc].reshape(len(r), -1).astype(np.float64)
-            patch = np.where(np.isfinite(patch) & (patch > 0), patch, np.nan)
-            with np.errstate(invalid="ignore"):
-                valid_n = np.sum(np.isfinite(patch), axis=1)
-                lo = np.nanmin(np.where(valid_n[:, None] > 0, patch, 0.0), axis=1)
-                hi = np.nanmax(np.where(valid_n[:, None] > 0, patch, 0.0), axis=1)
-            good &= (valid_n >= 20) & (hi - lo <= self.depth_edge * np.maximum(zi, 1e-6))
-        z[np.flatnonzero(inside)[good]] = zi[good]
-        return z
+        return depth_at(
+            depth,
+            np.ascontiguousarray(uv, dtype=np.float64),
+            self.max_depth,
+            bool(check_edges),
+            self.depth_edge,
+        )
 
     def _backproject(self, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
         K = self.K

@@ -190,3 +190,36 @@ def test_vo_eval_command_prints_the_summary(capsys):
     assert out["frames"] == 3 and out["ok_fraction"] == 1.0
     assert out["ate_rmse_m"] < 0.01
     assert out["step_over_orb"] > 0
+
+
+def test_depth_lookup_equals_the_array_formula():
+    from cans.slam._odometry_kernels import depth_at
+
+    rng = np.random.default_rng(4)
+    h, w = 60, 80
+    depth = (2.0 + rng.normal(0, 0.01, (h, w))).astype(np.float32)  # a noisy wall
+    depth[rng.random((h, w)) < 0.1] = 0.0
+    depth[rng.random((h, w)) < 0.05] = np.nan
+    depth[:, 40:] += 1.0  # a depth edge down the middle
+    uv = np.vstack([rng.uniform(-5, [w + 5, h + 5], (400, 2)), [[0, 0], [w - 1, h - 1]]])
+    for check_edges in (False, True):
+        got = depth_at(depth, uv, 4.5, check_edges, 0.05)
+        # the straightforward array form: nearest pixel, 5 x 5 neighbourhood clamped
+        col, row = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+        want = np.full(len(uv), np.nan)
+        for i, (c, r) in enumerate(zip(col, row, strict=True)):
+            if not (0 <= c < w and 0 <= r < h):
+                continue
+            z = float(depth[r, c])
+            if not (np.isfinite(z) and 0 < z <= 4.5):
+                continue
+            if check_edges:
+                rr = np.clip(np.arange(r - 2, r + 3), 0, h - 1)
+                cc = np.clip(np.arange(c - 2, c + 3), 0, w - 1)
+                p = depth[np.ix_(rr, cc)].astype(float).ravel()
+                p = p[np.isfinite(p) & (p > 0)]
+                if len(p) < 20 or p.max() - p.min() > 0.05 * z:
+                    continue
+            want[i] = z
+        np.testing.assert_array_equal(got, want)
+        assert np.isfinite(got).sum() > (20 if check_edges else 200)
