@@ -376,7 +376,8 @@ def test_fh_on_float_weights_equals_brute_force_in_the_same_order(order, nd):
 
 
 def grey_cfg(scale: float, sigma: float, min_size: int) -> SegmentationConfig:
-    # one channel, W = 1, plain absolute difference: eq. 3.16, which is what skimage computes
+    # one channel, W = 1, plain absolute difference on the 8-connected grid: eq. 3.16, which is
+    # what skimage computes
     return SegmentationConfig(
         channels=["R"],
         weights=[1.0],
@@ -384,6 +385,7 @@ def grey_cfg(scale: float, sigma: float, min_size: int) -> SegmentationConfig:
         k=float(scale),
         sigma=sigma,
         min_size=min_size,
+        connectivity=8,
     )
 
 
@@ -688,6 +690,8 @@ def test_bad_config_and_names_raise():
         segment(img, None, method_cfg("graph"), channel_names=["R", "R", "B"])
     with pytest.raises(InputError, match="weights"):
         segment(img, None, method_cfg("graph", weights=[1.0, -1.0, 1.0]))
+    with pytest.raises(ValueError, match="connectivity"):
+        SegmentationConfig(connectivity=6)
 
 
 def test_too_many_pixels_raise_before_any_allocation():
