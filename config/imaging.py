@@ -187,9 +187,10 @@ class SegmentationConfig(Section):
         "(faster) by a 17-bit logarithmic key, equal keys within 1.2e-4 of the weight",
     )
     connectivity: Literal[8, 4] = Field(
-        8,
-        description="graph: pixel grid, 8 (edges to the right, lower, lower-right and lower-left "
-        "neighbours) or 4 (right and lower only)",
+        4,
+        description="graph: pixel grid, 4 (edges to the right and lower neighbours; default, "
+        "27 % faster at the same measured quality, docs/segmentation.md) or 8 (also the "
+        "lower-right and lower-left ones, as in Felzenszwalb & Huttenlocher's experiments)",
     )
     kmeans_clusters: int = Field(50, ge=2, le=1000, description="k-means seed points")
     kmeans_attempts: int = Field(10, ge=1, le=100, description="k-means repetitions")

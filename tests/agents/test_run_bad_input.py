@@ -301,7 +301,8 @@ def test_a_source_that_fails_midway_leaves_consistent_outputs(tmp_path):
         store.close()
     assert ids and ids == sorted(f["id"] for f in map_doc["features"])
     # and the folder can be resumed: the committed map is kept, new ids come after it
-    _run(AlteredSource(lambda f: f, frames=3), out, *keep_all, resume=True)  # the same 3 again
+    # the same 3 frames again, then new views
+    _run(AlteredSource(lambda f: f), out, *keep_all, resume=True)
     after = _finite_json((out / "map.json").read_text())["features"]
     assert set(ids) <= {f["id"] for f in after}
     n_obs = {f["id"]: f["n_obs"] for f in map_doc["features"]}

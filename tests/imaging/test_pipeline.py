@@ -158,11 +158,13 @@ def test_process_rejects_non_frames_and_bad_config():
 def test_chromaticity_merge_joins_box_faces(small_run):
     src, frame, _ = small_run
     # the defaults (merging on, invalid pixels counted within 1 px) against merging off with
-    # invalid pixels counted within 4 px (docs/imaging.md)
-    merged_cfg = SMALL
-    off_cfg = SMALL.model_copy(
+    # invalid pixels counted within 4 px (docs/imaging.md); on the 8-connected grid, where the
+    # faces of this frame's boxes come out as separate segments without the merge
+    seg8 = SMALL.segmentation.model_copy(update={"connectivity": 8})
+    merged_cfg = SMALL.model_copy(update={"segmentation": seg8})
+    off_cfg = merged_cfg.model_copy(
         update={
-            "merge": SMALL.merge.model_copy(update={"enabled": False}),
+            "merge": merged_cfg.merge.model_copy(update={"enabled": False}),
             "extraction": SMALL.extraction.model_copy(update={"invalid_radius_px": 4}),
         }
     )
