@@ -3,9 +3,10 @@
 One entry point, :func:`segment`, dispatches on ``SegmentationConfig.method``:
 
 ``graph``
-    Felzenszwalb & Huttenlocher's graph segmentation on the 8-connected pixel grid with the
-    thesis's N-channel differences: the weighted absolute difference of eq. 3.17 or the sigmoid
-    difference of eqs. 3.18–3.19 (parameters from :func:`cans.imaging.sigmoid.solve_sigmoid`).
+    Felzenszwalb & Huttenlocher's graph segmentation on the 4- (default) or 8-connected pixel
+    grid (``SegmentationConfig.connectivity``) with the thesis's N-channel differences: the
+    weighted absolute difference of eq. 3.17 or the sigmoid difference of eqs. 3.18–3.19
+    (parameters from :func:`cans.imaging.sigmoid.solve_sigmoid`).
 ``kmeans``
     OpenCV's k-means over the normalised channels, then connected components per cluster
     (section III.B.3).
