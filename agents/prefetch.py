@@ -2,9 +2,9 @@
 
 The image-processing module is a pure function of the frame (no state carries from one frame to
 the next), so its result does not depend on *when* it is computed. :class:`ImagingPrefetcher`
-wraps a :class:`~cans.imaging.frames.Source`: a background thread iterates the source and runs
-:meth:`~cans.imaging.pipeline.ImagingPipeline.process` on every frame, at most ``depth`` frames
-ahead of the consumer. The sensor agent iterates the wrapper exactly as it would the source
+wraps a :class:`~cans.imaging.frames.Source`: a reader thread iterates the source (PNG decoding,
+undistortion) and an imaging thread runs :meth:`~cans.imaging.pipeline.ImagingPipeline.process`
+on every frame it reads, each at most ``depth`` frames ahead of the next stage. The sensor agent iterates the wrapper exactly as it would the source
 (same frames, same order, same skips), and the imaging agent takes the precomputed result of the
 frame it received (:meth:`ImagingPrefetcher.result_for`) instead of computing it again. Outputs
 are therefore identical to a run without read-ahead; only the wall time changes.
@@ -62,9 +62,11 @@ class ImagingPrefetcher(Source):
         self.source = source
         self.pipeline = pipeline
         self.depth = depth
-        self._queue: queue.Queue[Any] = queue.Queue(maxsize=depth)
+        self._frames: queue.Queue[Any] = queue.Queue(maxsize=depth)  # reader -> imaging
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=depth)  # imaging -> consumer
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._reader: threading.Thread | None = None
         self._results: dict[tuple[int, float], ImagingResult] = {}
         self._lock = threading.Lock()
 
@@ -84,7 +86,9 @@ class ImagingPrefetcher(Source):
     def __iter__(self) -> Iterator[RGBDFrame]:
         if self._thread is not None:
             raise InputError("ImagingPrefetcher: a prefetching source can be iterated only once")
+        self._reader = threading.Thread(target=self._read, name="cans-prefetch-read", daemon=True)
         self._thread = threading.Thread(target=self._work, name="cans-prefetch", daemon=True)
+        self._reader.start()
         self._thread.start()
         while True:
             item = self._queue.get()
@@ -113,35 +117,52 @@ class ImagingPrefetcher(Source):
     def close(self) -> None:
         """Stop the thread and close the wrapped source."""
         self._stop.set()
-        while self._thread is not None and self._thread.is_alive():
-            try:  # unblock a thread waiting on a full queue
-                self._queue.get(timeout=0.05)
-            except queue.Empty:
-                pass
+        for t in (self._thread, self._reader):
+            if t is not None:
+                t.join()  # both poll the stop flag at least every 0.05 s
         self.source.close()
 
     # thread ----------------------------------------------------------------------------------
-    def _put(self, item: Any) -> bool:
+    def _put(self, q: queue.Queue[Any], item: Any) -> bool:
         while not self._stop.is_set():
             try:
-                self._queue.put(item, timeout=0.05)
+                q.put(item, timeout=0.05)
                 return True
             except queue.Full:
                 continue
         return False
 
-    def _work(self) -> None:
+    def _get(self) -> Any:
+        while not self._stop.is_set():
+            try:
+                return self._frames.get(timeout=0.05)
+            except queue.Empty:
+                continue
+        return _END
+
+    def _read(self) -> None:
         it = iter(self.source)
         try:
-            while not self._stop.is_set():
-                try:
-                    frame = next(it)
-                except StopIteration:
+            for frame in it:
+                if not self._put(self._frames, frame):
+                    return
+        except BaseException as exc:  # handed on through the imaging thread, raised there
+            self._put(self._frames, exc)
+            return
+        self._put(self._frames, _END)
+
+    def _work(self) -> None:
+        try:
+            while True:
+                frame = self._get()
+                if frame is _END:
                     break
+                if isinstance(frame, BaseException):
+                    raise frame
                 result = self.pipeline.process(frame)
-                if not self._put((frame, result, None)):
+                if not self._put(self._queue, (frame, result, None)):
                     return
         except BaseException as exc:  # handed to the consumer, raised there
-            self._put((None, None, exc))
+            self._put(self._queue, (None, None, exc))
             return
-        self._put(_END)
+        self._put(self._queue, _END)
