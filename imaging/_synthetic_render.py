@@ -35,7 +35,7 @@ _T_MIN = 1e-4  # nearest accepted hit along the ray (depth, metres)
 _MASK32 = 0xFFFFFFFF
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _hash01(ix, iy, iz, seed):
     """Integer lattice hash -> float in [0, 1); pure integer arithmetic, deterministic."""
     h = (ix * 374761393 + iy * 668265263 + iz * 1274126177 + seed * 1597334677) & _MASK32
@@ -45,12 +45,12 @@ def _hash01(ix, iy, iz, seed):
     return h / 4294967296.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _smooth(t):
     return t * t * (3.0 - 2.0 * t)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True, inline="always")
 def _noise2(x, y, seed):
     """Bilinear value noise on the unit lattice, values in [0, 1)."""
     fx = np.floor(x)
@@ -66,7 +66,7 @@ def _noise2(x, y, seed):
     return (a + (b - a) * sx) + ((c + (d - c) * sx) - (a + (b - a) * sx)) * sy
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True, inline="always")
 def _noise3(x, y, z, seed):
     """Trilinear value noise on the unit lattice, values in [0, 1)."""
     fx = np.floor(x)
@@ -89,7 +89,19 @@ def _noise3(x, y, z, seed):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
+def _ray_coords(width, height, fx, fy, cx, cy):
+    """Normalised image coordinates (u - cx) / fx of every column and (v - cy) / fy of every row."""
+    xs = np.empty(width)
+    for u in range(width):
+        xs[u] = (u - cx) / fx
+    ys = np.empty(height)
+    for v in range(height):
+        ys[v] = (v - cy) / fy
+    return xs, ys
+
+
+@njit(cache=True, nogil=True)
 def cast(
     width,
     height,
@@ -115,11 +127,12 @@ def cast(
     ``prim`` is the index of the primitive hit (-1 for the room), ``face`` the room face
     (2*axis + side) or the box face hit (same coding; 0 for ellipsoids).
     """
+    xs, ys = _ray_coords(width, height, fx, fy, cx, cy)
     # The room: the exit point of the ray from an axis-aligned box holding the camera.
     for v in range(height):
-        yc = (v - cy) / fy
+        yc = ys[v]
         for u in range(width):
-            xc = (u - cx) / fx
+            xc = xs[u]
             best = np.inf
             fbest = 0
             for a in range(3):
@@ -168,6 +181,40 @@ def cast(
             v1 = min(height - 1, int(np.ceil(fy * y_hi + cy)))
             if u0 > u1 or v0 > v1:
                 continue
+        # Tighter: the image rectangle of the eight corners of the primitive's oriented box (its
+        # projection is their convex hull when all are in front), widened by a pixel; and the
+        # nearest depth any hit can have (a hit is inside that box, whose z is least at a corner).
+        z_lo = -np.inf
+        zc_min = np.inf
+        xmin = np.inf
+        xmax = -np.inf
+        ymin = np.inf
+        ymax = -np.inf
+        for corner in range(8):
+            q0 = pc0
+            q1 = pc1
+            q2 = pc2
+            for k in range(3):
+                sk = halves[i, k] if (corner >> k) & 1 else -halves[i, k]
+                for a in range(3):
+                    e = rots[i, a, k] * sk
+                    q0 += R_wc[a, 0] * e
+                    q1 += R_wc[a, 1] * e
+                    q2 += R_wc[a, 2] * e
+            zc_min = min(zc_min, q2)
+            if q2 > 1e-3:
+                xmin = min(xmin, q0 / q2)
+                xmax = max(xmax, q0 / q2)
+                ymin = min(ymin, q1 / q2)
+                ymax = max(ymax, q1 / q2)
+        if zc_min > 1e-3:
+            z_lo = zc_min - 1e-6
+            u0 = max(u0, int(np.floor(fx * xmin + cx)) - 1)
+            u1 = min(u1, int(np.ceil(fx * xmax + cx)) + 1)
+            v0 = max(v0, int(np.floor(fy * ymin + cy)) - 1)
+            v1 = min(v1, int(np.ceil(fy * ymax + cy)) + 1)
+            if u0 > u1 or v0 > v1:
+                continue
         # Camera -> object-local rotation A = R_o^T R_wc and the camera centre in local frame.
         A = np.empty((3, 3))
         ol = np.empty(3)
@@ -191,9 +238,11 @@ def cast(
             if cc <= 0.0:
                 continue  # camera inside: not rendered
             for v in range(v0, v1 + 1):
-                yc = (v - cy) / fy
+                yc = ys[v]
                 for u in range(u0, u1 + 1):
-                    xc = (u - cx) / fx
+                    if depth[v, u] < z_lo:
+                        continue  # something nearer than the whole primitive
+                    xc = xs[u]
                     d0 = A[0, 0] * xc + A[0, 1] * yc + A[0, 2]
                     d1 = A[1, 0] * xc + A[1, 1] * yc + A[1, 2]
                     d2 = A[2, 0] * xc + A[2, 1] * yc + A[2, 2]
@@ -214,9 +263,11 @@ def cast(
             if abs(ol[0]) < h0 and abs(ol[1]) < h1 and abs(ol[2]) < h2:
                 continue
             for v in range(v0, v1 + 1):
-                yc = (v - cy) / fy
+                yc = ys[v]
                 for u in range(u0, u1 + 1):
-                    xc = (u - cx) / fx
+                    if depth[v, u] < z_lo:
+                        continue  # something nearer than the whole primitive
+                    xc = xs[u]
                     t_near = -np.inf
                     t_far = np.inf
                     f_near = 0
@@ -251,9 +302,30 @@ def cast(
                         face[v, u] = f_near
 
 
-@njit(cache=True)
-def _wall_colour(wall, s, z, posters, seed, out):
-    """Colour (0..1) of point (s, z) on wall ``wall``: wallpaper plus posters."""
+@njit(cache=True, nogil=True)
+def _posters_by_wall(posters):
+    """Poster indices grouped by wall (in index order within a wall) and each wall's slice."""
+    n = posters.shape[0]
+    order = np.empty(n, dtype=np.int64)
+    start = np.zeros(5, dtype=np.int64)
+    m = 0
+    for wall in range(4):
+        start[wall] = m
+        for j in range(n):
+            if int(posters[j, 0]) == wall:
+                order[m] = j
+                m += 1
+    start[4] = m
+    return order, start
+
+
+@njit(cache=True, nogil=True)
+def _wall_colour(wall, s, z, posters, order, start, seed, out):
+    """Colour (0..1) of point (s, z) on wall ``wall``: wallpaper plus posters.
+
+    ``order[start[wall]:start[wall + 1]]`` are the wall's posters in index order
+    (:func:`_posters_by_wall`); the first that holds the point paints it.
+    """
     # Wallpaper: warm light tone with faint vertical stripes and low-frequency blotches.
     stripe = 0.5 + 0.5 * np.sin(s * 2.0 * np.pi / 0.12)
     blot = _noise2(s * 1.7, z * 1.7, seed + 11 * wall)
@@ -265,9 +337,8 @@ def _wall_colour(wall, s, z, posters, seed, out):
     out[0] = tint0 * k
     out[1] = tint1 * k
     out[2] = tint2 * k
-    for j in range(posters.shape[0]):
-        if int(posters[j, 0]) != wall:
-            continue
+    for jj in range(start[wall], start[wall + 1]):
+        j = order[jj]
         if s < posters[j, 1] or s > posters[j, 2] or z < posters[j, 3] or z > posters[j, 4]:
             continue
         cell = posters[j, 9]
@@ -292,7 +363,7 @@ def _wall_colour(wall, s, z, posters, seed, out):
         break
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def shade(
     width,
     height,
@@ -319,10 +390,12 @@ def shade(
 ):
     """Fill ``rgb`` (H, W, 3) float32 levels 0..255 and ``cos_inc`` (H, W) float32 in place."""
     base = np.empty(3)
+    xs, ys = _ray_coords(width, height, fx, fy, cx, cy)
+    order, start = _posters_by_wall(posters)
     for v in range(height):
-        yc = (v - cy) / fy
+        yc = ys[v]
         for u in range(width):
-            xc = (u - cx) / fx
+            xc = xs[u]
             t = depth[v, u]
             dw0 = R_wc[0, 0] * xc + R_wc[0, 1] * yc + R_wc[0, 2]
             dw1 = R_wc[1, 0] * xc + R_wc[1, 1] * yc + R_wc[1, 2]
@@ -370,7 +443,7 @@ def shade(
                     base[2] = 0.92 * k
                 else:
                     s = p1 if axis == 0 else p0
-                    _wall_colour(f, s, p2, posters, seed, base)
+                    _wall_colour(f, s, p2, posters, order, start, seed, base)
             else:
                 l0 = 0.0
                 l1 = 0.0
@@ -439,3 +512,95 @@ def shade(
                 rgb[v, u, c] = val
             dn = np.sqrt(dw0 * dw0 + dw1 * dw1 + dw2 * dw2)
             cos_inc[v, u] = abs(n0 * dw0 + n1 * dw1 + n2 * dw2) / dn
+
+
+@njit(cache=True, nogil=True)
+def depth_noise(
+    z_in,
+    normals,
+    u_edge,
+    u_drop,
+    cos_inc,
+    noisy,
+    use_cos,
+    sigma_a,
+    sigma_b,
+    sigma_z0,
+    scale,
+    depth_min,
+    depth_max,
+    cos_min,
+    edge_jump,
+    p_edge,
+    p_drop,
+    out,
+):
+    """Fill ``out`` (H, W) float32 with the Kinect-like depth of ``z_in`` (H, W) float64.
+
+    One pass, the same arithmetic as the numpy expression it replaces (so the same values):
+    axial noise ``z + (a + b (z - z0)^2) n`` with ``normals`` (H, W) float32, quantisation
+    ``rint(z scale) / scale``, the valid range, the grazing test on ``cos_inc`` (float64, when
+    ``use_cos``), dropping depth-edge pixels where ``u_edge < p_edge`` and any pixel where
+    ``u_drop < p_drop`` (uniforms float32 (H, W), thresholds float32). Without ``noisy`` the
+    normals and uniforms are not read (they may be (1, 1)).
+    """
+    H, W = z_in.shape
+    for v in range(H):
+        for u in range(W):
+            z = z_in[v, u]
+            surface = np.isfinite(z) and z > 0.0
+            if not surface:
+                z = 0.0
+            if noisy:
+                dz = z - sigma_z0
+                zn = z + (sigma_a + sigma_b * (dz * dz)) * np.float64(normals[v, u])
+            else:
+                zn = z
+            q = np.rint(zn * scale) / scale
+            valid = surface and q >= depth_min and q <= depth_max
+            if valid and use_cos and not cos_inc[v, u] >= cos_min:
+                valid = False
+            if valid and noisy:
+                if u_drop[v, u] < p_drop:
+                    valid = False
+                elif u_edge[v, u] < p_edge:
+                    jump = False
+                    for dv, du in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+                        vv = v + dv
+                        uu = u + du
+                        if vv < 0 or vv >= H or uu < 0 or uu >= W:
+                            continue
+                        zz = z_in[vv, uu]
+                        if not (np.isfinite(zz) and zz > 0.0):
+                            zz = 0.0
+                        if abs(zz - z) > edge_jump:
+                            jump = True
+                            break
+                    if jump:
+                        valid = False
+            out[v, u] = np.float32(q) if valid else np.float32(0.0)
+
+
+@njit(cache=True, nogil=True)
+def colour_quantise(rgb, normals, sigma, noisy, out):
+    """Fill ``out`` uint8 with ``clip(rint(rgb + sigma * n), 0, 255)``, all in float32.
+
+    ``rgb`` and ``normals`` are float32 of ``out``'s shape (``normals`` is not read without
+    ``noisy``); ``sigma`` is a float32. The same values as the numpy sequence ``n *= sigma;
+    rgb += n; rint; clip; astype(uint8)``.
+    """
+    src = rgb.reshape(-1)
+    dst = out.reshape(-1)
+    nz = normals.reshape(-1)
+    lo = np.float32(0.0)
+    hi = np.float32(255.0)
+    for i in range(src.size):
+        x = src[i]
+        if noisy:
+            x = x + nz[i] * sigma
+        x = np.rint(x)
+        if x < lo:
+            x = lo
+        elif x > hi:
+            x = hi
+        dst[i] = np.uint8(x)

@@ -792,30 +792,24 @@ def kinect_depth_noise(
     z = check_array(depth_m, "depth_m", ndim=2)
     if not (np.isfinite(depth_scale) and depth_scale > 0):
         raise InputError(f"depth_scale: expected a finite number > 0, got {depth_scale!r}")
-    surface = np.isfinite(z) & (z > 0)
-    z = np.where(surface, z, 0.0)
-    if cfg.depth_noise:
-        a, b, z0 = cfg.axial_sigma_m
-        sigma = a + b * (z - z0) ** 2
-        zn = z + sigma * rng.standard_normal(z.shape, dtype=np.float32)
-    else:
-        zn = z
-    out = np.rint(zn * depth_scale) / depth_scale
-    valid = surface & (out >= cfg.depth_min_m) & (out <= cfg.depth_max_m)
+    ci = None
     if cos_incidence is not None:
         ci = check_array(cos_incidence, "cos_incidence", shape=z.shape)
-        valid &= ci >= cfg.grazing_cos_min
+    dummy = np.zeros((1, 1), dtype=np.float32)
+    normals = u_edge = u_drop = dummy
     if cfg.depth_noise:
-        jump = np.zeros(z.shape, dtype=bool)
-        dv = np.abs(np.diff(z, axis=0)) > cfg.edge_jump_m
-        dh = np.abs(np.diff(z, axis=1)) > cfg.edge_jump_m
-        jump[1:] |= dv
-        jump[:-1] |= dv
-        jump[:, 1:] |= dh
-        jump[:, :-1] |= dh
-        valid &= ~(jump & (rng.random(z.shape, dtype=np.float32) < cfg.edge_dropout))
-        valid &= rng.random(z.shape, dtype=np.float32) >= cfg.random_dropout
-    return np.where(valid, out, 0.0).astype(np.float32)
+        # The draws, always whole images in this order (they define the output).
+        normals = rng.standard_normal(z.shape, dtype=np.float32)
+        u_edge = rng.random(z.shape, dtype=np.float32)
+        u_drop = rng.random(z.shape, dtype=np.float32)
+    a, b, z0 = cfg.axial_sigma_m
+    out = np.empty(z.shape, dtype=np.float32)
+    _k.depth_noise(z, normals, u_edge, u_drop, dummy.astype(np.float64) if ci is None else ci,
+                   bool(cfg.depth_noise), ci is not None, float(a), float(b), float(z0),
+                   float(depth_scale), float(cfg.depth_min_m), float(cfg.depth_max_m),
+                   float(cfg.grazing_cos_min), float(cfg.edge_jump_m),
+                   np.float32(cfg.edge_dropout), np.float32(cfg.random_dropout), out)  # fmt: skip
+    return out
 
 
 def object_pixels(frame: RGBDFrame, object_id: int, *, valid_only: bool = False) -> np.ndarray:
@@ -997,15 +991,14 @@ class SyntheticSource(Source):
             cos_incidence=view.cos_incidence,
             depth_scale=self.intrinsics.depth_scale,
         )
-        rgb = view.rgb  # a fresh float32 array: modified in place
+        rgb = view.rgb
+        noise = np.zeros((1, 1, 1), dtype=np.float32)
         if cfg.colour_noise > 0:
             crng = np.random.default_rng([self.seed, _STREAM_COLOUR, k])
             noise = crng.standard_normal(rgb.shape, dtype=np.float32)
-            noise *= np.float32(cfg.colour_noise)
-            rgb += noise
-        np.rint(rgb, out=rgb)
-        np.clip(rgb, 0, 255, out=rgb)
-        rgb8 = rgb.astype(np.uint8)
+        # rint(rgb + sigma n) clipped to 0..255, in float32, in one pass.
+        rgb8 = np.empty(rgb.shape, dtype=np.uint8)
+        _k.colour_quantise(rgb, noise, np.float32(cfg.colour_noise), cfg.colour_noise > 0, rgb8)
         return RGBDFrame(
             index=k,
             stamp_s=stamp,
