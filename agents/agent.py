@@ -22,11 +22,13 @@ import logging
 import threading
 from abc import ABC, abstractmethod
 from collections import Counter, deque
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from cans.agents.bus import Bus, LatestValue
+from cans.agents.bus import Bus, InProcessBus, LatestValue
 from cans.config import CansConfig, CansError
 
 __all__ = ["Agent", "MessageQueue", "RunContext"]
@@ -158,6 +160,34 @@ class Agent(ABC):
 
     def setup(self) -> None:  # noqa: B027 - optional hook
         """Declare subscriptions and queryables."""
+
+    def warm_up(self) -> None:  # noqa: B027 - optional hook
+        """Load what the first :meth:`step` would otherwise load (numba kernels from their
+        cache, lazily imported modules), on synthetic input, before the agent declares itself
+        ready.
+
+        The realtime runner calls it after :meth:`setup` and before the liveliness token (a
+        token means "subscribed, ready and warm"), and a warm spare calls it, on an instance of
+        its own, before its standby token. It must leave no trace in the run: no publishing on
+        the agent's bus, no store or file writes, no counters, no change to the agent's state
+        (work on private objects: a throwaway pipeline, store or agent on an
+        :class:`~cans.agents.bus.InProcessBus` of its own). The default does nothing.
+        """
+
+    @contextmanager
+    def _shadow(self, store: Any = None) -> Iterator[Agent]:
+        """A set-up twin of this agent on a private :class:`InProcessBus` (its own network, so
+        nothing it publishes leaves it), with ``store`` and no run folder, for a
+        :meth:`warm_up` that steps the real code path on synthetic messages."""
+        bus = InProcessBus(self.config.bus)
+        ctx = RunContext(config=self.config, store=store, extras={"resume_trajectory": False})
+        twin = type(self)(bus, ctx)
+        try:
+            twin.setup()
+            yield twin
+        finally:
+            twin.close()
+            bus.close()
 
     @abstractmethod
     def step(self, now_s: float) -> bool:

@@ -89,6 +89,36 @@ class DbUtilAgent(Agent):
             )
         self.counters["buffer_entries"] += len(ok)
 
+    def warm_up(self) -> None:
+        """Step a twin on a private bus with an in-memory store (no ``map.sqlite``): a cycle
+        that adds features, one that updates them and merges, and one that prunes, so the
+        kvdb kernels are loaded before the first real buffer."""
+        from cans.agents.slam_agent import buffer_message
+        from cans.kvdb.store import Store
+
+        kv = self.config.kvdb
+        metrics = list(kv.metrics)
+        m = len(metrics)
+        values = np.zeros((3, m))
+        values[:, metrics.index("x")] = [0.0, 0.02, 2.0]
+        values[:, metrics.index("z")] = 1.5
+        for n, v in (("a", 0.1), ("b", 0.08), ("c", 0.05), ("qw", 1.0)):
+            values[:, metrics.index(n)] = v
+        sigmas = np.full((3, m), 0.01)
+        kinds = ["ellipsoid", "ellipsoid", "prism"]
+        with self._shadow(Store(kv.metrics, kv)) as twin:
+            for k, ids in enumerate(([-1, -1, -1], [0, 1, -1])):
+                fids = np.array(ids, dtype=np.int64)
+                twin.bus.publish(
+                    Topic.BUFFER, buffer_message(float(k), metrics, fids, kinds, values, sigmas)
+                )
+                twin.step(float(k))
+            twin.bus.publish(
+                Topic.BUFFER,
+                buffer_message(100.0, metrics, np.array([-1]), kinds[:1], values[:1], sigmas[:1]),
+            )
+            twin.step(100.0)
+
     def step(self, now_s: float) -> bool:
         with self._lock:
             if len(self.buffer) == 0:

@@ -119,6 +119,47 @@ class MatchAgent(Agent):
         self.features = self.mailbox(Topic.FEATURES)
         self.states = self.mailbox(Topic.STATE)
 
+    def warm_up(self) -> None:
+        """Step a twin on a private bus with a throwaway map of two features and a frame that
+        observes them, with and without a SLAM state (search, trim, gate): the association's
+        first call, otherwise on the first frame with a map, is paid here."""
+        from cans.imaging.features import Feature
+        from cans.kvdb.store import Store
+        from cans.slam.ukf import PoseUKF
+
+        kv = self.config.kvdb
+        extra = [n for n in kv.metrics if n not in _FIXED]
+        feats = [
+            Feature(
+                kind=kind,
+                centroid_m=np.array([0.1 * i, 0.0, 1.5]),
+                axes_m=np.array([0.1, 0.08, 0.05]),
+                quat_xyzw=np.array([0.0, 0.0, 0.0, 1.0]),
+                means={n: 0.5 for n in extra},
+                sigmas={n: 0.01 for n in kv.metrics},
+            )
+            for i, kind in enumerate(("ellipsoid", "prism"))
+        ]
+        msg = FeaturesMsg.from_features(0.0, 0, feats)
+        store = Store(kv.metrics, kv)
+        cam = feature_arrays(msg, kv.metrics)
+        store.add(cam.values, cam.sigmas, list(cam.kinds))
+        st = PoseUKF(self.config.slam, np.eye(4), 0.0).state
+        state = SlamStateMsg(
+            stamp_s=0.0,
+            position_m=st.position_m,
+            velocity_mps=st.velocity_mps,
+            quat_xyzw=st.quat_xyzw,
+            angular_rate_rps=st.angular_rate_rps,
+            covariance=st.covariance,
+        )
+        with self._shadow(store) as twin:
+            twin.bus.publish(Topic.FEATURES, msg)
+            twin.step(0.0)
+            twin.bus.publish(Topic.STATE, state)
+            twin.bus.publish(Topic.FEATURES, msg)
+            twin.step(0.0)
+
     def step(self, now_s: float) -> bool:
         st = self.states.take()
         if st is not None:

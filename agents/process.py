@@ -5,8 +5,9 @@
 The runner builds the configuration, opens a Zenoh *client* session (scouting off, no listen
 endpoint, connecting to the supervisor's router), instantiates the agent class with a
 :class:`~cans.agents.agent.RunContext`, calls :meth:`~cans.agents.agent.Agent.setup`, declares
-the liveliness token ``cans/<robot>/alive/<agent>`` (so a token means "subscribed and ready"),
-and then loops:
+:meth:`~cans.agents.agent.Agent.warm_up` (numba kernels loaded on synthetic input), and only
+then declares the liveliness token ``cans/<robot>/alive/<agent>`` (so a token means "subscribed,
+ready and warm"), and then loops:
 
 - ``trigger = "rate"``: one :meth:`~cans.agents.agent.Agent.safe_step` every ``1 / rate_hz``
   seconds (a rate timer: a timed wait on the stop event until the next tick, never a sleep);
@@ -186,11 +187,17 @@ class AgentRunner:
         self.work = 0
         self._token: Any = None
         self._next_health = 0.0
+        #: Wall time of the agent's warm-up (``warm_up_ms`` in its health counters), ms.
+        self.warm_up_ms = 0.0
 
     # -- health ------------------------------------------------------------------------------
     def counters(self) -> dict[str, int]:
         """The agent's counters, its mailbox statistics and the runner's, flattened."""
-        out: dict[str, int] = {"steps": self.steps, "work": self.work}
+        out: dict[str, int] = {
+            "steps": self.steps,
+            "work": self.work,
+            "warm_up_ms": round(self.warm_up_ms),
+        }
         try:
             stats = self.agent.stats()
         except Exception:  # an agent's stats must never stop its health reports
@@ -297,13 +304,17 @@ class AgentRunner:
             self._health_due(time.monotonic())  # a long burst still reports its health
 
     def run(self, *, on_ready: Any = None) -> int:
-        """Set up, declare the token, loop until :attr:`stop` is set, drain, finish.
+        """Set up, warm up, declare the token, loop until :attr:`stop` is set, drain, finish.
 
         Returns the process exit code (0).
         """
         agent, spec = self.agent, self.spec
         agent.setup()
         self._setup_store()
+        t0 = time.perf_counter()
+        agent.warm_up()  # before the token: the sensor waits for warm consumers
+        self.warm_up_ms = (time.perf_counter() - t0) * 1e3
+        _log.info("agent %s: warm-up %.1f ms", agent.name, self.warm_up_ms)
         self._token = self.bus.declare_token(agent.name)
         self.state = "running"
         if on_ready is not None:
@@ -476,10 +487,10 @@ def run_agent(
 ) -> int:
     """Run agent ``name`` of ``config.launch`` until ``stop`` is set; return 0.
 
-    With ``standby`` (a callable), the class is imported and the session opened first, the
-    token ``<name>-standby`` declared, then ``standby()`` blocks until the agent is needed and
-    returns extra settings (``resume_stamp_s``), or None to exit at once (return 0): a warm
-    spare.
+    With ``standby`` (a callable), the class is imported and the session opened first, a
+    throwaway instance warmed up (:func:`_warm_spare`), the token ``<name>-standby`` declared,
+    then ``standby()`` blocks until the agent is needed and returns extra settings
+    (``resume_stamp_s``), or None to exit at once (return 0): a warm spare.
 
     ``context.extras`` carries ``runtime = "realtime"``, ``rate``, ``agent_spec``, and when
     given ``frames`` (the sensor's frame limit) and ``resume_stamp_s`` (a restarted sensor:
@@ -530,6 +541,7 @@ def run_agent(
     bus_cls = _waking_bus_class()
     with bus_cls(agent_bus_config(config, connect)) as bus:
         if standby is not None:
+            _warm_spare(cls, bus, context, kwargs)
             warm = bus.declare_token(f"{name}-standby")  # "a warm spare of <name> is ready"
             extra = standby()
             warm.close()
@@ -551,6 +563,25 @@ def run_agent(
             return AgentRunner(agent, spec, bus, stop, store_writer=writer).run()
         finally:
             timer.close()
+
+
+def _warm_spare(cls: type, bus: Any, context: Any, kwargs: dict[str, Any]) -> None:
+    """A spare loads the agent's kernels before its standby token: ``warm_up`` of a throwaway
+    instance (never set up), when the class has a warm-up of its own. The promoted agent's own
+    ``warm_up`` then finds them loaded and costs milliseconds, not seconds."""
+    import dataclasses
+
+    from cans.agents.agent import Agent
+
+    if getattr(cls, "warm_up", Agent.warm_up) is Agent.warm_up:
+        return
+    t0 = time.perf_counter()
+    shadow = cls(bus, dataclasses.replace(context, extras=dict(context.extras)), **kwargs)
+    try:
+        shadow.warm_up()
+    finally:
+        shadow.close()
+    _log.info("spare of %s: warm-up %.1f ms", cls.__name__, (time.perf_counter() - t0) * 1e3)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -174,6 +174,21 @@ class SlamAgent(Agent):
                 self._resume = _last_pose(path)
             self._traj = open(path, "a", encoding="utf-8")
 
+    def warm_up(self) -> None:
+        """Step a twin on a private bus through two synthetic frames
+        (:func:`~cans.agents.imaging_agent.warm_up_frame`, the second shifted): the filter's
+        set-up and one visual-odometry step, whose kernels are otherwise loaded on the second
+        real frame. Nothing reaches the run's bus or ``trajectory.tum``."""
+        from cans.agents.imaging_agent import warm_up_frame
+        from cans.agents.messages import RGBDFrameMsg
+
+        with self._shadow() as twin:
+            for i in range(2):
+                frame = warm_up_frame(3 * i, index=i, stamp_s=i / 30.0)
+                twin.bus.publish(Topic.RGBD, RGBDFrameMsg.from_frame(frame))
+                twin.step(frame.stamp_s)
+            twin.finish()
+
     # -- prediction ---------------------------------------------------------------------
     def _gyro_mean(self, samples: list[np.ndarray]) -> np.ndarray | None:
         if not samples:

@@ -237,6 +237,15 @@ class LaunchConfig(Section):
     kill_timeout_s: float = Field(
         5.0, gt=0, le=600, description="Wait after SIGKILL for stragglers to be reaped, s"
     )
+    sensor_ready_timeout_s: float = Field(
+        60.0,
+        ge=0,
+        le=600,
+        description="A sensor replaying a recording waits before its first frame until the "
+        "enabled agents downstream of its outputs (sensor/rgbd consumers, and theirs) have "
+        "declared their liveliness tokens (set up and warmed up), at most this long, then "
+        "starts anyway with a warning; 0: no wait. Live devices never wait, s",
+    )
 
     @field_validator("agents")
     @classmethod

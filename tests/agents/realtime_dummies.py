@@ -7,6 +7,7 @@ lines of different processes never mix): ``<agent> <event> <time.time()> <detail
 from __future__ import annotations
 
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -237,3 +238,56 @@ class SlowProducer(_Logged):
         threading.Event().wait(0.05)  # stands for 50 ms of work
         self.bus.publish(Topic.GOAL, GoalMsg(position_m=np.array([1.0, 0.0, 0.0])))
         return True
+
+
+class SlowWarm(_Logged):
+    """Its warm-up works for 0.5 s and logs ``warm_up <pid> <time.monotonic()>`` when done
+    (CLOCK_MONOTONIC is one clock for every process, so a watcher can compare it with the time
+    it saw the token); then idles."""
+
+    name = "slowwarm"
+    warm_s = 0.5
+
+    def warm_up(self) -> None:
+        threading.Event().wait(self.warm_s)  # stands for loading kernels
+        log_event(self.context.out_dir, self.name, "warm_up", f"{os.getpid()} {time.monotonic()}")
+
+    def step(self, now_s: float) -> bool:
+        return False
+
+
+class SlowWarmFrames(SlowWarm):
+    """Reads ``sensor/rgbd`` (a latest-value mailbox); warms up for 1 s; at finish logs the
+    frames its mailbox received."""
+
+    name = "slowwarmframes"
+    inputs = (Topic.RGBD,)
+    warm_s = 1.0
+
+    def setup(self) -> None:
+        super().setup()
+        self.box = self.mailbox(Topic.RGBD)
+
+    def step(self, now_s: float) -> bool:
+        return self.box.take() is not None
+
+    def finish(self) -> None:
+        log_event(self.context.out_dir, self.name, "finish", str(self.box.stats()["received"]))
+
+
+class NeverWarm(_Logged):
+    """Reads ``sensor/rgbd`` but its warm-up does not end within the tests' bounds (60 s), so
+    it never declares its token."""
+
+    name = "neverwarm"
+    inputs = (Topic.RGBD,)
+
+    def setup(self) -> None:
+        super().setup()
+        self.box = self.mailbox(Topic.RGBD)
+
+    def warm_up(self) -> None:
+        threading.Event().wait(60.0)  # hung on purpose (bounded); SIGKILL at the stop ends it
+
+    def step(self, now_s: float) -> bool:
+        return self.box.take() is not None
