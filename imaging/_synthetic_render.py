@@ -302,29 +302,68 @@ def cast(
                         face[v, u] = f_near
 
 
+_POSTER_BINS = 64  # buckets along a wall's horizontal coordinate s, per wall
+
+
 @njit(cache=True, nogil=True)
-def _posters_by_wall(posters):
-    """Poster indices grouped by wall (in index order within a wall) and each wall's slice."""
+def _poster_bins(posters):
+    """Bucket the posters of every wall by their horizontal extent [s0, s1].
+
+    Returns ``(s_lo, inv_w, first, items)``: the point (wall, s) falls in bucket
+    ``b = floor((s - s_lo) * inv_w)`` (valid when 0 <= b < _POSTER_BINS), whose candidate
+    posters are ``items[first[k]:first[k + 1]]`` with ``k = wall * _POSTER_BINS + b``, in index
+    order. A poster is listed in every bucket its s-range meets (widened by a small margin), so
+    the candidates of a point include every poster that can hold it and the first that holds it
+    is the same as in a scan over all posters.
+    """
     n = posters.shape[0]
-    order = np.empty(n, dtype=np.int64)
-    start = np.zeros(5, dtype=np.int64)
-    m = 0
-    for wall in range(4):
-        start[wall] = m
+    nb = _POSTER_BINS
+    s_lo = 0.0
+    s_hi = 1.0
+    if n > 0:
+        s_lo = posters[0, 1]
+        s_hi = posters[0, 2]
         for j in range(n):
-            if int(posters[j, 0]) == wall:
-                order[m] = j
-                m += 1
-    start[4] = m
-    return order, start
+            s_lo = min(s_lo, posters[j, 1])
+            s_hi = max(s_hi, posters[j, 2])
+    s_lo -= 1e-6
+    s_hi += 1e-6
+    inv_w = nb / (s_hi - s_lo)
+    width = (s_hi - s_lo) / nb
+    margin = 1e-3 * width
+    counts = np.zeros(4 * nb + 1, dtype=np.int64)
+    for rnd in range(2):
+        if rnd == 1:
+            total = 0
+            for k in range(4 * nb):
+                c = counts[k]
+                counts[k] = total
+                total += c
+            counts[4 * nb] = total
+            items = np.empty(total, dtype=np.int64)
+            fill = counts.copy()
+        for j in range(n):
+            wall = int(posters[j, 0])
+            if wall < 0 or wall > 3:
+                continue
+            b0 = max(0, int(np.floor((posters[j, 1] - margin - s_lo) / width)))
+            b1 = min(nb - 1, int(np.floor((posters[j, 2] + margin - s_lo) / width)))
+            for b in range(b0, b1 + 1):
+                k = wall * nb + b
+                if rnd == 0:
+                    counts[k] += 1
+                else:
+                    items[fill[k]] = j
+                    fill[k] += 1
+    return s_lo, inv_w, counts, items
 
 
-@njit(cache=True, nogil=True)
-def _wall_colour(wall, s, z, posters, order, start, seed, out):
+@njit(cache=True, nogil=True, inline="always")
+def _wall_colour(wall, s, z, posters, bins, seed, out):
     """Colour (0..1) of point (s, z) on wall ``wall``: wallpaper plus posters.
 
-    ``order[start[wall]:start[wall + 1]]`` are the wall's posters in index order
-    (:func:`_posters_by_wall`); the first that holds the point paints it.
+    ``bins`` is :func:`_poster_bins` of ``posters``; the first poster (in index order) that
+    holds the point paints it.
     """
     # Wallpaper: warm light tone with faint vertical stripes and low-frequency blotches.
     stripe = 0.5 + 0.5 * np.sin(s * 2.0 * np.pi / 0.12)
@@ -337,8 +376,13 @@ def _wall_colour(wall, s, z, posters, order, start, seed, out):
     out[0] = tint0 * k
     out[1] = tint1 * k
     out[2] = tint2 * k
-    for jj in range(start[wall], start[wall + 1]):
-        j = order[jj]
+    s_lo, inv_w, first, items = bins
+    b = int(np.floor((s - s_lo) * inv_w))
+    if b < 0 or b >= _POSTER_BINS:
+        return
+    k = wall * _POSTER_BINS + b
+    for jj in range(first[k], first[k + 1]):
+        j = items[jj]
         if s < posters[j, 1] or s > posters[j, 2] or z < posters[j, 3] or z > posters[j, 4]:
             continue
         cell = posters[j, 9]
@@ -391,7 +435,7 @@ def shade(
     """Fill ``rgb`` (H, W, 3) float32 levels 0..255 and ``cos_inc`` (H, W) float32 in place."""
     base = np.empty(3)
     xs, ys = _ray_coords(width, height, fx, fy, cx, cy)
-    order, start = _posters_by_wall(posters)
+    bins = _poster_bins(posters)
     for v in range(height):
         yc = ys[v]
         for u in range(width):
@@ -443,7 +487,7 @@ def shade(
                     base[2] = 0.92 * k
                 else:
                     s = p1 if axis == 0 else p0
-                    _wall_colour(f, s, p2, posters, order, start, seed, base)
+                    _wall_colour(f, s, p2, posters, bins, seed, base)
             else:
                 l0 = 0.0
                 l1 = 0.0
@@ -514,6 +558,15 @@ def shade(
             cos_inc[v, u] = abs(n0 * dw0 + n1 * dw1 + n2 * dw2) / dn
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _surface_depth(z_in, v, u):
+    """Depth of pixel (v, u) as float64, 0 where there is no surface (non-finite or <= 0)."""
+    z = np.float64(z_in[v, u])
+    if np.isfinite(z) and z > 0.0:
+        return z
+    return 0.0
+
+
 @njit(cache=True, nogil=True)
 def depth_noise(
     z_in,
@@ -535,19 +588,20 @@ def depth_noise(
     p_drop,
     out,
 ):
-    """Fill ``out`` (H, W) float32 with the Kinect-like depth of ``z_in`` (H, W) float64.
+    """Fill ``out`` (H, W) float32 with the Kinect-like depth of ``z_in`` (H, W) float.
 
-    One pass, the same arithmetic as the numpy expression it replaces (so the same values):
-    axial noise ``z + (a + b (z - z0)^2) n`` with ``normals`` (H, W) float32, quantisation
-    ``rint(z scale) / scale``, the valid range, the grazing test on ``cos_inc`` (float64, when
-    ``use_cos``), dropping depth-edge pixels where ``u_edge < p_edge`` and any pixel where
-    ``u_drop < p_drop`` (uniforms float32 (H, W), thresholds float32). Without ``noisy`` the
-    normals and uniforms are not read (they may be (1, 1)).
+    One pass, the same float64 arithmetic as the numpy expression it replaces (so the same
+    values): axial noise ``z + (a + b (z - z0)^2) n`` with ``normals`` (H, W) float32,
+    quantisation ``rint(z scale) / scale``, the valid range, the grazing test on ``cos_inc``
+    (when ``use_cos``), dropping depth-edge pixels (a 4-neighbour's depth differs by more than
+    ``edge_jump``) where ``u_edge < p_edge`` and any pixel where ``u_drop < p_drop`` (uniforms
+    float32 (H, W), thresholds float32). Without ``noisy`` the normals and uniforms are not read
+    (they may be (1, 1)).
     """
     H, W = z_in.shape
     for v in range(H):
         for u in range(W):
-            z = z_in[v, u]
+            z = np.float64(z_in[v, u])
             surface = np.isfinite(z) and z > 0.0
             if not surface:
                 z = 0.0
@@ -558,26 +612,20 @@ def depth_noise(
                 zn = z
             q = np.rint(zn * scale) / scale
             valid = surface and q >= depth_min and q <= depth_max
-            if valid and use_cos and not cos_inc[v, u] >= cos_min:
+            if valid and use_cos and not np.float64(cos_inc[v, u]) >= cos_min:
                 valid = False
             if valid and noisy:
-                if u_drop[v, u] < p_drop:
-                    valid = False
-                elif u_edge[v, u] < p_edge:
-                    jump = False
-                    for dv, du in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-                        vv = v + dv
-                        uu = u + du
-                        if vv < 0 or vv >= H or uu < 0 or uu >= W:
-                            continue
-                        zz = z_in[vv, uu]
-                        if not (np.isfinite(zz) and zz > 0.0):
-                            zz = 0.0
-                        if abs(zz - z) > edge_jump:
-                            jump = True
-                            break
-                    if jump:
-                        valid = False
+                # Evaluated without short cuts: the uniforms make those branches unpredictable.
+                jump = False
+                if v > 0:
+                    jump |= abs(_surface_depth(z_in, v - 1, u) - z) > edge_jump
+                if v + 1 < H:
+                    jump |= abs(_surface_depth(z_in, v + 1, u) - z) > edge_jump
+                if u > 0:
+                    jump |= abs(_surface_depth(z_in, v, u - 1) - z) > edge_jump
+                if u + 1 < W:
+                    jump |= abs(_surface_depth(z_in, v, u + 1) - z) > edge_jump
+                valid = not ((u_drop[v, u] < p_drop) | (jump & (u_edge[v, u] < p_edge)))
             out[v, u] = np.float32(q) if valid else np.float32(0.0)
 
 

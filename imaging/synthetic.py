@@ -86,6 +86,7 @@ from scipy.spatial.transform import Rotation
 from cans.config.errors import InputError
 from cans.config.imaging import SyntheticConfig
 from cans.config.validation import check_array
+from cans.imaging import _fast_rng as _rng
 from cans.imaging import _synthetic_render as _k
 from cans.imaging.frames import Intrinsics, RGBDFrame, Source, check_pose
 
@@ -789,19 +790,24 @@ def kinect_depth_noise(
         raise InputError(f"config: expected a SyntheticConfig, got {type(cfg).__name__}")
     if not isinstance(rng, np.random.Generator):
         raise InputError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
-    z = check_array(depth_m, "depth_m", ndim=2)
+    # float32 input stays float32 (the kernel widens each value, as the float64 copy would).
+    f32 = isinstance(depth_m, np.ndarray) and depth_m.dtype == np.float32
+    z = check_array(depth_m, "depth_m", dtype=np.float32 if f32 else np.float64, ndim=2)
     if not (np.isfinite(depth_scale) and depth_scale > 0):
         raise InputError(f"depth_scale: expected a finite number > 0, got {depth_scale!r}")
     ci = None
     if cos_incidence is not None:
-        ci = check_array(cos_incidence, "cos_incidence", shape=z.shape)
+        f32 = isinstance(cos_incidence, np.ndarray) and cos_incidence.dtype == np.float32
+        ci = check_array(
+            cos_incidence, "cos_incidence", dtype=np.float32 if f32 else np.float64, shape=z.shape
+        )
     dummy = np.zeros((1, 1), dtype=np.float32)
     normals = u_edge = u_drop = dummy
     if cfg.depth_noise:
         # The draws, always whole images in this order (they define the output).
-        normals = rng.standard_normal(z.shape, dtype=np.float32)
-        u_edge = rng.random(z.shape, dtype=np.float32)
-        u_drop = rng.random(z.shape, dtype=np.float32)
+        normals = _rng.standard_normal_f32(rng, z.shape)
+        u_edge = _rng.random_f32(rng, z.shape)
+        u_drop = _rng.random_f32(rng, z.shape)
     a, b, z0 = cfg.axial_sigma_m
     out = np.empty(z.shape, dtype=np.float32)
     _k.depth_noise(z, normals, u_edge, u_drop, dummy.astype(np.float64) if ci is None else ci,
@@ -995,7 +1001,7 @@ class SyntheticSource(Source):
         noise = np.zeros((1, 1, 1), dtype=np.float32)
         if cfg.colour_noise > 0:
             crng = np.random.default_rng([self.seed, _STREAM_COLOUR, k])
-            noise = crng.standard_normal(rgb.shape, dtype=np.float32)
+            noise = _rng.standard_normal_f32(crng, rgb.shape)
         # rint(rgb + sigma n) clipped to 0..255, in float32, in one pass.
         rgb8 = np.empty(rgb.shape, dtype=np.uint8)
         _k.colour_quantise(rgb, noise, np.float32(cfg.colour_noise), cfg.colour_noise > 0, rgb8)
