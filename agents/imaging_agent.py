@@ -74,10 +74,22 @@ class ImagingAgent(Agent):
     def warm_up(self) -> None:
         """Run the pipeline once on :func:`warm_up_frame` and build (not publish) its message:
         every numba kernel of channels, segmentation, merge and extraction is loaded before the
-        first real frame. Nothing is published, timed, counted or kept."""
-        frame = warm_up_frame()
-        result = self.pipeline.process(frame)
-        FeaturesMsg.from_features(frame.stamp_s, frame.index, result.features)
+        first real frame. Nothing is published, timed, counted or kept.
+
+        The frame makes the round trip of a real one (encoded, decoded through a private
+        :class:`~cans.agents.bus.InProcessBus`, ``to_frame``): decoded arrays are read-only, and
+        numba types a read-only array apart from a writable one, so a writable frame would leave
+        the kernels of the real frames unloaded.
+        """
+        from cans.agents.bus import InProcessBus
+        from cans.agents.messages import RGBDFrameMsg
+
+        with InProcessBus(self.config.bus) as bus:
+            box = bus.latest(Topic.RGBD)
+            bus.publish(Topic.RGBD, RGBDFrameMsg.from_frame(warm_up_frame()))
+            msg = box.take()
+        result = self.pipeline.process(msg.to_frame())
+        FeaturesMsg.from_features(msg.stamp_s, msg.frame_index, result.features)
 
     def step(self, now_s: float) -> bool:
         msg = self.frames.take()
