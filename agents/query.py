@@ -43,6 +43,7 @@ from cans.agents.agent import Agent, RunContext
 from cans.agents.bus import Bus, Topic
 from cans.agents.messages import RangeQueryMsg, RangeReplyMsg
 from cans.config.errors import CansError, InputError
+from cans.kvdb.store import KINDS
 
 __all__ = [
     "QueryAgent",
@@ -59,6 +60,7 @@ _log = logging.getLogger(__name__)
 _CENTROID = ("x", "y", "z")
 _AXES = ("a", "b", "c")
 _QUAT = ("qx", "qy", "qz", "qw")
+_KIND_CODE = {k: i for i, k in enumerate(KINDS)}  # the store's kind codes
 
 
 def load_sqlite_store(path: str | os.PathLike[str], config: Any = None) -> Any:
@@ -90,19 +92,24 @@ def load_sqlite_store(path: str | os.PathLike[str], config: Any = None) -> Any:
 
 
 @functools.lru_cache(maxsize=64)
-def _layout(metrics: tuple[str, ...]) -> tuple[dict[str, int], tuple[Any, Any, Any] | None]:
-    """Column numbers by metric name, and how to take ``x y z``, ``a b c`` and ``qx qy qz qw``
-    out of a row table: a slice when the columns are consecutive, else a list of columns (None
-    if one of them is missing)."""
+def _layout(metrics: tuple[str, ...]) -> tuple[dict[str, int], Any, np.ndarray, np.ndarray]:
+    """Column numbers by metric name; how to take ``x y z``, ``a b c`` and ``qx qy qz qw`` out
+    of a row table: a slice when the columns are consecutive, else a list of columns (None if
+    one of them is missing); and the bounds (1, m) of an unbounded query, ``-inf`` and
+    ``+inf`` (read-only templates, copied per query)."""
     col = {n: j for j, n in enumerate(metrics)}
+    open_lo = np.full((1, len(metrics)), -math.inf)
+    open_hi = np.full((1, len(metrics)), math.inf)
+    open_lo.flags.writeable = False
+    open_hi.flags.writeable = False
     try:
         groups = [[col[n] for n in names] for names in (_CENTROID, _AXES, _QUAT)]
     except KeyError:
-        return col, None
+        return col, None, open_lo, open_hi
     take = tuple(
         slice(g[0], g[-1] + 1) if g == list(range(g[0], g[0] + len(g))) else g for g in groups
     )
-    return col, take  # type: ignore[return-value]
+    return col, take, open_lo, open_hi
 
 
 def _columns(store: Any, names: tuple[str, ...], values: np.ndarray, fill: list[float]):
@@ -123,7 +130,7 @@ def reply_from_store(store: Any, ids: np.ndarray, *, truncated: bool = False) ->
     rows = store.get(np.asarray(ids, dtype=np.int64))
     vals = np.ascontiguousarray(rows.values, dtype=np.float64)
     metrics = tuple(store.metrics)
-    _col, take = _layout(metrics)
+    _col, take, _lo, _hi = _layout(metrics)
     if take is not None:  # the usual metrics: one copy each
         cen, axe, qua = (np.ascontiguousarray(vals[:, t]) for t in take)
     else:
@@ -180,32 +187,58 @@ def answer_query(store: Any, request: Any) -> RangeReplyMsg:
     InputError
         Not a :class:`RangeQueryMsg`, or it bounds a metric the store does not have (the text
         names the unknown metrics and the known ones).
+
+    Notes
+    -----
+    A :class:`RangeQueryMsg` has been validated when it was built or decoded (names, pairs,
+    ``lo <= hi``, kind, limit), so the bounds go to the store's unchecked search
+    (``Store._query_rows``), which returns the rows' columns straight from the table positions
+    of the search: one call instead of :meth:`~cans.kvdb.store.Store.search` followed by
+    :meth:`~cans.kvdb.store.Store.get`, with the same answer.
     """
     if not isinstance(request, RangeQueryMsg):
         got = "no payload" if request is None else type(request).__name__
         raise InputError(f"expected a range_query request, got {got}")
-    col, _take = _layout(tuple(store.metrics))
-    nan = math.nan
-    lo = [nan] * len(col)
-    hi = [nan] * len(col)
+    metrics = store.metrics
+    col, take, open_lo, open_hi = _layout(metrics)
+    los = open_lo.copy()
+    his = open_hi.copy()
+    lo_row, hi_row = los[0], his[0]
+    bounded = []
     isfinite = math.isfinite
     for name, (a, b) in request.bounds.items():
         j = col.get(name)
         if j is None:
-            request.check_metrics(store.metrics)  # raises, naming every unknown metric
-        # None, NaN and infinities leave the side open (NaN is the store's "unbounded")
-        if a is not None and isfinite(a):
-            lo[j] = a
-        if b is not None and isfinite(b):
-            hi[j] = b
-    if len(store) == 0:
-        return reply_from_store(store, np.zeros(0, np.int64))
-    ids = store.search(np.array(lo), np.array(hi))
-    if request.feature_kind is not None and ids.size:
-        kinds = store.get(ids).kinds
-        ids = ids[np.fromiter((k == request.feature_kind for k in kinds), bool, len(kinds))]
-    truncated = ids.shape[0] > request.limit
-    return reply_from_store(store, ids[: request.limit], truncated=truncated)
+            request.check_metrics(metrics)  # raises, naming every unknown metric
+        # None, NaN and infinities leave the side open (-inf / +inf, the kernels' form)
+        fa = a is not None and isfinite(a)
+        fb = b is not None and isfinite(b)
+        if fa:
+            lo_row[j] = a
+        if fb:
+            hi_row[j] = b
+            if fa and a > b:  # a model built without validation (model_construct)
+                raise InputError(f"bounds[{name!r}]: lo {a!r} > hi {b!r}")
+        if fa or fb:
+            bounded.append(j)
+    bounded.sort()
+    kind = request.feature_kind
+    code = -1 if kind is None else _KIND_CODE[kind]
+    limit = request.limit
+    _sel, ids, kinds, vals, n_obs, n_match = store._query_rows(
+        los, his, np.array(bounded, dtype=np.int64), code, limit
+    )
+    if take is not None:  # the usual metrics: one copy each
+        cen, axe, qua = (np.ascontiguousarray(vals[:, t]) for t in take)
+    else:
+        nan = math.nan
+        cen = _columns(store, _CENTROID, vals, [nan] * 3)
+        axe = _columns(store, _AXES, vals, [nan] * 3)
+        qua = _columns(store, _QUAT, vals, [0.0, 0.0, 0.0, 1.0])
+    # the arrays are new (gathered from the table), handed over to the reply
+    return RangeReplyMsg.from_columns(
+        ids, kinds, cen, axe, qua, n_obs, list(metrics), vals, truncated=n_match > limit
+    )
 
 
 class StoreSource:
@@ -387,6 +420,24 @@ class QueryAgent(Agent):
                 writer=self.config.launch.store_writer() or "dbutil",
             )
         self._queryable = self.bus.declare_queryable(Topic.QUERY, self._handle)
+
+    def warm_up(self) -> None:
+        """Answer a few queries on a small private store (the N-D and the 1-D index paths,
+        with and without a kind filter), so the first real query finds the kvdb kernels
+        loaded. Leaves no trace: no counters, no bus."""
+        from cans.kvdb.store import Store
+
+        kv = self.config.kvdb
+        store = Store(kv.metrics, kv)
+        rng = np.random.default_rng(0)
+        n, m = 64, len(store.metrics)
+        store.add(rng.uniform(-1, 1, (n, m)), None, ["ellipsoid", "prism"] * (n // 2))
+        names = list(store.metrics)
+        queries = [RangeQueryMsg(bounds={names[0]: [-0.5, 0.5]}, feature_kind="prism", limit=4)]
+        if len(names) > 1:
+            queries.append(RangeQueryMsg(bounds={names[0]: [-0.2, 0.2], names[1]: [-0.2, 0.2]}))
+        for q in queries:
+            answer_query(store, q)
 
     def current_store(self) -> Any:
         """The store queries are answered from now (None: no map yet)."""

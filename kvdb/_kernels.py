@@ -5,6 +5,10 @@ Every function assumes its inputs were checked by the public layer (:mod:`cans.k
 int64 counts, matching lengths. Notation follows Mortari & Neta (2000) and the thesis, chapter IV:
 ``ys`` is the sorted value list, ``k`` the k-vector, ``m`` and ``q`` the line
 ``z(i) = m i + q`` (1-based ``i``) of equations 4.11-4.13.
+
+The small helpers called once per candidate (or per query) inside a kernel's loop are
+``inline="always"``: a call between compiled functions costs about 100 ns here (the arrays'
+reference counts), several times the work of checking a candidate.
 """
 
 from __future__ import annotations
@@ -112,7 +116,7 @@ def kvector_build(ys, m, q):
 # range search on one k-vector (eqs. 4.1-4.4) with the exact check of the boundary entries
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def kv_lower(ys, k, m, q, a):
     """First index ``i`` of the sorted list with ``ys[i] >= a`` (``n`` when none)."""
     n = ys.shape[0]
@@ -146,7 +150,7 @@ def kv_lower(ys, k, m, q, a):
     return lo
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def kv_upper(ys, k, m, q, b):
     """First index ``i`` of the sorted list with ``ys[i] > b`` (``n`` when none)."""
     n = ys.shape[0]
@@ -179,7 +183,7 @@ def kv_upper(ys, k, m, q, b):
     return lo
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def bs_lower(arr, n, a):
     """First index ``i < n`` of sorted ``arr[:n]`` with ``arr[i] >= a`` (binary search)."""
     lo = 0
@@ -193,7 +197,7 @@ def bs_lower(arr, n, a):
     return lo
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def bs_upper(arr, n, b):
     """First index ``i < n`` of sorted ``arr[:n]`` with ``arr[i] > b``."""
     lo = 0
@@ -207,7 +211,7 @@ def bs_upper(arr, n, b):
     return lo
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _grow(out, need):
     cap = out.shape[0]
     if need <= cap:
@@ -218,9 +222,12 @@ def _grow(out, need):
     return new
 
 
-@njit(cache=True)
-def _row_in_box(values, r, lo, hi, skip):
-    for j in range(values.shape[1]):
+@njit(cache=True, inline="always")
+def _row_in_box(values, r, lo, hi, cols, skip):
+    # only the columns ``cols`` (the bounded ones): every other column is open (-inf, +inf)
+    # in the query, which a finite table value always satisfies
+    for t in range(cols.shape[0]):
+        j = cols[t]
         if j == skip:
             continue
         v = values[r, j]
@@ -230,32 +237,42 @@ def _row_in_box(values, r, lo, hi, skip):
 
 
 @njit(cache=True)
-def kv_search_many(ys, rows, k, m, q, dys, drows, nd, col, skip, values, lo, hi, ka, kb, qsel):
+def kv_search_many(ys, rows, k, m, q, dys, drows, nd, col, f32, values, lo, hi, qsel, cols):
     """Conjunctive box queries answered from the 1-D k-vector of column ``col``.
 
-    For each query ``qsel[t]``, the candidates come from the static part (k-vector search of
-    the key range ``[ka[t], kb[t]]``, tombstones ``rows == -1`` skipped) and the dynamic part
-    (``dys[:nd]``, exact float64, binary search of ``[lo[col], hi[col]]``); each is then
-    checked on every column of ``values`` but ``skip`` (``col`` when the keys are the exact
-    values, -1 when they are rounded float32 keys whose key range is a superset). Returns the
-    flat row list (each query's rows ascending) and the per-query counts.
+    For each query ``qi = qsel[t]``, the candidates come from the static part (k-vector search
+    of the key range of ``[lo[qi, col], hi[qi, col]]``, tombstones ``rows == -1`` skipped) and
+    the dynamic part (``dys[:nd]``, exact float64, binary search of the same range); each is
+    then checked on the columns ``cols`` of ``values`` (int64: every column bounded in some
+    query of the batch; the others must be ``(-inf, +inf)`` in every query). With ``f32`` the
+    keys ``ys`` are rounded float32 values: the key range is then ``[a', b']`` of
+    :func:`f32_key_bounds`, a superset, and the static candidates are checked on ``col`` too;
+    otherwise the keys are the exact values and ``col`` is not checked again. Returns the flat
+    row list (each query's rows ascending) and the per-query counts.
     """
     nq = qsel.shape[0]
     counts = np.zeros(nq, dtype=np.int64)
     out = np.empty(max(16, 4 * nq), dtype=np.int32)
     n_out = 0
+    skip = -1 if f32 else col
     for t in range(nq):
         qi = qsel[t]
         a = lo[qi, col]
         b = hi[qi, col]
+        qlo = lo[qi]
+        qhi = hi[qi]
         start = n_out
-        s = kv_lower(ys, k, m, q, ka[t])
-        e = kv_upper(ys, k, m, q, kb[t])
+        if f32:
+            s = kv_lower(ys, k, m, q, _f32_below(a))
+            e = kv_upper(ys, k, m, q, _f32_above(b))
+        else:
+            s = kv_lower(ys, k, m, q, a)
+            e = kv_upper(ys, k, m, q, b)
         if e > s:
             out = _grow(out, n_out + (e - s))
             for i in range(s, e):
                 r = rows[i]
-                if r >= 0 and _row_in_box(values, r, lo[qi], hi[qi], skip):
+                if r >= 0 and _row_in_box(values, r, qlo, qhi, cols, skip):
                     out[n_out] = r
                     n_out += 1
         if nd > 0:
@@ -265,7 +282,7 @@ def kv_search_many(ys, rows, k, m, q, dys, drows, nd, col, skip, values, lo, hi,
                 out = _grow(out, n_out + (e - s))
                 for i in range(s, e):
                     r = drows[i]
-                    if _row_in_box(values, r, lo[qi], hi[qi], col):
+                    if _row_in_box(values, r, qlo, qhi, cols, col):
                         out[n_out] = r
                         n_out += 1
         if n_out - start > 1:
@@ -274,7 +291,7 @@ def kv_search_many(ys, rows, k, m, q, dys, drows, nd, col, skip, values, lo, hi,
     return out[:n_out], counts
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def kv_estimate_one(ys, k, m, q, nd, a, b):
     """:func:`kv_estimate` of one range ``[a, b]`` (a float)."""
     n = ys.shape[0]
@@ -468,7 +485,7 @@ def nd_build(coords, rws, cell, n_cells, svals):
     return start, srows, svals
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _cell_range(a, b, glo, ginv, ncd):
     ta = (a - glo) * ginv
     tb = (b - glo) * ginv
@@ -487,18 +504,17 @@ def _cell_range(a, b, glo, ginv, ncd):
     return ca, cb
 
 
-@njit(cache=True)
-def _candidate_ok(keys, i, klo, khi, values, r, lo, hi, skip):
+@njit(cache=True, inline="always")
+def _candidate_ok(keys, i, klo, khi, values, r, lo, hi, cols, ncols):
     """Slot ``i`` of an N-D index (keys ``keys[i]``, table row ``r``) inside the query: its
-    keys within ``[klo, khi]``, then every column of ``values`` not flagged in ``skip`` within
+    keys within ``[klo, khi]``, then the columns ``cols[:ncols]`` of ``values`` within
     ``[lo, hi]``."""
     for d in range(keys.shape[1]):
         v = keys[i, d]
         if v < klo[d] or v > khi[d]:
             return False
-    for j in range(values.shape[1]):
-        if skip[j]:
-            continue
+    for t in range(ncols):
+        j = cols[t]
         v = values[r, j]
         if v < lo[j] or v > hi[j]:
             return False
@@ -522,33 +538,43 @@ def nd_search_many(
     values,
     lo,
     hi,
-    klo,
-    khi,
-    skip_nd,
+    f32,
     qsel,
+    cols,
 ):
     """Conjunctive box queries answered from the N-D k-vector.
 
     For each query, the cells overlapping the box along every indexed dimension are visited
     (each run of cells along the last dimension is one contiguous slot range), the slot
-    coordinates checked against ``[klo, khi]`` (q, D) (a superset when the slot coordinates
-    are rounded float32 copies), then the columns of ``values`` (the indexed ones too unless
-    ``skip_nd``); overflow chains (dynamic inserts) are walked when there are any. Returns
-    flat rows and per-query counts.
+    coordinates checked against the box on the indexed columns (with ``f32`` the slot
+    coordinates are rounded float32 copies and the box is widened to its float32 key bounds,
+    :func:`nd_key_box`, a superset), then the columns ``cols`` of ``values`` (int64: every
+    column bounded in some query of the batch, the others being ``(-inf, +inf)`` in every
+    query; the indexed ones only with ``f32``); overflow chains (dynamic inserts) are walked
+    when there are any. Returns flat rows and per-query counts.
     """
+    skip_nd = not f32
+    klo, khi = nd_key_box(lo, hi, dims, f32)
     nq = qsel.shape[0]
     dim = dims.shape[0]
-    ncols = values.shape[1]
     counts = np.zeros(nq, dtype=np.int64)
     out = np.empty(max(16, 4 * nq), dtype=np.int32)
     n_out = 0
     ca = np.empty(dim, dtype=np.int64)
     cb = np.empty(dim, dtype=np.int64)
     cur = np.empty(dim, dtype=np.int64)
-    isnd = np.zeros(ncols, dtype=np.bool_)
-    if skip_nd:
-        for d in range(dim):
-            isnd[dims[d]] = True
+    check = np.empty(cols.shape[0], dtype=np.int64)  # the columns checked exactly
+    ncheck = 0
+    for t in range(cols.shape[0]):
+        j = cols[t]
+        indexed = False
+        if skip_nd:
+            for d in range(dim):
+                if dims[d] == j:
+                    indexed = True
+        if not indexed:
+            check[ncheck] = j
+            ncheck += 1
     for t in range(nq):
         qi = qsel[t]
         qlo = lo[qi]
@@ -582,7 +608,7 @@ def nd_search_many(
                 r = srows[i]
                 if r < 0:
                     continue
-                if _candidate_ok(svals, i, glo_k, ghi_k, values, r, qlo, qhi, isnd):
+                if _candidate_ok(svals, i, glo_k, ghi_k, values, r, qlo, qhi, check, ncheck):
                     out[n_out] = r
                     n_out += 1
             if n_ovf > 0:
@@ -591,7 +617,7 @@ def nd_search_many(
                     while h >= 0:
                         r = orow[h]
                         if r >= 0 and _candidate_ok(
-                            ovals, h, glo_k, ghi_k, values, r, qlo, qhi, isnd
+                            ovals, h, glo_k, ghi_k, values, r, qlo, qhi, check, ncheck
                         ):
                             out = _grow(out, n_out + 1)
                             out[n_out] = r
@@ -617,16 +643,20 @@ def nd_search_many(
 def nd_estimate(dims, glo, ginv, nc, cell_load, lo, hi, qsel):
     """Expected candidates per query of the N-D index: cells visited times rows per cell."""
     nq = qsel.shape[0]
-    dim = dims.shape[0]
     est = np.empty(nq, dtype=np.float64)
     for t in range(nq):
-        qi = qsel[t]
-        cells = 1.0
-        for d in range(dim):
-            ca, cb = _cell_range(lo[qi, dims[d]], hi[qi, dims[d]], glo[d], ginv[d], nc[d])
-            cells *= cb - ca + 1
-        est[t] = cells * (cell_load + 1.0)
+        est[t] = nd_estimate_one(dims, glo, ginv, nc, cell_load, lo[qsel[t]], hi[qsel[t]])
     return est
+
+
+@njit(cache=True, inline="always")
+def nd_estimate_one(dims, glo, ginv, nc, cell_load, lo, hi):
+    """:func:`nd_estimate` of one box ``lo, hi`` (m,) (a float)."""
+    cells = 1.0
+    for d in range(dims.shape[0]):
+        ca, cb = _cell_range(lo[dims[d]], hi[dims[d]], glo[d], ginv[d], nc[d])
+        cells *= cb - ca + 1
+    return cells * (cell_load + 1.0)
 
 
 @njit(cache=True)
@@ -676,6 +706,97 @@ def nd_delete(start, srows, ohead, orow, onext, n_ovf, cell, rws):
         if not found:
             missing += 1
     return ns, no, missing
+
+
+# --------------------------------------------------------------------------------------------
+# the rows of a search result (the range query of the query agent)
+
+
+@njit(cache=True)
+def gather_rows(rows, kinds, code, limit, ids, values, n_obs):
+    """The table columns of the search result ``rows`` (int32, ascending), in one pass.
+
+    Keeps the rows of kind ``code`` (-1: every kind), the first ``limit`` of them (``limit``
+    >= 0). Returns ``(vals, cols, n_match, n_prism)``: the kept rows' values (float64 (k, m))
+    and, in one int64 (4, k) array, their ids (``cols[0]``), counts (``cols[1]``), kind codes
+    (``cols[2]``) and table rows (``cols[3]``), both new arrays; ``n_match`` the rows of that
+    kind before the limit; ``n_prism`` the kept rows of kind 1 (``prism``). (Two arrays only:
+    handing an array back to Python costs about a microsecond.)
+    """
+    n = rows.shape[0]
+    sel = np.empty(n, dtype=np.int32)
+    n_match = 0
+    if code < 0:
+        for i in range(n):
+            sel[i] = rows[i]
+        n_match = n
+    else:
+        for i in range(n):
+            r = rows[i]
+            if kinds[r] == code:
+                sel[n_match] = r
+                n_match += 1
+    k = min(n_match, limit)
+    m = values.shape[1]
+    vals = np.empty((k, m), dtype=np.float64)
+    out = np.empty((4, k), dtype=np.int64)
+    n_prism = 0
+    for i in range(k):
+        r = sel[i]
+        c = kinds[r]
+        out[0, i] = ids[r]
+        out[1, i] = n_obs[r]
+        out[2, i] = c
+        out[3, i] = r
+        if c == 1:
+            n_prism += 1
+        for j in range(m):
+            vals[i, j] = values[r, j]
+    return vals, out, n_match, n_prism
+
+
+@njit(cache=True)
+def kv_query_rows(
+    ys,
+    rows,
+    k,
+    m,
+    q,
+    dys,
+    drows,
+    nd,
+    col,
+    f32,
+    values,
+    lo,
+    hi,
+    cols,
+    kinds,
+    code,
+    limit,
+    ids,
+    n_obs,
+):
+    """One box answered from a 1-D k-vector (:func:`kv_search_many`), its rows gathered
+    (:func:`gather_rows`, same return), in one call."""
+    flat, _ = kv_search_many(
+        ys, rows, k, m, q, dys, drows, nd, col, f32, values, lo, hi, np.zeros(1, np.int64), cols
+    )
+    return gather_rows(flat, kinds, code, limit, ids, values, n_obs)
+
+
+@njit(cache=True)
+def nd_query_rows(
+    start, srows, svals, dims, glo, ginv, nc, ohead, orow, onext, ovals, n_ovf,
+    values, lo, hi, f32, cols, kinds, code, limit, ids, n_obs,
+):  # fmt: skip
+    """One box answered from the N-D k-vector (:func:`nd_search_many`), its rows gathered
+    (:func:`gather_rows`, same return), in one call."""
+    flat, _ = nd_search_many(
+        start, srows, svals, dims, glo, ginv, nc, ohead, orow, onext, ovals, n_ovf,
+        values, lo, hi, f32, np.zeros(1, np.int64), cols,
+    )  # fmt: skip
+    return gather_rows(flat, kinds, code, limit, ids, values, n_obs)
 
 
 # --------------------------------------------------------------------------------------------
@@ -766,7 +887,7 @@ def scatter_segments(flat, counts, qsel, nq):
 _F32MAX = np.float64(np.finfo(np.float32).max)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _f32_below(a):
     # the float32 number at or below a (-inf stays -inf), a clipped to the float32 range
     if a == -np.inf:
@@ -777,7 +898,7 @@ def _f32_below(a):
     return np.float64(k)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _f32_above(b):
     # the float32 number at or above b (+inf stays +inf)
     if b == np.inf:

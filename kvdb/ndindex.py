@@ -200,9 +200,13 @@ class NDIndex:
         self._build(np.ascontiguousarray(c), r)
 
     # ---------------------------------------------------------------- search
-    def search_many(self, values: np.ndarray, dims: np.ndarray, lo, hi, qsel):
-        """Kernel call: see :func:`cans.kvdb._kernels.nd_search_many` (no validation)."""
-        klo, khi = K.nd_key_box(lo, hi, dims, self.coord_dtype == np.float32)
+    def search_many(self, values: np.ndarray, dims: np.ndarray, lo, hi, qsel, cols=None):
+        """Kernel call: see :func:`cans.kvdb._kernels.nd_search_many` (no validation).
+
+        ``cols``: the int64 columns of ``values`` bounded in some query (default every column).
+        """
+        if cols is None:
+            cols = np.arange(values.shape[1], dtype=np.int64)
         return K.nd_search_many(
             self.start,
             self.srows,
@@ -219,16 +223,20 @@ class NDIndex:
             values,
             lo,
             hi,
-            klo,
-            khi,
-            self.coord_dtype == np.float64,
+            self.coord_dtype == np.float32,
             qsel,
+            cols,
         )
 
     def estimate(self, dims: np.ndarray, lo, hi, qsel) -> np.ndarray:
         """Expected work per query (cells visited times rows per cell)."""
         load = (self.n_old + self.n_ovf) / max(self.n_cells, 1)
         return K.nd_estimate(dims, self.glo, self.ginv, self.nc, load, lo, hi, qsel)
+
+    def estimate_one(self, dims: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+        """:meth:`estimate` of one box ``lo, hi`` (m,) (no validation)."""
+        load = (self.n_old + self.n_ovf) / max(self.n_cells, 1)
+        return K.nd_estimate_one(dims, self.glo, self.ginv, self.nc, load, lo, hi)
 
     # ---------------------------------------------------------------- dynamic operations
     def needs_rebuild(self, coords: np.ndarray, extra_changes: int) -> bool:

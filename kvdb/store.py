@@ -44,6 +44,8 @@ _KIND_CODE = {k: i for i, k in enumerate(KINDS)}
 _KIND_NAMES = np.array(KINDS, dtype=object)
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _Q0 = np.zeros(1, dtype=np.int64)  # the query selection of a single query
+_NO_ROWS = np.zeros(0, dtype=np.int32)
+_NO_ROWS.flags.writeable = False
 _SMALL_BATCH = 32  # batches up to this many queries are planned on Python lists
 # A query of a small batch whose N-D estimate is at most this many candidates is answered from
 # the N-D index without estimating the 1-D indices: the estimates (about 1.5 us each) would
@@ -163,6 +165,7 @@ class Store:
         self._nd_dims = np.array([self._col[n] for n in nd], dtype=np.int64)
         self._is_nd = np.zeros(m, dtype=np.bool_)
         self._is_nd[self._nd_dims] = True
+        self._nd_cols = frozenset(self._nd_dims.tolist())
         cap = 16
         self._values = np.empty((cap, m), dtype=np.float64)
         self._sigmas = np.empty((cap, m), dtype=np.float64)
@@ -938,11 +941,118 @@ class Store:
         a = self._as_bounds(lo, "lo", 0)
         b = self._as_bounds(hi, "hi", 0)
         los, his, bounded = self._open_bounds(a[None, :], b[None, :], True)
+        return self._ids[self._rows_one(los, his, bounded)]
+
+    def search_rows(
+        self, lo, hi, *, kind: str | None = None, limit: int | None = None
+    ) -> tuple[Rows, int]:
+        """:meth:`search` and :meth:`get` in one call: the rows of the features inside a box.
+
+        The rows come straight from the search's table positions (no id lookup), which makes
+        this the fast form of ``store.get(store.search(lo, hi))``.
+
+        Parameters
+        ----------
+        lo, hi : array_like, shape (m,)
+            Bounds per metric; NaN means unbounded on that side.
+        kind : {"ellipsoid", "prism"}, optional
+            Only features of this kind.
+        limit : int, optional
+            At most this many rows (>= 0; default all): the first ones, by ascending id.
+
+        Returns
+        -------
+        rows : Rows
+            The matching rows, ascending id (at most ``limit``).
+        n_match : int
+            How many features matched (of ``kind``) before the limit: ``len(rows) < n_match``
+            means the answer was cut at ``limit``.
+        """
+        a = self._as_bounds(lo, "lo", 0)
+        b = self._as_bounds(hi, "hi", 0)
+        if kind is None:
+            code = -1
+        elif isinstance(kind, str) and kind in _KIND_CODE:
+            code = _KIND_CODE[kind]
+        else:
+            raise InputError(f"kind: expected 'ellipsoid', 'prism' or None, got {kind!r}")
+        if limit is None:
+            lim = np.iinfo(np.int64).max
+        elif isinstance(limit, (int, np.integer)) and not isinstance(limit, bool) and limit >= 0:
+            lim = int(limit)
+        else:
+            raise InputError(f"limit: expected an integer >= 0 or None, got {limit!r}")
+        los, his, bounded = self._open_bounds(a[None, :], b[None, :], True)
+        sel, ids, kinds, values, n_obs, n_match = self._query_rows(los, his, bounded, code, lim)
+        rows = Rows(
+            ids=ids,
+            kinds=tuple(kinds),
+            values=values,
+            sigmas=self._sigmas[sel],
+            n_obs=n_obs,
+            last_seen=self._last_seen[sel],
+        )
+        return rows, n_match
+
+    def _query_rows(
+        self, los: np.ndarray, his: np.ndarray, bounded: np.ndarray, code: int, limit: int
+    ) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray, np.ndarray, int]:
+        """:meth:`search_rows` on checked input (the query agent's path; no validation).
+
+        ``los, his``: (1, m) float64 C-contiguous, open sides -inf / +inf (not NaN), lo <= hi;
+        ``bounded``: int64 ascending, the columns with a finite side; ``code`` -1 or a kind
+        code; ``limit`` >= 0. Returns ``(table rows, ids, kinds (list of str), values,
+        n_obs, n_match)``, the arrays new.
+        """
+        if self._pend_old or self._pend_new:
+            self._flush()
+        vals = self._values
+        if self._n_alive > 0 and bounded.shape[0] > 0 and self._n_rows > self.config.scan_work:
+            # the search and the gather in one compiled call (the usual case)
+            best = self._choose_one(los, his, bounded)
+            if best < 0:
+                nd = self._nd
+                out = K.nd_query_rows(
+                    nd.start, nd.srows, nd.svals, self._nd_dims, nd.glo, nd.ginv, nd.nc,
+                    nd.ohead, nd.orow, nd.onext, nd.ovals, nd.n_ovf, vals, los, his,
+                    nd.coord_dtype == np.float32, bounded, self._kinds, code, limit,
+                    self._ids, self._n_obs,
+                )  # fmt: skip
+            else:
+                kv = self._kv[best]
+                out = K.kv_query_rows(
+                    kv.ys, kv.rows, kv.k, kv.m, kv.q, kv.dys, kv.drows, kv.nd, best,
+                    kv.key_dtype != np.float64, vals, los, his, bounded, self._kinds, code,
+                    limit, self._ids, self._n_obs,
+                )  # fmt: skip
+        else:
+            rows = self._rows_one(los, his, bounded)
+            out = K.gather_rows(rows, self._kinds, code, limit, self._ids, vals, self._n_obs)
+        values, cols, n_match, n_prism = out
+        k = values.shape[0]
+        if n_prism == 0:
+            kinds = [KINDS[0]] * k
+        elif n_prism == k:
+            kinds = [KINDS[1]] * k
+        else:
+            kinds = _KIND_NAMES[cols[2]].tolist()
+        return cols[3], cols[0], kinds, values, cols[1], int(n_match)
+
+    def _rows_one(self, los: np.ndarray, his: np.ndarray, bounded: np.ndarray) -> np.ndarray:
+        """The table rows (int32, ascending) inside one checked box (1, m) (see
+        :meth:`_search_flat` for the form of the arguments)."""
         if self._pend_old or self._pend_new:
             self._flush()
         if self._n_alive > 0 and bounded.shape[0] > 0 and self._n_rows > self.config.scan_work:
-            return self._ids[self._search_one(los, his, bounded)]
-        return self._search_flat(los, his, bounded)[0]
+            return self._search_one(los, his, bounded)
+        if self._n_alive == 0:
+            return _NO_ROWS
+        if bounded.shape[0] == 0:
+            self.stats.queries["all"] = self.stats.queries.get("all", 0) + 1
+            return self._live_rows()
+        flat, _ = K.scan_cols(self._values, self._alive, self._n_rows, los, his, bounded)
+        self.stats.queries["scan"] = self.stats.queries.get("scan", 0) + 1
+        return flat
 
     def bounds(self, ranges: dict) -> tuple[np.ndarray, np.ndarray]:
         """``(lo, hi)`` of shape (m,) from ``{metric: (lo, hi)}`` (other metrics unbounded;
@@ -1008,19 +1118,13 @@ class Store:
         parts = []
         for c, qsel in self._groups(los, his, bounded):
             if c < 0:
-                flat, counts = self._nd.search_many(vals, self._nd_dims, los, his, qsel)
+                flat, counts = self._nd.search_many(vals, self._nd_dims, los, his, qsel, bounded)
                 name = "nd"
             else:
                 kv = self._kv[c]
-                exact = kv.key_dtype == np.float64
-                if exact:
-                    ka = np.ascontiguousarray(los[qsel, c])
-                    kb = np.ascontiguousarray(his[qsel, c])
-                else:
-                    ka, kb = K.f32_key_bounds(los[qsel, c], his[qsel, c])
                 flat, counts = K.kv_search_many(
                     kv.ys, kv.rows, kv.k, kv.m, kv.q, kv.dys, kv.drows, kv.nd, c,
-                    c if exact else -1, vals, los, his, ka, kb, qsel,
+                    kv.key_dtype != np.float64, vals, los, his, qsel, bounded,
                 )  # fmt: skip
                 name = self.metrics[c]
             self.stats.queries[name] = self.stats.queries.get(name, 0) + int(qsel.shape[0])
@@ -1036,36 +1140,38 @@ class Store:
             flat, off = K.scatter_segments(flat, counts, qsel, nq)
         return self._ids[flat], off
 
-    def _search_one(self, los: np.ndarray, his: np.ndarray, bounded: np.ndarray) -> np.ndarray:
-        # one query (1, m) from the index :meth:`_plan` would choose for it; returns rows
+    def _choose_one(self, los: np.ndarray, his: np.ndarray, bounded: np.ndarray) -> int:
+        """The index :meth:`_plan` would choose for one query (1, m): a column number, or -1
+        for the N-D index (counted in ``stats.queries``). The table must have live rows and
+        ``bounded`` at least one column."""
         lo, hi = los[0], his[0]
         cols = bounded.tolist()
         best, best_c = -1, np.inf
         nd = self._nd
-        if nd is not None and len(nd) > 0 and any(self._is_nd[j] for j in cols):
-            best_c = float(nd.estimate(self._nd_dims, los, his, _Q0)[0])
+        if nd is not None and len(nd) > 0 and not self._nd_cols.isdisjoint(cols):
+            best_c = nd.estimate_one(self._nd_dims, lo, hi)
         kvs = self._kv
         for j in cols if best_c > _CHEAP else ():
             kv = kvs[j]
             c = K.kv_estimate_one(kv.ys, kv.k, kv.m, kv.q, kv.nd, lo[j], hi[j])
             if c < best_c or (best < 0 and c == best_c):
                 best, best_c = j, c
+        name = "nd" if best < 0 else self.metrics[best]
+        q = self.stats.queries
+        q[name] = q.get(name, 0) + 1
+        return best
+
+    def _search_one(self, los: np.ndarray, his: np.ndarray, bounded: np.ndarray) -> np.ndarray:
+        # one query (1, m) from the index :meth:`_plan` would choose for it; returns rows
+        best = self._choose_one(los, his, bounded)
         if best < 0:
-            flat, _ = nd.search_many(self._values, self._nd_dims, los, his, _Q0)
-            self.stats.queries["nd"] = self.stats.queries.get("nd", 0) + 1
+            flat, _ = self._nd.search_many(self._values, self._nd_dims, los, his, _Q0, bounded)
             return flat
-        kv = kvs[best]
-        if kv.key_dtype == np.float64:
-            ka, kb, skip = lo[best : best + 1], hi[best : best + 1], best
-        else:
-            ka, kb = K.f32_key_bounds(lo[best : best + 1], hi[best : best + 1])
-            skip = -1
+        kv = self._kv[best]
         flat, _ = K.kv_search_many(
-            kv.ys, kv.rows, kv.k, kv.m, kv.q, kv.dys, kv.drows, kv.nd, best, skip,
-            self._values, los, his, ka, kb, _Q0,
+            kv.ys, kv.rows, kv.k, kv.m, kv.q, kv.dys, kv.drows, kv.nd, best,
+            kv.key_dtype != np.float64, self._values, los, his, _Q0, bounded,
         )  # fmt: skip
-        name = self.metrics[best]
-        self.stats.queries[name] = self.stats.queries.get(name, 0) + 1
         return flat
 
     def _groups(self, los: np.ndarray, his: np.ndarray, bounded: np.ndarray) -> list:

@@ -304,3 +304,67 @@ def test_a_validated_reply_equals_the_fast_one():
     from cans.agents.messages import decode, encode
 
     assert decode(encode(fast)) == slow
+
+
+def _reference_reply(store: Store, q: RangeQueryMsg) -> RangeReplyMsg:
+    """The answer the way it was built before ``Store._query_rows``: ``Store.search`` on NaN
+    bounds, the kind filter on ``Store.get``, then :func:`reply_from_store` of the ids."""
+    from cans.agents.query import reply_from_store
+
+    lo = np.full(len(METRICS), np.nan)
+    hi = np.full(len(METRICS), np.nan)
+    for name, (a, b) in q.bounds.items():
+        j = METRICS.index(name)
+        lo[j] = np.nan if a is None or not math.isfinite(a) else a
+        hi[j] = np.nan if b is None or not math.isfinite(b) else b
+    ids = store.search(lo, hi)
+    if q.feature_kind is not None:
+        ids = ids[[k == q.feature_kind for k in store.get(ids).kinds]]
+    return reply_from_store(store, ids[: q.limit], truncated=len(ids) > q.limit)
+
+
+def test_answers_equal_search_then_get_byte_for_byte():
+    """The one-call store path gives the same reply, to the encoded byte, as search + get, on
+    stores with removed rows, dynamic (not rebuilt) entries and pending deferred changes."""
+    from cans.agents.messages import encode
+
+    rng = np.random.default_rng(21)
+    stores = []
+    for n, single_kind in ((0, False), (3, True), (400, False), (2000, True)):
+        s = Store(METRICS)
+        if n:
+            s.add(
+                rng.uniform(-3, 3, (n, len(METRICS))).round(2),
+                rng.uniform(0, 1, (n, len(METRICS))),
+                "prism" if single_kind else rng.choice(["ellipsoid", "prism"], n).tolist(),
+                n_obs=rng.integers(1, 9, n),
+            )
+            s.remove(rng.choice(s.ids(), n // 5, replace=False))
+            extra = rng.uniform(-3, 3, (20, len(METRICS))).round(2)
+            s.add(extra, None, "ellipsoid")  # dynamic entries
+            s.update(s.ids()[:5], rng.uniform(-3, 3, (5, len(METRICS))).round(2))  # moves
+        stores.append(s)
+    for store in stores:
+        for i in range(120):
+            q = random_query(rng)
+            if i % 10 == 0:  # infinities and NaN leave a side open
+                q = RangeQueryMsg(bounds={"x": [-math.inf, 1.0], "y": [math.nan, math.inf]})
+            want = _reference_reply(store, q)
+            got = answer_query(store, q)
+            assert got == want
+            assert encode(got) == encode(want)
+    # pending changes inside a deferred batch are seen (the search flushes them first)
+    store = stores[2]
+    with store.deferred():
+        store.add(np.zeros((1, len(METRICS))), None, "prism")
+        q = RangeQueryMsg(bounds={"x": [-0.5, 0.5]}, feature_kind="prism")
+        got = answer_query(store, q)
+        assert encode(got) == encode(_reference_reply(store, q))
+        assert store.next_id - 1 in got.ids.tolist()
+
+
+def test_a_query_built_without_validation_still_cannot_pass_lo_above_hi():
+    store = random_store(np.random.default_rng(8), 20)
+    q = RangeQueryMsg.model_construct(bounds={"x": [2.0, 1.0]}, feature_kind=None, limit=10)
+    with pytest.raises(InputError, match="lo 2.0 > hi 1.0"):
+        answer_query(store, q)

@@ -347,6 +347,8 @@ class StoreMachine(RuleBasedStateMachine):
         for work in (0, 10**9):
             self.store.config = cfg.model_copy(update={"scan_work": work})
             assert self.store.search(lo, hi).tolist() == want
+            rows, n_match = self.store.search_rows(lo, hi, limit=2)
+            assert rows.ids.tolist() == want[:2] and n_match == len(want)
             flat, off = self.store.search_many_flat(np.stack([lo, lo]), np.stack([hi, hi]))
             assert flat.tolist() == want + want and off.tolist() == [0, len(want), 2 * len(want)]
         self.store.config = cfg
