@@ -101,7 +101,7 @@ def _ray_coords(width, height, fx, fy, cx, cy):
     return xs, ys
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def cast(
     width,
     height,
@@ -358,56 +358,7 @@ def _poster_bins(posters):
     return s_lo, inv_w, counts, items
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _wall_colour(wall, s, z, posters, bins, seed, out):
-    """Colour (0..1) of point (s, z) on wall ``wall``: wallpaper plus posters.
-
-    ``bins`` is :func:`_poster_bins` of ``posters``; the first poster (in index order) that
-    holds the point paints it.
-    """
-    # Wallpaper: warm light tone with faint vertical stripes and low-frequency blotches.
-    stripe = 0.5 + 0.5 * np.sin(s * 2.0 * np.pi / 0.12)
-    blot = _noise2(s * 1.7, z * 1.7, seed + 11 * wall)
-    grain = _noise2(s * 23.0, z * 23.0, seed + 5 + 11 * wall)
-    k = 0.80 + 0.06 * stripe + 0.12 * blot + 0.05 * grain
-    tint0 = 0.93 - 0.03 * wall
-    tint1 = 0.88
-    tint2 = 0.76 + 0.04 * wall
-    out[0] = tint0 * k
-    out[1] = tint1 * k
-    out[2] = tint2 * k
-    s_lo, inv_w, first, items = bins
-    b = int(np.floor((s - s_lo) * inv_w))
-    if b < 0 or b >= _POSTER_BINS:
-        return
-    k = wall * _POSTER_BINS + b
-    for jj in range(first[k], first[k + 1]):
-        j = items[jj]
-        if s < posters[j, 1] or s > posters[j, 2] or z < posters[j, 3] or z > posters[j, 4]:
-            continue
-        cell = posters[j, 9]
-        pattern = int(posters[j, 8])
-        ls = s - posters[j, 1]
-        lz = z - posters[j, 3]
-        if pattern == 1:
-            m = (int(np.floor(ls / cell)) + int(np.floor(lz / cell))) % 2
-            f = 0.35 + 0.65 * m
-        elif pattern == 2:
-            f = 0.35 + 0.65 * (int(np.floor((ls + lz) / cell)) % 2)
-        else:
-            f = 0.45 + 0.55 * _hash01(
-                np.int64(np.floor(ls / cell)), np.int64(np.floor(lz / cell)), j, seed + 101
-            )
-        # A dark frame 1.5 cm wide gives every poster four strong corners.
-        if ls < 0.015 or lz < 0.015 or posters[j, 2] - s < 0.015 or posters[j, 4] - z < 0.015:
-            f = 0.12
-        out[0] = posters[j, 5] * f
-        out[1] = posters[j, 6] * f
-        out[2] = posters[j, 7] * f
-        break
-
-
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def shade(
     width,
     height,
@@ -431,11 +382,15 @@ def shade(
     seed,
     rgb,
     cos_inc,
+    label_of_prim,
+    labels,
+    depth32,
 ):
-    """Fill ``rgb`` (H, W, 3) float32 levels 0..255 and ``cos_inc`` (H, W) float32 in place."""
-    base = np.empty(3)
+    """Fill ``rgb`` (H, W, 3) float32 levels 0..255, ``cos_inc`` (H, W) float32, ``labels``
+    (H, W) int32 (``label_of_prim[prim]``, -1 for the room) and ``depth32`` (H, W) float32 (the
+    depth rounded to float32) in place."""
     xs, ys = _ray_coords(width, height, fx, fy, cx, cy)
-    bins = _poster_bins(posters)
+    s_lo, inv_w, first, items = _poster_bins(posters)
     for v in range(height):
         yc = ys[v]
         for u in range(width):
@@ -448,6 +403,8 @@ def shade(
             p1 = cam[1] + t * dw1
             p2 = cam[2] + t * dw2
             i = prim[v, u]
+            labels[v, u] = label_of_prim[i] if i >= 0 else -1
+            depth32[v, u] = t
             f = face[v, u]
             n0 = 0.0
             n1 = 0.0
@@ -473,21 +430,75 @@ def shade(
                     fy_ = ty - np.floor(ty)
                     if fx_ < 0.03 or fy_ < 0.03:
                         k = 0.18
-                    base[0] = 0.78 * k
-                    base[1] = 0.66 * k
-                    base[2] = 0.52 * k
+                    b0 = 0.78 * k
+                    b1 = 0.66 * k
+                    b2 = 0.52 * k
                 elif f == 5:  # ceiling: 0.6 m panels
                     gx = p0 / 0.6 - np.floor(p0 / 0.6)
                     gy = p1 / 0.6 - np.floor(p1 / 0.6)
                     k = 0.85 + 0.1 * _noise2(p0 * 4.0, p1 * 4.0, seed + 9)
                     if gx < 0.04 or gy < 0.04:
                         k = 0.45
-                    base[0] = 0.9 * k
-                    base[1] = 0.9 * k
-                    base[2] = 0.92 * k
+                    b0 = 0.9 * k
+                    b1 = 0.9 * k
+                    b2 = 0.92 * k
                 else:
                     s = p1 if axis == 0 else p0
-                    _wall_colour(f, s, p2, posters, bins, seed, base)
+                    # Wallpaper: warm light tone, faint vertical stripes, low-frequency blotches.
+                    stripe = 0.5 + 0.5 * np.sin(s * 2.0 * np.pi / 0.12)
+                    blot = _noise2(s * 1.7, p2 * 1.7, seed + 11 * f)
+                    grain = _noise2(s * 23.0, p2 * 23.0, seed + 5 + 11 * f)
+                    k = 0.80 + 0.06 * stripe + 0.12 * blot + 0.05 * grain
+                    b0 = (0.93 - 0.03 * f) * k
+                    b1 = 0.88 * k
+                    b2 = (0.76 + 0.04 * f) * k
+                    # Posters: the first (in index order) holding (s, z) paints it; only those
+                    # of the point's bucket along the wall can (see _poster_bins). Written out
+                    # here rather than as a helper taking arrays: such calls cost reference
+                    # counting per pixel.
+                    bk = int(np.floor((s - s_lo) * inv_w))
+                    j0 = 0
+                    j1 = 0
+                    if 0 <= bk < _POSTER_BINS:
+                        j0 = first[f * _POSTER_BINS + bk]
+                        j1 = first[f * _POSTER_BINS + bk + 1]
+                    for jj in range(j0, j1):
+                        j = items[jj]
+                        if (
+                            s < posters[j, 1]
+                            or s > posters[j, 2]
+                            or p2 < posters[j, 3]
+                            or p2 > posters[j, 4]
+                        ):
+                            continue
+                        cell = posters[j, 9]
+                        pattern = int(posters[j, 8])
+                        ls = s - posters[j, 1]
+                        lz = p2 - posters[j, 3]
+                        if pattern == 1:
+                            m = (int(np.floor(ls / cell)) + int(np.floor(lz / cell))) % 2
+                            pf = 0.35 + 0.65 * m
+                        elif pattern == 2:
+                            pf = 0.35 + 0.65 * (int(np.floor((ls + lz) / cell)) % 2)
+                        else:
+                            pf = 0.45 + 0.55 * _hash01(
+                                np.int64(np.floor(ls / cell)),
+                                np.int64(np.floor(lz / cell)),
+                                j,
+                                seed + 101,
+                            )
+                        # A dark frame 1.5 cm wide gives every poster four strong corners.
+                        if (
+                            ls < 0.015
+                            or lz < 0.015
+                            or posters[j, 2] - s < 0.015
+                            or posters[j, 4] - p2 < 0.015
+                        ):
+                            pf = 0.12
+                        b0 = posters[j, 5] * pf
+                        b1 = posters[j, 6] * pf
+                        b2 = posters[j, 7] * pf
+                        break
             else:
                 l0 = 0.0
                 l1 = 0.0
@@ -531,15 +542,15 @@ def shade(
                         (p0 + p1) * 31.0 + 6.0 * _noise2(p0 * 3.0, p1 * 3.0, seed + 21)
                     )
                     k = 0.75 + 0.2 * ring + 0.1 * _noise2(p0 * 40.0, p1 * 40.0, seed + 22)
-                    base[0] = 0.55 * k
-                    base[1] = 0.36 * k
-                    base[2] = 0.20 * k
+                    b0 = 0.55 * k
+                    b1 = 0.36 * k
+                    b2 = 0.20 * k
                 else:
                     g = _noise3(l0 * 14.0, l1 * 14.0, l2 * 14.0, seed + 1000 + i)
                     k = 0.9 + 0.2 * g
-                    base[0] = colours[i, 0] * k
-                    base[1] = colours[i, 1] * k
-                    base[2] = colours[i, 2] * k
+                    b0 = colours[i, 0] * k
+                    b1 = colours[i, 1] * k
+                    b2 = colours[i, 2] * k
             # Lambertian shading from a point light, plus ambient.
             q0 = light[0] - p0
             q1 = light[1] - p1
@@ -549,11 +560,9 @@ def shade(
             if lam < 0.0:
                 lam = 0.0
             intensity = 0.32 + 0.78 * lam / (1.0 + 0.04 * dist * dist)
-            for c in range(3):
-                val = 255.0 * base[c] * intensity
-                if val > 255.0:
-                    val = 255.0
-                rgb[v, u, c] = val
+            rgb[v, u, 0] = min(255.0 * b0 * intensity, 255.0)
+            rgb[v, u, 1] = min(255.0 * b1 * intensity, 255.0)
+            rgb[v, u, 2] = min(255.0 * b2 * intensity, 255.0)
             dn = np.sqrt(dw0 * dw0 + dw1 * dw1 + dw2 * dw2)
             cos_inc[v, u] = abs(n0 * dw0 + n1 * dw1 + n2 * dw2) / dn
 

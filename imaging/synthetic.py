@@ -742,13 +742,13 @@ def render_view(scene: Scene, T_world_camera: Any, intrinsics: Intrinsics) -> Vi
             pk["rots"], pk["halves"], pk["radii"], depth, prim, face)  # fmt: skip
     rgb = np.empty((H, W, 3), dtype=np.float32)
     cos_inc = np.empty((H, W), dtype=np.float32)
+    labels = np.empty((H, W), dtype=np.int32)
+    depth32 = np.empty((H, W), dtype=np.float32)
     _k.shade(W, H, fx, fy, cx, cy, R, cam, depth, prim, face, pk["kinds"], pk["centres"],
              pk["rots"], pk["halves"], pk["materials"], pk["colours"], scene.posters,
-             pk["light"], scene.texture_seed, rgb, cos_inc)  # fmt: skip
-    labels = np.full((H, W), -1, dtype=np.int32)
-    hit = prim >= 0
-    labels[hit] = pk["labels"][prim[hit]]
-    return View(depth_m=depth.astype(np.float32), rgb=rgb, labels=labels, cos_incidence=cos_inc)
+             pk["light"], scene.texture_seed, rgb, cos_inc, pk["labels"], labels,
+             depth32)  # fmt: skip
+    return View(depth_m=depth32, rgb=rgb, labels=labels, cos_incidence=cos_inc)
 
 
 def kinect_depth_noise(
