@@ -229,7 +229,10 @@ def answer_query(store: Any, request: Any) -> RangeReplyMsg:
         los, his, np.array(bounded, dtype=np.int64), code, limit
     )
     if take is not None:  # the usual metrics: one copy each
-        cen, axe, qua = (np.ascontiguousarray(vals[:, t]) for t in take)
+        t_cen, t_axe, t_qua = take
+        cen = np.ascontiguousarray(vals[:, t_cen])
+        axe = np.ascontiguousarray(vals[:, t_axe])
+        qua = np.ascontiguousarray(vals[:, t_qua])
     else:
         nan = math.nan
         cen = _columns(store, _CENTROID, vals, [nan] * 3)
