@@ -44,8 +44,6 @@ _KIND_CODE = {k: i for i, k in enumerate(KINDS)}
 _KIND_NAMES = np.array(KINDS, dtype=object)
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _Q0 = np.zeros(1, dtype=np.int64)  # the query selection of a single query
-_NO_ROWS = np.zeros(0, dtype=np.int32)
-_NO_ROWS.flags.writeable = False
 _SMALL_BATCH = 32  # batches up to this many queries are planned on Python lists
 # A query of a small batch whose N-D estimate is at most this many candidates is answered from
 # the N-D index without estimating the 1-D indices: the estimates (about 1.5 us each) would
@@ -1046,7 +1044,7 @@ class Store:
         if self._n_alive > 0 and bounded.shape[0] > 0 and self._n_rows > self.config.scan_work:
             return self._search_one(los, his, bounded)
         if self._n_alive == 0:
-            return _NO_ROWS
+            return np.zeros(0, dtype=np.int32)
         if bounded.shape[0] == 0:
             self.stats.queries["all"] = self.stats.queries.get("all", 0) + 1
             return self._live_rows()

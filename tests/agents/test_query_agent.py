@@ -368,3 +368,14 @@ def test_a_query_built_without_validation_still_cannot_pass_lo_above_hi():
     q = RangeQueryMsg.model_construct(bounds={"x": [2.0, 1.0]}, feature_kind=None, limit=10)
     with pytest.raises(InputError, match="lo 2.0 > hi 1.0"):
         answer_query(store, q)
+
+
+def test_warm_up_leaves_no_trace():
+    store = random_store(np.random.default_rng(9), 30)
+    bus, agent = _agent(store)
+    before = dict(store.stats.queries)
+    agent.warm_up()
+    assert not any(agent.counters.values()) and store.stats.queries == before
+    q = RangeQueryMsg(bounds={"x": [-1, 1]})
+    (r,) = bus.get(Topic.QUERY, q)
+    np.testing.assert_array_equal(r.message.ids, truth(store, q))
