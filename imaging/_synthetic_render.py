@@ -4,13 +4,18 @@ Two passes per frame:
 
 1. :func:`cast` intersects one ray per pixel centre with the room (an axis-aligned box seen from
    inside) and with every primitive (oriented boxes and ellipsoids) whose bounding sphere reaches
-   the image. A primitive is only tested inside the image rectangle that bounds its bounding
-   sphere, so small objects cost a few thousand ray tests each. The ray of pixel (u, v) in the
+   the image. A primitive is only tested inside the image rectangle of its bounding sphere and
+   of the eight corners of its box (an ellipsoid's bounding box), and not where something nearer
+   than its nearest corner was already hit, so small objects cost a few thousand ray tests each. The ray of pixel (u, v) in the
    camera optical frame is d = ((u - cx)/fx, (v - cy)/fy, 1), so the ray parameter t of a hit is
    its depth along the optical axis.
 2. :func:`shade` turns the winning hit of every pixel into a colour (procedural texture of the
    surface times Lambertian shading from a fixed point light) and the cosine of the incidence
-   angle (used by the noise model).
+   angle (used by the noise model), and copies out the labels and the float32 depth.
+
+Then :func:`depth_noise` and :func:`colour_quantise` apply the noise model in one pass each,
+with exactly the float arithmetic of the numpy expressions of :mod:`cans.imaging.synthetic` (so
+the same values). Every kernel releases the GIL (``nogil``).
 
 Ray-box intersection is the slab method (Kay & Kajiya 1986); a ray meets an ellipsoid where the
 ray, mapped into the ellipsoid's frame and divided by its semi-axes, meets the unit sphere.
