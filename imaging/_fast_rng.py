@@ -184,10 +184,11 @@ def standard_normal_f32(rng: np.random.Generator, shape: tuple[int, ...]) -> np.
     """``rng.standard_normal(shape, dtype=np.float32)``, the same values and final state."""
     if not _is_plain_pcg64(rng):
         return rng.standard_normal(shape, dtype=np.float32)
-    st = _get_state(rng)
     out = np.empty(shape, dtype=np.float32)
-    _fill_normal(st, out.reshape(-1), _WI, _KI, _FI, _R_F, _INV_R_F)
-    _set_state(rng, st)
+    with rng.bit_generator.lock:  # as numpy's own methods: one draw at a time per generator
+        st = _get_state(rng)
+        _fill_normal(st, out.reshape(-1), _WI, _KI, _FI, _R_F, _INV_R_F)
+        _set_state(rng, st)
     return out
 
 
@@ -195,8 +196,9 @@ def random_f32(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
     """``rng.random(shape, dtype=np.float32)``, the same values and final state."""
     if not _is_plain_pcg64(rng):
         return rng.random(shape, dtype=np.float32)
-    st = _get_state(rng)
     out = np.empty(shape, dtype=np.float32)
-    _fill_uniform(st, out.reshape(-1))
-    _set_state(rng, st)
+    with rng.bit_generator.lock:
+        st = _get_state(rng)
+        _fill_uniform(st, out.reshape(-1))
+        _set_state(rng, st)
     return out
