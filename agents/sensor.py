@@ -122,7 +122,10 @@ class SensorAgent(Agent):
         wanted = downstream_agents(launch, self.name, outputs)
         if timeout <= 0 or not wanted:
             return
-        self._missing = set(wanted)
+        # the warm spares too: a spare warming up takes CPU from the replay's first seconds
+        enabled = launch.enabled()
+        spares = [f"{a}-standby" for a in wanted if a in enabled and enabled[a].has_spare]
+        self._missing = set(wanted) | set(spares)
         self._ready = threading.Event()
         self._ready_deadline = time.monotonic() + timeout
         self._ready_sub = self.bus.subscribe_liveliness(self._on_token, history=True)

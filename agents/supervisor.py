@@ -294,7 +294,7 @@ class Supervisor:
 
     def _spawn_spare(self, a: AgentProc) -> None:
         """Start a warm spare of ``a`` (``--standby``) if its manifest entry wants one."""
-        if self.stopping or not a.spec.standby or a.spec.restart == "never":
+        if self.stopping or not a.spec.has_spare:
             return
         if a.spare is not None and a.spare.poll() is None:
             return

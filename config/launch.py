@@ -139,6 +139,11 @@ class AgentSpec(Section):
         "so a query flood cannot starve the pipeline, queries/s",
     )
 
+    @property
+    def has_spare(self) -> bool:
+        """Whether the supervisor keeps a warm spare of this agent (standby and restartable)."""
+        return self.standby and self.restart != "never"
+
     @field_validator("inputs", "outputs", "queryables")
     @classmethod
     def _topics(cls, v: list[str], info) -> list[str]:

@@ -9,7 +9,8 @@ and uniform draws follow numpy's own algorithms, so that for a numpy ``Generator
     random_f32(g, shape)           ==  g.random(shape, dtype=np.float32)
 
 value for value, and ``g`` is left in the same state as numpy would leave it (the tests check
-both against numpy). Anything that is not a plain ``PCG64`` generator goes through numpy.
+both against numpy). Anything that is not a plain ``PCG64`` generator goes through numpy, and
+so does everything when numba no longer ships the ziggurat tables where this module looks.
 
 References
 ----------
@@ -28,19 +29,26 @@ import numpy as np
 from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
-from numba.np.random._constants import (
-    fi_float,
-    ki_float,
-    wi_float,
-    ziggurat_nor_inv_r_f,
-    ziggurat_nor_r_f,
-)
 
-_WI = np.ascontiguousarray(wi_float, dtype=np.float32)
-_KI = np.ascontiguousarray(ki_float, dtype=np.uint32)
-_FI = np.ascontiguousarray(fi_float, dtype=np.float32)
-_R_F = np.float32(ziggurat_nor_r_f)
-_INV_R_F = np.float32(ziggurat_nor_inv_r_f)
+try:  # numba's copy of numpy's ziggurat tables (a private module: if it moves, use numpy)
+    from numba.np.random._constants import (
+        fi_float,
+        ki_float,
+        wi_float,
+        ziggurat_nor_inv_r_f,
+        ziggurat_nor_r_f,
+    )
+except ImportError:  # pragma: no cover - depends on the numba version
+    _TABLES = False
+    _WI = _KI = _FI = np.zeros(0, dtype=np.float32)
+    _R_F = _INV_R_F = np.float32(0.0)
+else:
+    _TABLES = True
+    _WI = np.ascontiguousarray(wi_float, dtype=np.float32)
+    _KI = np.ascontiguousarray(ki_float, dtype=np.uint32)
+    _FI = np.ascontiguousarray(fi_float, dtype=np.float32)
+    _R_F = np.float32(ziggurat_nor_r_f)
+    _INV_R_F = np.float32(ziggurat_nor_inv_r_f)
 
 _M64 = (1 << 64) - 1
 # PCG's default 128-bit multiplier, high and low halves.
@@ -158,7 +166,9 @@ def _fill_uniform(st, out):
 
 
 def _is_plain_pcg64(rng: np.random.Generator) -> bool:
-    return type(rng) is np.random.Generator and type(rng.bit_generator) is np.random.PCG64
+    return (
+        _TABLES and type(rng) is np.random.Generator and type(rng.bit_generator) is np.random.PCG64
+    )
 
 
 def _get_state(rng: np.random.Generator) -> np.ndarray:

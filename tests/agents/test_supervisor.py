@@ -264,7 +264,10 @@ def test_garbage_on_every_topic_is_counted_and_no_agent_dies(tmp_path, endpoint,
     (r,) = w.bus.get("kvdb/query", RangeQueryMsg(bounds={"x": [0, 4]}), timeout_s=5)
     assert r.ok and r.message.error is None and list(r.message.ids) == [0, 1, 2, 3, 4]
     sup = w.wait_supervisor(lambda c: True)
-    assert all(sup[f"{n}.restarts"] == 0 and sup[f"{n}.exits"] == 0 for n in agents)
+    assert all(sup[f"{n}.restarts"] == 0 and sup[f"{n}.exits"] == 0 for n in agents), (
+        sup,
+        launch_log(out),
+    )
     from cans.kvdb.shm import list_segments
 
     run_id = launch_log(out).split("cans launch: run ", 1)[1].split(" ", 1)[0]

@@ -114,11 +114,14 @@ def _sensor(overrides=(), *, runtime="realtime", source=None, n=3, tokens=()):
     return s, bus, frames, alive
 
 
+_SPARES = tuple(f"{a}-standby" for a in ("dbutil", "imaging", "match", "planner", "slam"))
+
+
 def test_the_sensor_publishes_once_every_downstream_token_is_alive():
-    s, bus, frames, alive = _sensor(tokens=("imaging", "slam", "match"))
+    # the agents and, since the default manifest keeps warm spares, their spares' tokens
+    s, bus, frames, alive = _sensor(tokens=("imaging", "slam", "match", *_SPARES))
     alive.append(bus.declare_token("dbutil"))
-    bus.declare_token("planner-standby")  # a spare is not the agent
-    assert s.step(0.0) is False and frames == []  # planner missing
+    assert s.step(0.0) is False and frames == []  # planner missing (its spare is not it)
     alive.append(bus.declare_token("planner"))
     assert s.step(0.0) is True and frames == [0]
     alive[0].close()  # once started, the sensor no longer waits
@@ -128,7 +131,7 @@ def test_the_sensor_publishes_once_every_downstream_token_is_alive():
 
 
 def test_tokens_alive_before_the_sensor_started_count():
-    s, bus, frames, _ = _sensor(tokens=("imaging", "slam", "match", "dbutil", "planner"))
+    s, bus, frames, _ = _sensor(tokens=("imaging", "slam", "match", "dbutil", "planner", *_SPARES))
     t0 = time.monotonic()
     assert s.step(0.0) is True and frames == [0]
     assert s.waited_s <= time.monotonic() - t0
@@ -138,6 +141,7 @@ def test_tokens_alive_before_the_sensor_started_count():
 def test_the_sensor_starts_anyway_after_the_timeout_and_warns_once(caplog):
     s, bus, frames, _ = _sensor(["launch.sensor_ready_timeout_s=0.3"])
     bus.declare_token("imaging")
+    bus.declare_token("imaging-standby")
     t0 = time.monotonic()
     with caplog.at_level(logging.WARNING, logger="cans.agents.sensor"):
         for _ in range(20):  # each unready step waits at most 0.25 s
@@ -149,7 +153,25 @@ def test_the_sensor_starts_anyway_after_the_timeout_and_warns_once(caplog):
     assert s.counters["ready_timeout"] == 1
     warnings = [r.getMessage() for r in caplog.records if "liveliness token" in r.getMessage()]
     assert len(warnings) == 1
-    assert "dbutil, match, planner, slam" in warnings[0] and "imaging" not in warnings[0]
+    assert "dbutil, dbutil-standby, match" in warnings[0] and "imaging" not in warnings[0]
+
+
+def test_the_sensor_waits_for_the_warm_spares_too():
+    # a spare warming up would take CPU from the first frames; without spares none is awaited
+    s, bus, frames, alive = _sensor(tokens=("imaging", "slam", "match", "dbutil", "planner"))
+    assert s.step(0.0) is False and frames == []
+    alive += [bus.declare_token(t) for t in _SPARES]
+    assert s.step(0.0) is True and frames == [0]
+    s.close()
+    s, bus, frames, _ = _sensor(
+        ["launch.agents.planner.standby=false", "launch.agents.slam.restart=never"],
+        tokens=("imaging", "slam", "match", "dbutil", "planner", "imaging-standby"),
+    )
+    assert s.step(0.0) is False  # match's and dbutil's spares missing
+    for t in ("match-standby", "dbutil-standby"):
+        bus.declare_token(t)
+    assert s.step(0.0) is True and frames == [0]
+    s.close()
 
 
 @pytest.mark.parametrize(
