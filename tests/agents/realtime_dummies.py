@@ -99,38 +99,29 @@ class FiniteSource(_Logged):
         self.n = 0
         self.finished = False
 
+    def message(self, n: int):
+        return GoalMsg(position_m=np.array([float(n), 0.0, 0.0]))
+
     def step(self, now_s: float) -> bool:
         if self.n >= self.total:
             self.finished = True
             return False
-        if self.n == 0 and not self.bus.wait_for_subscriber(Topic.GOAL, 0.0):
+        topic = self.outputs[0]
+        if self.n == 0 and not self.bus.wait_for_subscriber(topic, 0.0):
             return False  # publish once someone listens (the runner retries after idle_s)
         self.n += 1
-        self.bus.publish(Topic.GOAL, GoalMsg(position_m=np.array([float(self.n), 0.0, 0.0])))
+        self.bus.publish(topic, self.message(self.n))
         return True
 
 
-class FiniteImaging(_Logged):
+class FiniteImaging(FiniteSource):
     """Publishes 20 empty feature sets on ``imaging/features``, then sets ``finished``."""
 
     name = "featsrc"
     outputs = (Topic.FEATURES,)
-    total = 20
 
-    def __init__(self, bus, context) -> None:
-        super().__init__(bus, context)
-        self.n = 0
-        self.finished = False
-
-    def step(self, now_s: float) -> bool:
-        if self.n >= self.total:
-            self.finished = True
-            return False
-        if self.n == 0 and not self.bus.wait_for_subscriber(Topic.FEATURES, 0.0):
-            return False
-        self.bus.publish(Topic.FEATURES, FeaturesMsg.from_features(0.1 * self.n, self.n, []))
-        self.n += 1
-        return True
+    def message(self, n: int):
+        return FeaturesMsg.from_features(0.1 * n, n, [])
 
 
 class Crasher(_Logged):
