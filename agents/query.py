@@ -121,6 +121,18 @@ def _columns(store: Any, names: tuple[str, ...], values: np.ndarray, fill: list[
     return out
 
 
+def _geometry(store: Any, take: Any, vals: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Centroid, axes and quaternion columns of the rows ``vals`` (see :func:`_layout`)."""
+    if take is not None:  # the usual metrics: one copy each
+        return tuple(np.ascontiguousarray(vals[:, t]) for t in take)
+    nan = math.nan
+    return (
+        _columns(store, _CENTROID, vals, [nan] * 3),
+        _columns(store, _AXES, vals, [nan] * 3),
+        _columns(store, _QUAT, vals, [0.0, 0.0, 0.0, 1.0]),
+    )
+
+
 def reply_from_store(store: Any, ids: np.ndarray, *, truncated: bool = False) -> RangeReplyMsg:
     """The :class:`RangeReplyMsg` of features ``ids`` of ``store`` (every metric as a column).
 
@@ -131,13 +143,7 @@ def reply_from_store(store: Any, ids: np.ndarray, *, truncated: bool = False) ->
     vals = np.ascontiguousarray(rows.values, dtype=np.float64)
     metrics = tuple(store.metrics)
     _col, take, _lo, _hi = _layout(metrics)
-    if take is not None:  # the usual metrics: one copy each
-        cen, axe, qua = (np.ascontiguousarray(vals[:, t]) for t in take)
-    else:
-        nan = math.nan
-        cen = _columns(store, _CENTROID, vals, [nan] * 3)
-        axe = _columns(store, _AXES, vals, [nan] * 3)
-        qua = _columns(store, _QUAT, vals, [0.0, 0.0, 0.0, 1.0])
+    cen, axe, qua = _geometry(store, take, vals)
     # The rows are copies (Store.get), handed over to the reply, which checks them by hand
     # (ids and counts >= 0, kinds, shapes) instead of through the model: several times faster.
     return RangeReplyMsg.from_columns(
@@ -228,16 +234,7 @@ def answer_query(store: Any, request: Any) -> RangeReplyMsg:
     _sel, ids, kinds, vals, n_obs, n_match = store._query_rows(
         los, his, np.array(bounded, dtype=np.int64), code, limit
     )
-    if take is not None:  # the usual metrics: one copy each
-        t_cen, t_axe, t_qua = take
-        cen = np.ascontiguousarray(vals[:, t_cen])
-        axe = np.ascontiguousarray(vals[:, t_axe])
-        qua = np.ascontiguousarray(vals[:, t_qua])
-    else:
-        nan = math.nan
-        cen = _columns(store, _CENTROID, vals, [nan] * 3)
-        axe = _columns(store, _AXES, vals, [nan] * 3)
-        qua = _columns(store, _QUAT, vals, [0.0, 0.0, 0.0, 1.0])
+    cen, axe, qua = _geometry(store, take, vals)
     # the arrays are new (gathered from the table), handed over to the reply
     return RangeReplyMsg.from_columns(
         ids, kinds, cen, axe, qua, n_obs, list(metrics), vals, truncated=n_match > limit
