@@ -12,19 +12,12 @@ import threading
 import numpy as np
 import pytest
 from realtime_dummies import read_events
-from realtime_harness import ROOT, Watcher, env, free_port, write_config
+from realtime_harness import ROOT, env, write_config
 
 from cans.agents.bus import Topic
 from cans.agents.messages import GoalMsg, encode
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(120)]
-
-
-@pytest.fixture
-def watcher():
-    w = Watcher(f"tcp/127.0.0.1:{free_port()}")
-    yield w
-    w.close()
 
 
 def spawn(tmp_path, watcher, agent, cls, **spec):

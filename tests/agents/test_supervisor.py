@@ -12,10 +12,8 @@ import signal
 import pytest
 from realtime_dummies import read_events
 from realtime_harness import (
-    Watcher,
     agents_json,
     dummy,
-    free_port,
     launch_log,
     manifest,
     start_launch,
@@ -24,18 +22,6 @@ from realtime_harness import (
 )
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(120)]
-
-
-@pytest.fixture
-def endpoint() -> str:
-    return f"tcp/127.0.0.1:{free_port()}"
-
-
-@pytest.fixture
-def watcher():
-    w = Watcher(f"tcp/127.0.0.1:{free_port()}")
-    yield w
-    w.close()
 
 
 _LAUNCHED: list = []

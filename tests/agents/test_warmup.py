@@ -19,9 +19,7 @@ import numpy as np
 import pytest
 from realtime_dummies import read_events
 from realtime_harness import (
-    Watcher,
     dummy,
-    free_port,
     launch_log,
     manifest,
     start_launch,
@@ -196,18 +194,6 @@ def test_the_timeout_is_validated():
 
 
 # -- as processes ------------------------------------------------------------------------------
-
-
-@pytest.fixture
-def endpoint() -> str:
-    return f"tcp/127.0.0.1:{free_port()}"
-
-
-@pytest.fixture
-def watcher():
-    w = Watcher(f"tcp/127.0.0.1:{free_port()}")
-    yield w
-    w.close()
 
 
 def _launch(tmp_path, endpoint, watcher, agents, *extra, **launch):
