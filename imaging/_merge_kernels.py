@@ -97,6 +97,18 @@ def pair_components(pa, pb, accept, n):
     return par
 
 
+@njit(inline="always", **_OPTS)
+def _in_contact(a, b, za, zb, max_step):  # pragma: no cover - compiled
+    # b a labelled neighbour of another segment, both depths valid, the step below max_step
+    return (
+        b >= 0
+        and b != a
+        and zb > 0
+        and np.isfinite(zb)
+        and abs(np.float64(za) - np.float64(zb)) < max_step
+    )
+
+
 @njit(**_OPTS)
 def contact_keys(lab, z, n, max_step):
     """``lo * n + hi`` of every horizontally or vertically adjacent pixel pair of two different
@@ -114,26 +126,12 @@ def contact_keys(lab, z, n, max_step):
                 continue
             if j + 1 < w:
                 b = lab[i, j + 1]
-                zb = z[i, j + 1]
-                if (
-                    b >= 0
-                    and b != a
-                    and zb > 0
-                    and np.isfinite(zb)
-                    and abs(np.float64(za) - np.float64(zb)) < max_step
-                ):
+                if _in_contact(a, b, za, z[i, j + 1], max_step):
                     out[k] = np.int64(min(a, b)) * n + max(a, b)
                     k += 1
             if i + 1 < h:
                 b = lab[i + 1, j]
-                zb = z[i + 1, j]
-                if (
-                    b >= 0
-                    and b != a
-                    and zb > 0
-                    and np.isfinite(zb)
-                    and abs(np.float64(za) - np.float64(zb)) < max_step
-                ):
+                if _in_contact(a, b, za, z[i + 1, j], max_step):
                     out[k] = np.int64(min(a, b)) * n + max(a, b)
                     k += 1
     return out[:k]

@@ -65,29 +65,22 @@ class NDIndex:
     ):
         if _trusted:  # the Store's own finite table and row numbers
             c = np.ascontiguousarray(coords, dtype=np.float64)
-            self.dim = c.shape[1]
-            self.source = source
-            self.coord_dtype = np.float64 if source is None else np.float32
-            self.load = float(load)
-            self.allowance_threshold = float(allowance_threshold)
-            self.n_static_builds = 0
-            self.n_dynamic_inserts = 0
-            self._build(c, rows)
-            return
-        c = check_array(coords, "coords", ndim=2, finite=True)
-        if c.shape[1] < 1:
-            raise InputError(f"coords: expected at least one column, got shape {c.shape}")
-        if rows is None:
-            r = np.arange(c.shape[0], dtype=np.int32)
+            r = rows
         else:
-            r = np.asarray(rows)
-            if r.shape != (c.shape[0],) or r.dtype.kind not in "iu":
-                raise InputError(
-                    f"rows: expected integer shape ({c.shape[0]},), got {r.dtype} {r.shape}"
-                )
-            r = r.astype(np.int32)
-        if not (np.isfinite(load) and load > 0):
-            raise InputError(f"load: expected a finite number > 0, got {load!r}")
+            c = check_array(coords, "coords", ndim=2, finite=True)
+            if c.shape[1] < 1:
+                raise InputError(f"coords: expected at least one column, got shape {c.shape}")
+            if rows is None:
+                r = np.arange(c.shape[0], dtype=np.int32)
+            else:
+                r = np.asarray(rows)
+                if r.shape != (c.shape[0],) or r.dtype.kind not in "iu":
+                    raise InputError(
+                        f"rows: expected integer shape ({c.shape[0]},), got {r.dtype} {r.shape}"
+                    )
+                r = r.astype(np.int32)
+            if not (np.isfinite(load) and load > 0):
+                raise InputError(f"load: expected a finite number > 0, got {load!r}")
         self.dim = c.shape[1]
         self.source = source
         self.coord_dtype = np.float64 if source is None else np.float32
