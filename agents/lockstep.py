@@ -174,12 +174,6 @@ def run_lockstep(
             feat_file.write(features_line(stamp_s, feats))
 
     extras = {"source": src, "timing": timing, "features_sink": sink, "resume_trajectory": False}
-    if read_ahead:
-        from cans.agents.prefetch import ImagingPrefetcher
-        from cans.imaging.pipeline import ImagingPipeline
-
-        pre = ImagingPrefetcher(src, ImagingPipeline(cfg), depth=read_ahead)
-        extras["source"] = extras["imaging_prefetch"] = pre
     ctx = RunContext(
         config=cfg, out_dir=out, run_id="lockstep", store=store, source=src_name, extras=extras
     )
@@ -187,6 +181,12 @@ def run_lockstep(
     sensor = SensorAgent(bus, ctx)
     slam = SlamAgent(bus, ctx)
     imaging = ImagingAgent(bus, ctx)
+    if read_ahead:  # before any setup(): the sensor opens extras["source"] there
+        from cans.agents.prefetch import ImagingPrefetcher
+
+        # the imaging agent's own (stateless) pipeline, so the results are the ones it computes
+        pre = ImagingPrefetcher(src, imaging.pipeline, depth=read_ahead)
+        extras["source"] = extras["imaging_prefetch"] = pre
     match = MatchAgent(bus, ctx)
     dbutil = DbUtilAgent(bus, ctx)
     planner = PlannerAgent(bus, ctx)
