@@ -79,6 +79,26 @@ def write_json_atomic(path: Path, obj: Any) -> None:
 
 
 @dataclass
+class _Arrivals:
+    """How many messages of a topic arrived, and when the first and the last did (monotonic s)."""
+
+    count: int = 0
+    first: float | None = None
+    last: float | None = None
+
+    def note(self, now: float) -> None:
+        self.count += 1
+        if self.first is None:
+            self.first = now
+        self.last = now
+
+    def rate(self) -> float:
+        """Messages per second between the first and the last (0 with fewer than two)."""
+        span = 0.0 if self.first is None or self.last is None else self.last - self.first
+        return round((self.count - 1) / span, 3) if span > 0 else 0.0
+
+
+@dataclass
 class AgentProc:
     """The supervisor's record of one agent."""
 
@@ -182,12 +202,8 @@ class Supervisor:
         self.stopping = False
         self._events: deque = deque()
         self._lock = threading.Lock()
-        self._frames = 0
-        self._first_state: float | None = None
-        self._last_state: float | None = None
-        self._imaged = 0  # imaging/features messages seen, and when the first and last came
-        self._first_imaged: float | None = None
-        self._last_imaged: float | None = None
+        self._states = _Arrivals()  # slam/state messages seen
+        self._imaged = _Arrivals()  # imaging/features messages seen
         self._t0 = 0.0
         self.bus: Any = None
         self.reason = ""
@@ -237,19 +253,12 @@ class Supervisor:
 
     def _on_state(self, _key: str, msg: Any) -> None:
         with self._lock:
-            self._frames += 1
-            if self._first_state is None:
-                self._first_state = time.monotonic()
-            self._last_state = time.monotonic()
+            self._states.note(time.monotonic())
             self._last_stamp = float(msg.stamp_s)
 
     def _on_features(self, _key: str, _msg: Any) -> None:
         with self._lock:
-            self._imaged += 1
-            now = time.monotonic()
-            if self._first_imaged is None:
-                self._first_imaged = now
-            self._last_imaged = now
+            self._imaged.note(time.monotonic())
 
     # -- processes -----------------------------------------------------------------------------
     def _command(self, a: AgentProc) -> list[str]:
@@ -611,18 +620,8 @@ class Supervisor:
         """``map.json`` (when dbutil left none behind) and ``summary.json``."""
         wall = time.monotonic() - self._t0
         with self._lock:
-            frames = self._frames
-            span = (
-                self._last_state - self._first_state
-                if self._first_state is not None and self._last_state is not None
-                else 0.0
-            )
-            imaged = self._imaged
-            imaged_span = (
-                self._last_imaged - self._first_imaged
-                if self._first_imaged is not None and self._last_imaged is not None
-                else 0.0
-            )
+            frames, fps_running = self._states.count, self._states.rate()
+            imaged, imaged_fps = self._imaged.count, self._imaged.rate()
         n_features = _write_map_json(self.out_dir, self.config)
         stage_medians = _merge_timing(self.out_dir)
         dropped = {}
@@ -640,11 +639,9 @@ class Supervisor:
             "frames": frames,
             "wall_s": round(wall, 3),
             "fps": round(frames / wall, 3) if wall > 0 else 0.0,
-            "fps_while_running": round((frames - 1) / span, 3) if span > 0 else 0.0,
+            "fps_while_running": fps_running,
             "imaging_frames": imaged,
-            "imaging_fps_while_running": (
-                round((imaged - 1) / imaged_span, 3) if imaged_span > 0 else 0.0
-            ),
+            "imaging_fps_while_running": imaged_fps,
             "features": n_features,
             "stage_ms_median": stage_medians,
             "dropped_messages": dropped,
