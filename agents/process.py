@@ -161,6 +161,10 @@ class AgentRunner:
         ``idle_s``).
     stop : threading.Event, optional
         Set to stop the loop (signal handlers set it).
+    parent_pid : int, optional
+        The supervisor's pid, as seen when the process started (default: the parent now). The
+        loop stops when the process is re-parented away from it, so it must be taken before
+        the token announces the agent: a supervisor killed at that moment is still noticed.
     """
 
     def __init__(
@@ -171,6 +175,7 @@ class AgentRunner:
         stop: threading.Event | None = None,
         *,
         store_writer: str | None = None,
+        parent_pid: int | None = None,
     ):
         self.agent = agent
         self.spec = spec
@@ -179,9 +184,12 @@ class AgentRunner:
         self.store_writer = store_writer
         #: Stop when the parent process (the supervisor) dies and this one is re-parented.
         self.stop_with_parent = True
+        self.parent_pid = os.getppid() if parent_pid is None else int(parent_pid)
         self._reader: Any = None
         self._writer: Any = None
         self.wake: threading.Event = getattr(bus, "wake", None) or threading.Event()
+        # an event-driven agent sleeps on ``wake`` (up to ``idle_s``): a stop must wake it too
+        threading.Thread(target=self._wake_on_stop, name="stop-wakes", daemon=True).start()
         self.state = "starting"
         self.steps = 0
         self.work = 0
@@ -228,6 +236,10 @@ class AgentRunner:
             self._next_health = now + self.spec.health_period_s
             self.publish_health()
 
+    def _wake_on_stop(self) -> None:
+        self.stop.wait()
+        self.wake.set()
+
     def now_s(self) -> float:
         """The ``now_s`` given to ``step``: the source clock (the newest ``stamp_s`` the agent
         has received, 0 before any), as the lockstep runner gives the frame time; the wall
@@ -236,8 +248,9 @@ class AgentRunner:
         return time.time() if t is None else float(t)
 
     # -- the shared store ----------------------------------------------------------------------
-    def _setup_store(self) -> None:
-        """Attach the store per ``spec.store`` (after the agent's own setup)."""
+    def _setup_store_reader(self) -> None:
+        """A reading agent's :class:`~cans.agents.query.StoreSource` (before the agent's own
+        setup, which finds it in ``context.extras["store_source"]``)."""
         ctx = self.agent.context
         if self.spec.store == "read" and ctx.store is None and self.store_writer:
             from cans.agents.query import StoreSource
@@ -249,7 +262,12 @@ class AgentRunner:
                 ctx.config.kvdb,
                 writer=self.store_writer,
             )
-        elif self.spec.store == "write":
+            ctx.extras["store_source"] = self._reader
+
+    def _setup_store(self) -> None:
+        """Share a writing agent's store (after the agent's own setup, which makes it)."""
+        ctx = self.agent.context
+        if self.spec.store == "write":
             store = ctx.store if ctx.store is not None else getattr(self.agent, "store", None)
             if store is None:
                 _log.warning("agent %s writes no store: nothing to share", self.agent.name)
@@ -309,6 +327,7 @@ class AgentRunner:
         Returns the process exit code (0).
         """
         agent, spec = self.agent, self.spec
+        self._setup_store_reader()
         agent.setup()
         self._setup_store()
         t0 = time.perf_counter()
@@ -321,7 +340,7 @@ class AgentRunner:
             on_ready()
         period = 1.0 / spec.rate_hz
         next_tick = time.monotonic()
-        parent = os.getppid()
+        parent = self.parent_pid
         try:
             while not self.stop.is_set():
                 if self.stop_with_parent and os.getppid() != parent:
@@ -422,6 +441,7 @@ def _read_go() -> dict[str, Any] | None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one agent process; return its exit code (0 after a clean stop, 2 on a known error)."""
+    parent_pid = os.getppid()  # before anything slow: the supervisor may die at any moment
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
@@ -464,6 +484,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             resume_stamp_s=args.resume_stamp_s,
             stop=stop,
             standby=standby,
+            parent_pid=parent_pid,
         )
     except CansError as exc:
         print(f"agent {args.agent}: error: {exc}", file=sys.stderr)
@@ -484,6 +505,7 @@ def run_agent(
     resume_stamp_s: float | None = None,
     stop: threading.Event | None = None,
     standby: Any = None,
+    parent_pid: int | None = None,
 ) -> int:
     """Run agent ``name`` of ``config.launch`` until ``stop`` is set; return 0.
 
@@ -494,7 +516,8 @@ def run_agent(
 
     ``context.extras`` carries ``runtime = "realtime"``, ``rate``, ``agent_spec``, and when
     given ``frames`` (the sensor's frame limit) and ``resume_stamp_s`` (a restarted sensor:
-    the newest frame time the run has already processed).
+    the newest frame time the run has already processed). ``parent_pid``: see
+    :class:`AgentRunner`.
 
     Raises
     ------
@@ -560,7 +583,8 @@ def run_agent(
                 ) from None
         writer = config.launch.store_writer()
         try:
-            return AgentRunner(agent, spec, bus, stop, store_writer=writer).run()
+            runner = AgentRunner(agent, spec, bus, stop, store_writer=writer, parent_pid=parent_pid)
+            return runner.run()
         finally:
             timer.close()
 

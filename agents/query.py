@@ -13,8 +13,9 @@ equations 4.1-4.4 and the multi-metric search of section IV), never from a scan.
 2. in realtime, the shared-memory store published by dbutil
    (:class:`cans.kvdb.shm.SharedStoreReader` on segments ``cans_<run>_dbutil_*``): every query
    reads the latest published generation (the index is rebuilt only when the generation
-   changed), never a torn one; after a dbutil restart the reader re-attaches to the new
-   segments;
+   changed), never a torn one; until the segments exist every query looks for them (one
+   ``stat``), and after a dbutil restart the reader re-attaches to the new segments (checked
+   at most every ``refresh_s``);
 3. when no shared store is published (dbutil not running yet, or a query agent started on its
    own beside a run folder), a snapshot loaded from ``DIR/map.sqlite``, reloaded when the file
    changed (checked at most every ``refresh_s``).
@@ -242,7 +243,10 @@ def answer_query(store: Any, request: Any) -> RangeReplyMsg:
 
 
 class StoreSource:
-    """Where the query agent's store comes from (the module notes, cases 2 and 3).
+    """Where a reading agent's store comes from (the module notes, cases 2 and 3).
+
+    Thread-safe: the query agent asks it on Zenoh's threads while its runner refreshes the
+    agent's step-time view on the main thread.
 
     Parameters
     ----------
@@ -277,6 +281,7 @@ class StoreSource:
         self._file_store: Any = None
         self._file_sig: tuple[int, ...] | None = None
         self._next_check = 0.0
+        self._lock = threading.Lock()
 
     def _ctl_path(self) -> Path | None:
         from cans.kvdb.shm import segment_prefix
@@ -326,12 +331,18 @@ class StoreSource:
 
     def store(self) -> Any:
         """The current store, or None when there is no map at all yet."""
+        with self._lock:
+            return self._store()
+
+    def _store(self) -> Any:
         from cans.kvdb.errors import StoreError
 
         now = time.monotonic()
-        if now >= self._next_check:
-            self._next_check = now + self.refresh_s
+        due = now >= self._next_check
+        if due or self._reader is None:  # until a writer is found, look for it every time
             self._check_reader()
+        if due:
+            self._next_check = now + self.refresh_s
             if self._reader is None:
                 sig = self._file_signature()
                 if sig is not None and sig != self._file_sig:
@@ -355,9 +366,10 @@ class StoreSource:
 
     def close(self) -> None:
         """Detach from the shared store."""
-        if self._reader is not None:
-            self._reader.close()
-            self._reader = None
+        with self._lock:
+            if self._reader is not None:
+                self._reader.close()
+                self._reader = None
 
 
 class TokenBucket:
@@ -402,6 +414,7 @@ class QueryAgent(Agent):
         super().__init__(bus, context)
         self._lock = threading.Lock()
         self._source: StoreSource | None = None
+        self._own_source = False
         self._queryable: Any = None
         spec = context.extras.get("agent_spec") or context.config.launch.agents.get(self.name)
         rate = 500.0 if spec is None else float(spec.max_queries_per_s)
@@ -412,13 +425,20 @@ class QueryAgent(Agent):
 
     def setup(self) -> None:
         if self.context.store is None:
-            out = self.context.out_dir
-            self._source = StoreSource(
-                self.context.run_id,
-                None if out is None else Path(out) / "map.sqlite",
-                self.config.kvdb,
-                writer=self.config.launch.store_writer() or "dbutil",
-            )
+            # the process runner's reader when there is one (``extras["store_source"]``), else
+            # an own one; asked at every query, never a view frozen at the last step
+            shared = self.context.extras.get("store_source")
+            if isinstance(shared, StoreSource):
+                self._source = shared
+            else:
+                self._own_source = True
+                out = self.context.out_dir
+                self._source = StoreSource(
+                    self.context.run_id,
+                    None if out is None else Path(out) / "map.sqlite",
+                    self.config.kvdb,
+                    writer=self.config.launch.store_writer() or "dbutil",
+                )
         self._queryable = self.bus.declare_queryable(Topic.QUERY, self._handle)
 
     def warm_up(self) -> None:
@@ -440,10 +460,11 @@ class QueryAgent(Agent):
             answer_query(store, q)
 
     def current_store(self) -> Any:
-        """The store queries are answered from now (None: no map yet)."""
-        if self.context.store is not None:
-            return self.context.store
-        return None if self._source is None else self._source.store()
+        """The store queries are answered from now (None: no map yet): the latest published
+        one in a realtime run, the lockstep run's own store otherwise."""
+        if self._source is not None:
+            return self._source.store()
+        return self.context.store
 
     def _handle(self, _key: str, request: Any) -> RangeReplyMsg:
         if not self._bucket.take():
@@ -484,6 +505,6 @@ class QueryAgent(Agent):
         if self._queryable is not None:
             self._queryable.close()
             self._queryable = None
-        if self._source is not None:
+        if self._source is not None and self._own_source:
             self._source.close()
         super().close()

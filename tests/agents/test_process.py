@@ -150,3 +150,49 @@ def test_a_busy_producer_stops_promptly_on_sigterm(tmp_path, watcher):
     out, _ = proc.communicate(timeout=15)
     assert proc.returncode == 0, out
     assert [e for a, e, _, _ in read_events(tmp_path) if a == "slowproducer"][-1] == "finish"
+
+
+def test_an_idle_event_driven_agent_stops_on_sigterm_without_waiting_out_its_idle(
+    tmp_path, watcher
+):
+    import time
+
+    # it sleeps on its wake event for up to idle_s = health period = 10 s: the stop wakes it
+    proc = spawn(tmp_path, watcher, "echo", "Echo", idle_s=10.0, health_period_s=10.0)
+    watcher.wait_alive("echo")
+    t0 = time.monotonic()
+    rc, out = finish(proc)
+    assert rc == 0, out
+    assert time.monotonic() - t0 < 5.0  # it used to take the rest of the 10 s wait
+
+
+def test_a_runner_stops_when_its_recorded_parent_is_gone():
+    # the supervisor's pid is taken when the process starts; a supervisor killed between the
+    # token and the first loop used to go unnoticed (the parent read there was already init)
+    from types import SimpleNamespace
+
+    from cans.agents.bus import InProcessBus
+    from cans.agents.process import AgentRunner
+    from cans.config import CansConfig
+    from cans.config.launch import AgentSpec
+
+    steps = []
+    agent = SimpleNamespace(
+        name="orphan",
+        context=SimpleNamespace(extras={}, store=None),
+        setup=lambda: None,
+        warm_up=lambda: None,
+        finish=lambda: steps.append("finish"),
+        close=lambda: None,
+        safe_step=lambda now: steps.append("step") or False,
+        stats=lambda: {"counters": {}},
+    )
+    bus = InProcessBus(CansConfig().bus)
+    stop = threading.Event()
+    runner = AgentRunner(agent, AgentSpec(), bus, stop, parent_pid=os.getppid() + 1)
+    done = threading.Thread(target=runner.run, daemon=True)
+    done.start()
+    done.join(10)
+    bus.close()
+    assert not done.is_alive() and runner.state == "stopped"
+    assert steps == ["finish"]

@@ -217,10 +217,12 @@ def test_cans_query_end_to_end_over_shared_memory(tmp_path, capsys):
             "agent_class": "realtime_dummies:MapWriter",
             "store": "write",
             "trigger": "rate",
-            "rate_hz": 200.0,
+            "rate_hz": 25.0,  # 50 features in 2 s
             "health_period_s": 0.1,
         },
-        "query": {"store": "read"},
+        # its runner steps it once at start, then every 10 s: the answers must follow the
+        # store as published, not as it was at the last step
+        "query": {"store": "read", "idle_s": 10.0, "health_period_s": 10.0},
     }
     cfg = write_config(tmp_path / "c.toml", {"launch": {"agents": agents}})
     run = "e" + os.urandom(3).hex()
@@ -231,19 +233,24 @@ def test_cans_query_end_to_end_over_shared_memory(tmp_path, capsys):
             cmd += [str(tmp_path), "--config-file", str(cfg), "--connect", w.endpoint]
             cmd += ["--run-id", run]
             procs.append(subprocess.Popen(cmd, env=env(), cwd=ROOT))
-        w.wait_alive("mapwriter", "query")
+            w.wait_alive(name)
+            w.wait(lambda: "mapwriter" in w.health, what="a mapwriter health report")
+        n_at_query_start = w.health["mapwriter"].counters.get("features", 0)
         w.wait(
             lambda: (
                 "mapwriter" in w.health and w.health["mapwriter"].counters.get("features") == 50
             ),
             what="50 features",
         )
+        assert n_at_query_start < 50  # the query agent's one step saw a smaller map
         # the 50th feature is published before the next health report: it is in shared memory
         r = cans("query", "--connect", w.endpoint, "--range", "x=10:19.5", "--json")
         assert r.returncode == 0, r.stderr
         feats = json.loads(r.stdout)["features"]
         assert [f["id"] for f in feats] == list(range(10, 20))
         assert [f["centroid"][0] for f in feats] == [float(i) for i in range(10, 20)]
+        r = cans_here(capsys, "query", "--connect", w.endpoint, "--range", "x=0:", "--json")
+        assert [f["id"] for f in json.loads(r.stdout)["features"]] == list(range(50))
         r = cans_here(
             capsys, "query", "--connect", w.endpoint, "--range", "x=:4", "--kind", "prism", "--json"
         )

@@ -247,6 +247,8 @@ def test_garbage_on_every_topic_is_counted_and_no_agent_dies(tmp_path, endpoint,
     assert c["omnivore"].counters["bus_dropped"] == sent
     assert all(v == 0 for k, v in c["omnivore"].counters.items() if k.endswith(".received"))
     w.wait(lambda: c.get("query") and c["query"].counters.get("query_errors") == 1)
+    # a loaded machine may still be writing: features are published before they are reported
+    w.wait(lambda: c.get("mapwriter") and c["mapwriter"].counters.get("features", 0) >= 5)
     (r,) = w.bus.get("kvdb/query", RangeQueryMsg(bounds={"x": [0, 4]}), timeout_s=5)
     assert r.ok and r.message.error is None and list(r.message.ids) == [0, 1, 2, 3, 4]
     sup = w.wait_supervisor(lambda c: True)
