@@ -20,6 +20,23 @@ subscription), bounded by ``launch.sensor_ready_timeout_s``; after it the sensor
 and logs one warning naming the agents still missing (counter ``ready_timeout``). A live device
 (``openni``) does not wait: the world does not pause for the consumers, so holding frames back
 would only lose the same frames in the driver instead of in a mailbox.
+
+Flow control (:class:`FlowGate`). A replayed recording is read through
+:meth:`~cans.imaging.frames.Source.handles`, so a frame costs its decoding only when it is
+published. In a realtime replay the sensor publishes a frame only while fewer than
+``launch.sensor_max_in_flight`` of its frames are unanswered on ``launch.sensor_flow_topic``
+(``imaging/features`` by default: a message carrying the frame's ``frame_index`` or a later one
+answers it), a credit scheme like a camera's software trigger. At ``--rate 1`` the recording's
+clock still rules: a frame that is due while the consumer is busy waits at most until the next
+frame is due and is then skipped undecoded (counter ``skipped_busy``; ``skipped_late`` when the
+sensor itself fell behind), so the consumer gets the newest frame as soon as it can take one,
+and the CPU a skipped frame would have cost (decoding it here, odometry in slam) goes to the
+consumer. At ``--rate max`` no frame is skipped: each waits for credit, and the replay goes as
+fast as the pipeline takes it. The gate opens while no producer of the topic has a liveliness
+token (a consumer being restarted) and after ``launch.sensor_flow_timeout_s`` without an answer
+(counter ``flow_timeouts``), so a dead or hung consumer never stalls the replay; a producer's
+new token resets the count of frames in flight. The gate is off in lockstep, for live devices,
+and when no enabled agent publishes the topic.
 """
 
 from __future__ import annotations
@@ -27,16 +44,19 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Iterable, Iterator
+from typing import Any
 
 import numpy as np
 
 from cans.agents.agent import Agent, RunContext
 from cans.agents.bus import Bus, Topic
 from cans.agents.messages import ImuMsg, RGBDFrameMsg
-from cans.imaging.frames import RGBDFrame, Source
+from cans.config.errors import DataError, InputError
+from cans.imaging.frames import FrameHandle, RGBDFrame, Source
 
-__all__ = ["SensorAgent", "downstream_agents"]
+__all__ = ["FlowGate", "SensorAgent", "downstream_agents"]
 
 _log = logging.getLogger(__name__)
 #: Longest single wait of a step for the consumers' tokens, so that the runner still sees its
@@ -59,6 +79,100 @@ def downstream_agents(launch, name: str, topics: Iterable[str]) -> list[str]:
                 reached.update(spec.outputs)
                 grew = True
     return sorted(found)
+
+
+class FlowGate:
+    """Credit-based flow control of published frames (module notes).
+
+    Thread-safe: answers and liveliness changes arrive on the bus's threads.
+
+    Parameters
+    ----------
+    max_in_flight : int
+        Frames sent and not yet answered at most (>= 1).
+    timeout_s : float
+        Without an answer for this long the gate opens anyway, s (> 0).
+    """
+
+    def __init__(self, max_in_flight: int, timeout_s: float) -> None:
+        if not (isinstance(max_in_flight, int) and max_in_flight >= 1 and timeout_s > 0):
+            raise InputError(
+                f"flow gate: expected max_in_flight >= 1 and timeout_s > 0, got "
+                f"{max_in_flight!r}, {timeout_s!r}"
+            )
+        self.max_in_flight = max_in_flight
+        self.timeout_s = float(timeout_s)
+        self._cond = threading.Condition()
+        self._pending: deque[int] = deque()
+        self._progress = time.monotonic()
+        self._producers: set[str] = set()
+        #: Frames answered, and times the gate opened on its timeout.
+        self.answered = 0
+        self.timeouts = 0
+
+    @property
+    def in_flight(self) -> int:
+        """Frames sent and not answered yet."""
+        with self._cond:
+            return len(self._pending)
+
+    @property
+    def active(self) -> bool:
+        """Whether a producer of the answers is alive (else the gate stays open)."""
+        with self._cond:
+            return bool(self._producers)
+
+    def sent(self, frame_index: int) -> None:
+        """Record a published frame."""
+        with self._cond:
+            if not self._pending:
+                self._progress = time.monotonic()  # the timeout runs from the first unanswered
+            self._pending.append(int(frame_index))
+
+    def on_answer(self, _key: str, msg: Any) -> None:
+        """Bus callback: a message with ``frame_index`` answers every frame up to it."""
+        k = getattr(msg, "frame_index", None)
+        if not isinstance(k, int):
+            return
+        with self._cond:
+            n = len(self._pending)
+            while self._pending and self._pending[0] <= k:
+                self._pending.popleft()
+            self.answered += n - len(self._pending)
+            self._progress = time.monotonic()
+            self._cond.notify_all()
+
+    def on_token(self, _robot: str, agent: str, alive: bool) -> None:
+        """Liveliness callback for the producers' tokens: a new token resets the frames in
+        flight (a restarted consumer lost them); with no producer alive the gate is open."""
+        with self._cond:
+            if alive:
+                self._producers.add(agent)
+                self._pending.clear()
+                self._progress = time.monotonic()
+            else:
+                self._producers.discard(agent)
+            self._cond.notify_all()
+
+    def wait(self, deadline: float) -> bool:
+        """Wait until a frame may be sent, at most until ``deadline`` (``time.monotonic``).
+
+        Returns True when it may (credit, no producer alive, or the timeout: then the frames
+        in flight are forgotten and ``timeouts`` counts it), False at the deadline.
+        """
+        with self._cond:
+            while self._producers and len(self._pending) >= self.max_in_flight:
+                now = time.monotonic()
+                if now - self._progress >= self.timeout_s:
+                    self.timeouts += 1
+                    self._pending.clear()
+                    self._progress = now
+                    return True
+                remaining = min(deadline, self._progress + self.timeout_s) - now
+                if remaining <= 0:
+                    return False
+                self._cond.wait(remaining)
+            return True
 
 
 class SensorAgent(Agent):
@@ -95,6 +209,11 @@ class SensorAgent(Agent):
         self._ready_deadline = 0.0
         #: Time the first frame waited for the consumers' tokens, s.
         self.waited_s = 0.0
+        #: The flow control of a realtime replay (None: every frame is published).
+        self.flow: FlowGate | None = None
+        self._flow_subs: list[Any] = []
+        self._held: FrameHandle | None = None  # a due frame waiting for credit
+        self._ahead: FrameHandle | None = None  # the next handle, read ahead (not due yet)
 
     def setup(self) -> None:
         src = self.context.extras.get("source")
@@ -103,12 +222,34 @@ class SensorAgent(Agent):
 
             frames = self.context.extras.get("frames")
             src = open_source(self.context.source or "synthetic", self.config, frames=frames)
+        elif not isinstance(src, Source):
+            raise InputError(f"extras['source']: expected a Source, got {type(src).__name__}")
         self._source = src
-        self._it = iter(src)
+        self._it = src.handles()
         resume = self.context.extras.get("resume_stamp_s")
         if resume is not None:  # a restarted sensor continues after the last frame it sent
             self.last_stamp_s = float(resume)
         self._await_consumers()
+        self._setup_flow()
+
+    def _setup_flow(self) -> None:
+        """The :class:`FlowGate` of a realtime replay (module notes)."""
+        launch = self.config.launch
+        topic = launch.sensor_flow_topic
+        if self.context.extras.get("runtime") != "realtime" or self._live_source() or not topic:
+            return
+        producers = sorted(
+            n for n, spec in launch.enabled().items() if n != self.name and topic in spec.outputs
+        )
+        if not producers:
+            return
+        gate = FlowGate(launch.sensor_max_in_flight, launch.sensor_flow_timeout_s)
+        self._flow_subs.append(self.bus.subscribe(topic, gate.on_answer))
+        for agent in producers:
+            self._flow_subs.append(
+                self.bus.subscribe_liveliness(gate.on_token, agent=agent, history=True)
+            )
+        self.flow = gate
 
     # -- waiting for warm consumers (module notes) --------------------------------------------
     def _await_consumers(self) -> None:
@@ -177,48 +318,117 @@ class SensorAgent(Agent):
             self._ready_sub = None
 
     def step(self, now_s: float) -> bool:
-        """Publish the next frame; False once the source is exhausted."""
+        """Publish the next frame; False once the source is exhausted, or while a due frame
+        waits for credit (then the next step tries again)."""
         if self.finished or self._it is None:
             return False
         if not self._consumers_ready():
             return False
         while True:
-            frame = next(self._it, None)
-            if frame is None:
+            h = self._held if self._held is not None else self._next_handle()
+            self._held = None
+            if h is None:
                 self.finished = True
                 return False
-            if self._intrinsics is None:
-                self._intrinsics = frame.intrinsics
-            if frame.stamp_s <= self.last_stamp_s:
-                resuming = not self.frames_published and "resume_stamp_s" in self.context.extras
-                skip = "resume_skipped" if resuming else "non_monotonic"
-            elif frame.intrinsics != self._intrinsics:
-                skip = "intrinsics_changed"
-                if not self.counters[skip]:
-                    _log.warning(
-                        "sensor: frame %d has intrinsics %s, the first frame had %s; such "
-                        "frames are skipped and counted",
-                        frame.index,
-                        frame.intrinsics,
-                        self._intrinsics,
-                    )
+            if self.pace == "1":
+                delay = self._due_in(h)
+                if delay > 0:
+                    time.sleep(delay)  # replay at the recorded rate (not synchronisation)
+            if self.flow is not None:
+                verdict = self._await_credit(h)
+                if verdict == "hold":
+                    self._held = h
+                    return False
+                if verdict != "go":
+                    self._skip(h, verdict)
+                    continue
+            frame = self._load(h)
+            if frame is None:
+                continue
+            self._publish_imu(frame.imu)
+            self.bus.publish(Topic.RGBD, RGBDFrameMsg.from_frame(frame))
+            if self.flow is not None:
+                self.flow.sent(frame.index)
+            self.last_stamp_s = frame.stamp_s
+            self.last_frame = frame
+            self.frames_published += 1
+            self.counters["frames"] += 1
+            return True
+
+    def _next_handle(self) -> FrameHandle | None:
+        """The next handle whose time is after the last published frame's; the others are
+        counted (``non_monotonic``, or ``resume_skipped`` for a restarted sensor) and their IMU
+        samples published."""
+        while True:
+            if self._ahead is not None:
+                h, self._ahead = self._ahead, None
             else:
-                break
-            self.counters[skip] += 1
-            self._publish_imu(frame.imu)  # new samples of a skipped frame still count
-        if self.pace == "1":
-            if self._wall0 is None:
-                self._wall0, self._stamp0 = time.monotonic(), frame.stamp_s
-            delay = (frame.stamp_s - self._stamp0) - (time.monotonic() - self._wall0)
-            if delay > 0:
-                time.sleep(delay)  # replay at the recorded rate (not synchronisation)
-        self._publish_imu(frame.imu)
-        self.bus.publish(Topic.RGBD, RGBDFrameMsg.from_frame(frame))
-        self.last_stamp_s = frame.stamp_s
-        self.last_frame = frame
-        self.frames_published += 1
-        self.counters["frames"] += 1
-        return True
+                h = next(self._it, None)
+            if h is None or h.stamp_s > self.last_stamp_s:
+                return h
+            resuming = not self.frames_published and "resume_stamp_s" in self.context.extras
+            self.counters["resume_skipped" if resuming else "non_monotonic"] += 1
+            self._publish_imu(h.imu)  # new samples of a skipped frame still count
+
+    def _peek(self) -> FrameHandle | None:
+        """The handle after the current one (read ahead, not consumed)."""
+        if self._ahead is None:
+            self._ahead = next(self._it, None)
+        return self._ahead
+
+    def _due_in(self, h: FrameHandle) -> float:
+        """Seconds until ``h`` is due by the recording's clock (started by the first frame)."""
+        if self._wall0 is None:
+            self._wall0, self._stamp0 = time.monotonic(), h.stamp_s
+        return (h.stamp_s - self._stamp0) - (time.monotonic() - self._wall0)
+
+    def _await_credit(self, h: FrameHandle) -> str:
+        """``"go"``, ``"hold"`` (ask again next step) or the counter of a skip."""
+        assert self.flow is not None
+        if self.pace != "1":
+            ok = self.flow.wait(time.monotonic() + _READY_SLICE_S)
+            return "go" if ok else "hold"
+        nxt = self._peek()
+        if nxt is not None and nxt.stamp_s > h.stamp_s and self._due_in(nxt) <= 0:
+            return "skipped_late"  # the sensor itself is behind: the newer frame is due
+        slice_end = time.monotonic() + _READY_SLICE_S
+        deadline = (
+            slice_end if nxt is None else min(slice_end, time.monotonic() + self._due_in(nxt))
+        )
+        if self.flow.wait(deadline):
+            return "go"
+        if nxt is not None and self._due_in(nxt) <= 0:
+            return "skipped_busy"  # no credit before the next frame came due
+        return "hold"
+
+    def _skip(self, h: FrameHandle, counter: str) -> None:
+        self.counters[counter] += 1
+        self._publish_imu(h.imu)
+
+    def _load(self, h: FrameHandle) -> RGBDFrame | None:
+        """Read a handle's frame; None (counted, IMU published) when it is unreadable and the
+        source skips bad frames, or when its intrinsics differ from the first frame's."""
+        try:
+            frame = h.load()
+        except DataError:
+            if not getattr(self._source, "skip_bad", False):
+                raise
+            self._skip(h, "unreadable")
+            return None
+        if self._intrinsics is None:
+            self._intrinsics = frame.intrinsics
+        if frame.intrinsics != self._intrinsics:
+            if not self.counters["intrinsics_changed"]:
+                _log.warning(
+                    "sensor: frame %d has intrinsics %s, the first frame had %s; such "
+                    "frames are skipped and counted",
+                    frame.index,
+                    frame.intrinsics,
+                    self._intrinsics,
+                )
+            self._skip(h, "intrinsics_changed")
+            return None
+        return frame
 
     def _publish_imu(self, imu: np.ndarray) -> None:
         """Publish the samples of ``imu`` with a finite time after every one published so far."""
@@ -238,13 +448,24 @@ class SensorAgent(Agent):
     def stats(self) -> dict:
         out = super().stats()
         out["skipped_by_source"] = int(getattr(self._source, "skipped", 0))
+        if self.flow is not None:  # in the health counters
+            out["counters"]["flow_answered"] = self.flow.answered
+            out["counters"]["flow_timeouts"] = self.flow.timeouts
+            out["counters"]["flow_in_flight"] = self.flow.in_flight
         return out
+
+    def _stop_flow(self) -> None:
+        for sub in self._flow_subs:
+            sub.close()
+        self._flow_subs = []
 
     def finish(self) -> None:
         self._stop_waiting()
+        self._stop_flow()
         if self._source is not None:
             self._source.close()
 
     def close(self) -> None:
         self._stop_waiting()
+        self._stop_flow()
         super().close()

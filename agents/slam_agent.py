@@ -154,6 +154,7 @@ class SlamAgent(Agent):
         super().__init__(bus, context)
         self.ukf: PoseUKF | None = None
         self.vo: VisualOdometry | None = None
+        self._vo_frame: int | None = None  # frame_index of the last frame given to the odometry
         self._features: dict[int, FeaturesMsg] = {}
         self._pending: tuple[int, float] | None = None  # frame awaiting its update
         self._poses: dict[int, SlamState] = {}  # recorded state per recent frame
@@ -220,7 +221,11 @@ class SlamAgent(Agent):
         motion = self.config.slam.motion
         T_inc = None
         if motion in ("auto", "odometry"):
-            res = self.vo.step_clean(msg.rgb, msg.depth_m)  # the schema checked them
+            # frame periods since the last frame it tracked (> 1 when frames were skipped)
+            last = self._vo_frame
+            gap = msg.frame_index - last if last is not None and msg.frame_index > last else 1
+            self._vo_frame = msg.frame_index
+            res = self.vo.step_clean(msg.rgb, msg.depth_m, frames=min(gap, 10000))
             if res.ok and res.reference != "none":
                 T_inc = res.T_prev_curr
             else:

@@ -251,6 +251,34 @@ class LaunchConfig(Section):
         "declared their liveliness tokens (set up and warmed up), at most this long, then "
         "starts anyway with a warning; 0: no wait. Live devices never wait, s",
     )
+    sensor_flow_topic: str | None = Field(
+        "imaging/features",
+        description="Flow control of a replayed recording: the sensor publishes a frame only "
+        "while fewer than sensor_max_in_flight of its frames are still without a message on "
+        "this topic for them (a message carrying their frame_index or a later one). A frame "
+        "that comes due meanwhile is skipped without being decoded (--rate 1) or waits "
+        "(--rate max: every frame, as fast as the pipeline takes them). Off when no enabled "
+        "agent publishes the topic, for live devices, and with null",
+    )
+    sensor_max_in_flight: int = Field(
+        2,
+        ge=1,
+        le=64,
+        description="Frames published and not yet answered on sensor_flow_topic at most (2: one "
+        "being processed and the next one waiting, so the consumer never waits for a decode)",
+    )
+    sensor_flow_timeout_s: float = Field(
+        1.0,
+        gt=0,
+        le=600,
+        description="With no answer on sensor_flow_topic for this long, the sensor publishes "
+        "anyway (the consumer is restarting or gone) and counts it (flow_timeouts), s",
+    )
+
+    @field_validator("sensor_flow_topic")
+    @classmethod
+    def _flow_topic(cls, v: str | None) -> str | None:
+        return v if v is None else _check_topics([v], "sensor_flow_topic")[0]
 
     @field_validator("agents")
     @classmethod

@@ -9,7 +9,7 @@ x right, y down, z forward; poses are ``T_world_camera`` 4×4 (maps camera coord
 from __future__ import annotations
 
 import abc
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,6 +20,7 @@ from cans.config.validation import check_array
 
 __all__ = [
     "IMU_COLUMNS",
+    "FrameHandle",
     "Intrinsics",
     "RGBDFrame",
     "Source",
@@ -194,6 +195,43 @@ class RGBDFrame:
         return float(np.count_nonzero(self.depth_m) / self.depth_m.size)
 
 
+@dataclass(frozen=True)
+class FrameHandle:
+    """A recorded frame before its images are read: its time, its IMU samples and a way to read
+    it. A consumer that cannot keep up skips handles without paying for the decoding.
+
+    Attributes
+    ----------
+    index : int
+        Position in the recording (0-based, counting every frame of it); the ``index`` of the
+        frame :meth:`load` returns.
+    stamp_s : float
+        Frame time, seconds.
+    imu : numpy.ndarray
+        float64 (K, 7) IMU samples after the previous handle's time up to this one's
+        (:data:`IMU_COLUMNS`; K = 0 without an IMU): a consumer that skips the frame still
+        has them.
+    reader : callable
+        ``reader()`` reads the frame; use :meth:`load`.
+    """
+
+    index: int
+    stamp_s: float
+    imu: np.ndarray
+    reader: Callable[[], RGBDFrame] = field(repr=False)
+
+    def load(self) -> RGBDFrame:
+        """Read the frame (decode its images).
+
+        Raises
+        ------
+        DataError
+            The frame's files cannot be read (the source's ``skip_bad`` does not apply here:
+            the caller decides).
+        """
+        return self.reader()
+
+
 class Source(abc.ABC):
     """A stream of :class:`RGBDFrame` objects from a recording, a device or a generator.
 
@@ -214,6 +252,17 @@ class Source(abc.ABC):
     @abc.abstractmethod
     def __iter__(self) -> Iterator[RGBDFrame]:
         """Yield frames in time order."""
+
+    def handles(self) -> Iterator[FrameHandle]:
+        """Yield a :class:`FrameHandle` per frame, in time order, reading nothing until
+        :meth:`FrameHandle.load` is called.
+
+        Recordings with random access (TUM folders, the synthetic sequence) override this so
+        that a skipped handle costs no decoding; this default reads every frame as it is
+        yielded (a stream such as a live device or an ``.oni`` file cannot skip ahead).
+        """
+        for frame in self:
+            yield FrameHandle(frame.index, frame.stamp_s, frame.imu, lambda f=frame: f)
 
     def close(self) -> None:  # noqa: B027 - optional hook, most sources hold nothing open
         """Release what the source holds open."""

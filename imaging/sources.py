@@ -29,7 +29,7 @@ import numpy as np
 from cans.config import CansConfig
 from cans.config.errors import DataError, InputError
 from cans.config.validation import check_array
-from cans.imaging.frames import Intrinsics, RGBDFrame, Source
+from cans.imaging.frames import FrameHandle, Intrinsics, RGBDFrame, Source
 
 __all__ = [
     "SCHEMES",
@@ -137,6 +137,14 @@ class FrameLimit(Source):
             return
         for n, frame in enumerate(self._inner, start=1):
             yield frame
+            if n >= self.frames:
+                break
+
+    def handles(self) -> Iterator[FrameHandle]:
+        if self.frames <= 0:
+            return
+        for n, handle in enumerate(self._inner.handles(), start=1):
+            yield handle
             if n >= self.frames:
                 break
 

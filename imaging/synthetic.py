@@ -74,6 +74,7 @@ read before, and the same seed gives byte-identical frames in every run and proc
 from __future__ import annotations
 
 import colorsys
+import functools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -88,7 +89,7 @@ from cans.config.imaging import SyntheticConfig
 from cans.config.validation import check_array
 from cans.imaging import _fast_rng as _rng
 from cans.imaging import _synthetic_render as _k
-from cans.imaging.frames import Intrinsics, RGBDFrame, Source, check_pose
+from cans.imaging.frames import FrameHandle, Intrinsics, RGBDFrame, Source, check_pose
 
 __all__ = [
     "GRAVITY_M_S2",
@@ -1019,3 +1020,9 @@ class SyntheticSource(Source):
     def __iter__(self) -> Iterator[RGBDFrame]:
         for k in range(self.n_frames):
             yield self.frame(k)
+
+    def handles(self) -> Iterator[FrameHandle]:
+        """A :class:`~cans.imaging.frames.FrameHandle` per frame; ``load()`` renders it."""
+        for k in range(self.n_frames):
+            stamp = k / self.config.rate_hz
+            yield FrameHandle(k, stamp, self.imu_for_frame(k), functools.partial(self.frame, k))

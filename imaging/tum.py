@@ -21,6 +21,7 @@ timestamps and a ``truth_cam_poses.txt`` with one pose per line) is read as well
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import re
@@ -32,7 +33,7 @@ import numpy as np
 
 from cans.config import CansConfig
 from cans.config.errors import DataError, InputError
-from cans.imaging.frames import IMU_COLUMNS, Intrinsics, RGBDFrame, Source
+from cans.imaging.frames import IMU_COLUMNS, FrameHandle, Intrinsics, RGBDFrame, Source
 from cans.imaging.sources import intrinsics_from_json
 
 __all__ = [
@@ -486,6 +487,17 @@ class TumSource(Source):
             imu=imu,
             labels_gt=labels,
         )
+
+    def handles(self) -> Iterator[FrameHandle]:
+        """A :class:`~cans.imaging.frames.FrameHandle` per associated pair: the images are
+        read only by ``load()`` (``index`` counts every pair, readable or not)."""
+        prev = -math.inf
+        t = self._imu[:, 0]
+        for n in range(len(self._stamps)):
+            stamp = float(self._stamps[n])
+            imu = self._imu[(t > prev) & (t <= stamp)]
+            yield FrameHandle(n, stamp, imu, functools.partial(self._read_frame, n, n, prev))
+            prev = stamp
 
     def __iter__(self) -> Iterator[RGBDFrame]:
         prev = -math.inf

@@ -39,6 +39,7 @@ measurements, including a sequence where descriptor matching against a keyframe 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -86,6 +87,27 @@ class OdometryResult:
     matches: int
     reference: str
     landmarks: int = 0
+
+
+def _check_frames(frames: Any) -> int:
+    if (
+        isinstance(frames, bool)
+        or not isinstance(frames, (int, np.integer))
+        or not (1 <= frames <= 10000)
+    ):
+        raise InputError(f"frames: expected an integer 1..10000 (frame periods), got {frames!r}")
+    return int(frames)
+
+
+def _repeat_motion(T: np.ndarray, k: float) -> np.ndarray:
+    """(4, 4) the rigid motion ``T`` applied ``k`` times (k may be fractional): the rotation
+    vector and the translation scaled by ``k`` (a first-order screw; ``T`` itself for k = 1)."""
+    if k == 1:
+        return T
+    out = np.eye(4)
+    out[:3, :3] = cv2.Rodrigues(cv2.Rodrigues(np.ascontiguousarray(T[:3, :3]))[0] * k)[0]
+    out[:3, 3] = T[:3, 3] * k
+    return out
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
@@ -275,7 +297,8 @@ class VisualOdometry:
         self._T_world_kf = np.eye(4)
         self._velocity = np.eye(4)  # last T_prev_curr, for the constant-velocity prediction
         self._velocity_known = False  # no motion prior until a frame pair was tracked
-        self._steps: list[np.ndarray] = []  # recent world-frame displacements, metres
+        self._steps: list[np.ndarray] = []  # recent world-frame displacements, metres/period
+        self._prior_scale = 1.0  # of the prior's weights for the frame being tracked
         self._pyr: np.ndarray | None = None  # previous grey image
         self._xyz = np.zeros((0, 3))  # landmark positions, odometry world, metres
         self._wsum = np.zeros(0)  # accumulated inverse variances of the position estimates
@@ -391,8 +414,8 @@ class VisualOdometry:
                 _HUBER,
                 int(iters),
                 np.ascontiguousarray(T_world_pred, dtype=np.float64),
-                self._w_prior_r if self._velocity_known else 0.0,
-                self._w_prior_t if self._velocity_known else 0.0,
+                self._w_prior_r * self._prior_scale if self._velocity_known else 0.0,
+                self._w_prior_t * self._prior_scale if self._velocity_known else 0.0,
             )
         except (np.linalg.LinAlgError, ZeroDivisionError):
             return T_cw
@@ -412,7 +435,7 @@ class VisualOdometry:
         return OdometryResult(False, np.eye(4), np.eye(4), inl, n_match, "none", len(self._xyz))
 
     # -- public -----------------------------------------------------------------------------
-    def step(self, rgb: np.ndarray, depth_m: np.ndarray) -> OdometryResult:
+    def step(self, rgb: np.ndarray, depth_m: np.ndarray, frames: int = 1) -> OdometryResult:
         """Track one frame; return its motion relative to the previous frame.
 
         Parameters
@@ -421,6 +444,13 @@ class VisualOdometry:
             uint8 (H, W, 3), the frame's colour image.
         depth_m : numpy.ndarray
             float32 (H, W) depth in metres registered to ``rgb``, 0 or NaN = invalid.
+        frames : int
+            Frame periods since the previous frame given (1: consecutive frames; more when a
+            realtime consumer skipped frames). The constant-velocity prediction and the
+            prior's mean translation span this many periods, and the largest accepted motion
+            and the prior's standard deviations grow in proportion, so frames given at a
+            fraction of the camera's rate are not pulled toward a one-period motion (the
+            choice of σ ∝ frames over σ ∝ frames² is measured in ``docs/odometry.md``).
 
         Returns
         -------
@@ -437,9 +467,9 @@ class VisualOdometry:
         shape = (self.intrinsics.height, self.intrinsics.width)
         rgb = check_rgb_image(rgb, "rgb", shape)
         depth = check_depth_image(depth_m, "depth_m", shape)
-        return self._track(rgb, depth)
+        return self._track(rgb, depth, _check_frames(frames))
 
-    def step_clean(self, rgb: np.ndarray, depth_m: np.ndarray) -> OdometryResult:
+    def step_clean(self, rgb: np.ndarray, depth_m: np.ndarray, frames: int = 1) -> OdometryResult:
         """:meth:`step` for images that already meet its contract with clean depth.
 
         For a decoded ``RGBDFrameMsg``, whose schema checks exactly that: ``rgb`` uint8
@@ -461,9 +491,9 @@ class VisualOdometry:
                 f"step_clean: expected uint8 {(*shape, 3)} and float32 {shape} C-contiguous "
                 "images (use step for anything else)"
             )
-        return self._track(rgb, depth_m)
+        return self._track(rgb, depth_m, _check_frames(frames))
 
-    def _track(self, rgb: np.ndarray, depth: np.ndarray) -> OdometryResult:
+    def _track(self, rgb: np.ndarray, depth: np.ndarray, g: int = 1) -> OdometryResult:
         shape = (self.intrinsics.height, self.intrinsics.width)
         grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         pyr = grey
@@ -479,14 +509,14 @@ class VisualOdometry:
         if m < self.min_inliers or self._pyr is None:
             return self._fail(pyr, depth, grey, 0, 0)
         # constant-velocity prediction, landmarks projected as the flow's starting point
-        T_world_pred = T_world_prev @ self._velocity
+        T_world_pred = T_world_prev @ _repeat_motion(self._velocity, g)
         T_cw_pred = _inv(T_world_pred)
         # the prior: rotation by constant angular velocity, position moved by the (damped) mean
         # world-frame displacement of the last motion_prior_frames frames
         T_world_prior = T_world_pred.copy()
         if self._steps:
             mean_step = np.mean(self._steps[-self.motion_prior_frames :], axis=0)
-            T_world_prior[:3, 3] = T_world_prev[:3, 3] + self.motion_prior_damping * mean_step
+            T_world_prior[:3, 3] = T_world_prev[:3, 3] + (self.motion_prior_damping * g) * mean_step
         uv_pred, z_pred = self._project(T_cw_pred, self._xyz)
         h, w = shape
         usable = (
@@ -518,6 +548,7 @@ class VisualOdometry:
         uv = nxt[idx]
         zm = self._depth_at(depth, uv, check_edges=False)
         # Robust refinement from the prediction; RANSAC only when that leaves too many outliers
+        self._prior_scale = 1.0 / g  # the prior's weights (1 / σ) over g periods: σ grows as g
         T_cw = self._refine(T_cw_pred, X, uv, zm, T_world_prior)
         proj, zc = self._project(T_cw, X)
         err = np.linalg.norm(proj - uv, axis=1)
@@ -552,8 +583,8 @@ class VisualOdometry:
         T_prev_curr = _inv(T_world_prev) @ T_world
         if (
             not np.all(np.isfinite(T_world))
-            or _angle_rad(T_prev_curr[:3, :3]) > self.max_rotation
-            or np.linalg.norm(T_prev_curr[:3, 3]) > self.max_translation
+            or _angle_rad(T_prev_curr[:3, :3]) > self.max_rotation * g
+            or np.linalg.norm(T_prev_curr[:3, 3]) > self.max_translation * g
         ):
             return self._fail(pyr, depth, grey, n_match, len(inl))
         # keep the inlier landmarks, fuse their depth measurements
@@ -578,9 +609,10 @@ class VisualOdometry:
             self._detect(grey, depth, T_world, self.n_features - len(self._xyz))
             self._T_world_kf = T_world.copy()
         self._pyr = pyr
-        self._velocity = T_prev_curr
+        self._velocity = _repeat_motion(T_prev_curr, 1.0 / g)  # per frame period
         self._velocity_known = True
-        self._steps.append(T_world[:3, 3] - T_world_prev[:3, 3])
+        step = T_world[:3, 3] - T_world_prev[:3, 3]
+        self._steps.append(step if g == 1 else step / g)
         del self._steps[: -self.motion_prior_frames]
         self.T_world_curr = T_world
         T_kf_curr = _inv(self._T_world_kf) @ T_world

@@ -109,6 +109,12 @@ def run_odometry(
     max_frames : int, optional
         Stop after this many frames.
 
+    Notes
+    -----
+    Each step is told the frame periods since the previous frame, from the frames' ``index``
+    (as the SLAM agent does): a list such as ``frames[::3]`` is tracked as a camera seen every
+    third frame.
+
     Returns
     -------
     OdometryRun
@@ -128,13 +134,16 @@ def run_odometry(
     gt_poses: list[np.ndarray] = []
     times: list[float] = []
     results: list[OdometryResult] = []
+    prev_index: int | None = None
     for frame in frames:
         if not isinstance(frame, RGBDFrame):
             raise InputError(f"frames: expected RGBDFrame items, got {type(frame).__name__}")
         if vo is None:
             vo = odometry(frame) if callable(odometry) else VisualOdometry(frame.intrinsics)
+        gap = frame.index - prev_index if prev_index is not None else 1
+        prev_index = frame.index
         t0 = time.perf_counter()
-        res = vo.step(frame.rgb, frame.depth_m)
+        res = vo.step(frame.rgb, frame.depth_m, frames=gap if 1 <= gap <= 10000 else 1)
         times.append((time.perf_counter() - t0) * 1e3)
         results.append(res)
         stamps.append(frame.stamp_s)

@@ -160,10 +160,13 @@ def test_an_idle_event_driven_agent_stops_on_sigterm_without_waiting_out_its_idl
     # it sleeps on its wake event for up to idle_s = health period = 10 s: the stop wakes it
     proc = spawn(tmp_path, watcher, "echo", "Echo", idle_s=10.0, health_period_s=10.0)
     watcher.wait_alive("echo")
-    t0 = time.monotonic()
+    t0 = time.time()
     rc, out = finish(proc)
     assert rc == 0, out
-    assert time.monotonic() - t0 < 5.0  # it used to take the rest of the 10 s wait
+    # the agent's finish() (logged with the wall clock) came promptly after the signal; it
+    # used to come at the end of the 10 s wait
+    (t_finish,) = [t for a, e, t, _ in read_events(tmp_path) if a == "echo" and e == "finish"]
+    assert t_finish - t0 < 5.0
 
 
 def test_a_runner_stops_when_its_recorded_parent_is_gone():

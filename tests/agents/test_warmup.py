@@ -35,6 +35,7 @@ from cans.agents.match import MatchAgent
 from cans.agents.sensor import SensorAgent, downstream_agents
 from cans.agents.slam_agent import SlamAgent
 from cans.config import CansConfig, load_config
+from cans.imaging.frames import Source
 from cans.kvdb.store import Store
 
 # -- in one process ----------------------------------------------------------------------------
@@ -87,7 +88,7 @@ def test_downstream_agents_follow_the_topics_of_the_manifest():
     assert downstream_agents(launch, "sensor", ["planning/trajectory"]) == []
 
 
-class _Frames:
+class _Frames(Source):
     def __init__(self, n: int) -> None:
         self.frames = [warm_up_frame(index=i, stamp_s=i / 30.0) for i in range(n)]
 
@@ -99,7 +100,8 @@ class _Frames:
 
 
 def _sensor(overrides=(), *, runtime="realtime", source=None, n=3, tokens=()):
-    cfg = load_config(None, list(overrides))
+    # the flow control (test_sensor_flow.py) off: these frames are never answered
+    cfg = load_config(None, ["launch.sensor_flow_topic=null", *overrides])
     bus = InProcessBus(cfg.bus)
     frames: list[int] = []
     bus.subscribe(Topic.RGBD, lambda _k, m: frames.append(m.frame_index))

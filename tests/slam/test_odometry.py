@@ -223,3 +223,27 @@ def test_depth_lookup_equals_the_array_formula():
             want[i] = z
         np.testing.assert_array_equal(got, want)
         assert np.isfinite(got).sum() > (20 if check_edges else 200)
+
+
+def test_frame_gaps_scale_the_prediction_and_the_prior():
+    # frames given at a third of the camera's rate (every third frame of the loop, as a busy
+    # realtime consumer gets them): told the gap, the odometry keeps to the ground truth;
+    # untold, its constant-velocity prior expects a one-period motion and drifts
+    import dataclasses
+
+    frames = list(SyntheticSource(0, width=320, height=240, frames=61))[::3]
+    told = run_odometry(frames)  # the indices 0, 3, 6, ... tell the gaps
+    untold = run_odometry([dataclasses.replace(f, index=i) for i, f in enumerate(frames)])
+    assert told.ok_fraction == 1.0
+    # measured: 3.9 cm told (every frame of the same stretch: 3.2 cm; a still camera: 60 cm),
+    # 11.9 cm untold
+    assert told.evaluation.ate_rmse_m < 0.05
+    assert untold.evaluation.ate_rmse_m > 2.5 * told.evaluation.ate_rmse_m
+    # one period is the default: frames=1 changes nothing, bit for bit
+    a, b = VisualOdometry(frames[0].intrinsics), VisualOdometry(frames[0].intrinsics)
+    for f in frames[:4]:
+        ra, rb = a.step(f.rgb, f.depth_m), b.step(f.rgb, f.depth_m, frames=1)
+        assert np.array_equal(ra.T_prev_curr, rb.T_prev_curr)
+    for bad in (0, -1, 1.5, True, "2", 10**6):
+        with pytest.raises(InputError, match="frames"):
+            a.step(frames[5].rgb, frames[5].depth_m, frames=bad)
