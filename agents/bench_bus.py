@@ -388,10 +388,15 @@ _ROLES = {
 class _Peer:
     """A peer process; ``start`` waits for its "ready" line."""
 
-    def __init__(self, role: str, *args: Any) -> None:
+    def __init__(self, role: str, *args: Any, session: bool = False) -> None:
         cmd = [sys.executable, "-m", "cans.agents.bench_bus", role, *map(str, args)]
         self.proc = subprocess.Popen(
-            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1
+            cmd,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            bufsize=1,
+            start_new_session=session,  # a session (and scheduling autogroup) of its own
         )
         line = self.proc.stdout.readline().strip()
         if line != "ready":

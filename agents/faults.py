@@ -3,7 +3,8 @@
 ``python -m cans.agents.faults --source synthetic --frames 150 --victims imaging,dbutil
 --out DIR [--flood-qps 2000] [--json]`` runs, per victim, a whole realtime run (``cans launch``
 as a subprocess, the default manifest unless ``--config`` says otherwise) and, when the sensor
-has published ``--kill-at`` frames, SIGKILLs the victim and measures:
+has read ``--kill-at`` frames of the recording (published or skipped by its flow control),
+SIGKILLs the victim and measures:
 
 - ``restart_s``: from the kill to the victim's new liveliness token;
 - committed features lost (``committed_lost``; a feature dbutil merged into another, as logged
@@ -51,6 +52,22 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def _renice(pid: int, nice: int) -> None:
+    """Set the niceness of every thread of process ``pid`` (Linux: per thread) and of its
+    session's autogroup (see :func:`cans.agents.process.set_niceness`); the load process is
+    started in a session of its own for that."""
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+        except (ProcessLookupError, PermissionError):
+            pass
+    try:
+        with open(f"/proc/{pid}/autogroup", "w") as f:
+            f.write(str(nice))
+    except OSError:
+        pass
 
 
 def _all_ids(path: Path) -> set[int]:
@@ -185,6 +202,7 @@ def fault_run(
     victim: str | None = None,
     kill_at: int = 60,
     flood_qps: float | None = None,
+    flood_nice: int = 0,
     garbage: bool = False,
     rate: str = "1",
     config_file: str | None = None,
@@ -220,18 +238,28 @@ def fault_run(
         if flood_qps:
             from cans.agents.bench_bus import _Peer
 
-            loader = _Peer("zenoh-load", sup_ep, flood_qps, timeout_s)
+            loader = _Peer("zenoh-load", sup_ep, flood_qps, timeout_s, session=True)
+            if flood_nice:
+                _renice(loader.proc.pid, flood_nice)
             loader.go()
         if garbage:
             report["garbage_sent"] = _inject_garbage(watch, until=proc)
         if victim is not None:
 
             def sensor_frames() -> int:
+                """The sensor's position in the recording: frames published and frames its
+                flow control skipped (docs/realtime.md)."""
                 h = watch.health.get("sensor")
-                return 0 if h is None else int(h.counters.get("frames", 0))
+                if h is None:
+                    return 0
+                c = h.counters
+                return sum(int(c.get(k, 0)) for k in ("frames", "skipped_busy", "skipped_late"))
 
-            if not watch.wait(lambda: sensor_frames() >= kill_at, timeout_s):
-                raise TimeoutError(f"the sensor never reached frame {kill_at}")
+            reached = watch.wait(
+                lambda: sensor_frames() >= kill_at or proc.poll() is not None, timeout_s
+            )
+            if not reached or sensor_frames() < kill_at:
+                raise TimeoutError(f"the sensor never reached frame {kill_at} of the recording")
             sup = watch.health.get("supervisor")
             pid = int(sup.counters[f"{victim}.pid"])
             confirmed, tentative = _confirmed_ids(out / "map.sqlite")
@@ -312,9 +340,23 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m cans.agents.faults", description=__doc__)
     p.add_argument("--source", default="synthetic")
     p.add_argument("--frames", type=int, default=150)
-    p.add_argument("--kill-at", type=int, default=60, help="sensor frame count at the kill")
+    p.add_argument(
+        "--kill-at",
+        type=int,
+        default=60,
+        help="the sensor's position in the recording at the kill, frames",
+    )
     p.add_argument("--victims", default=",".join(AGENTS), help="comma-separated agents")
     p.add_argument("--flood-qps", type=float, help="also compare a run under this query load")
+    p.add_argument(
+        "--flood-nice",
+        type=int,
+        default=0,
+        choices=range(20),
+        metavar="0..19",
+        help="niceness of the load process (a client on another host costs this one nothing; "
+        "19 leaves the cores to the run, 0: the load competes with it)",
+    )
     p.add_argument(
         "--garbage", action="store_true", help="also a run with garbage injected on every topic"
     )
@@ -348,9 +390,11 @@ def main(argv: list[str] | None = None) -> int:
         for name, q in (("baseline", None), ("flood", args.flood_qps)):
             r = fault_run(
                 out / name, source=args.source, frames=args.frames, flood_qps=q,
-                rate=args.rate, config_file=args.config, overrides=tuple(args.overrides),
+                flood_nice=args.flood_nice, rate=args.rate, config_file=args.config,
+                overrides=tuple(args.overrides),
             )  # fmt: skip
             r["flood_qps"] = q
+            r["flood_nice"] = args.flood_nice if q else None
             results.append(r)
             if not args.json:
                 print(json.dumps(r), flush=True)

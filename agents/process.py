@@ -471,6 +471,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         config = load_config(args.config_file, args.overrides)
+        spec = config.launch.agents.get(args.agent)
+        if spec is not None and spec.nice:
+            set_niceness(spec.nice)  # before the Zenoh session starts its threads
         return run_agent(
             config,
             args.agent,
@@ -489,6 +492,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CansError as exc:
         print(f"agent {args.agent}: error: {exc}", file=sys.stderr)
         return 2
+
+
+def set_niceness(nice: int) -> None:
+    """Make this process (and the threads it starts afterwards) ``nice`` (0..19).
+
+    With the kernel's autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled``),
+    the CPU is shared between sessions first, and every agent runs in a session of its own:
+    a process's niceness then only ranks the threads of its own session. So the session's
+    autogroup gets the niceness too (``/proc/self/autogroup``), which is what ranks the agent
+    against the others; without autogroup that file is absent and ``os.nice`` is what counts.
+    """
+    os.nice(int(nice))
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(int(nice)))
+    except OSError:  # no autogroup in this kernel, or not permitted: os.nice is what counts
+        pass
 
 
 def run_agent(

@@ -72,7 +72,8 @@ def load_sqlite_store(path: str | os.PathLike[str], config: Any = None) -> Any:
     Raises
     ------
     StoreError
-        The file is missing, corrupt, or not a CANS store.
+        The file is missing, empty or still without its tables (a writer creating it), corrupt,
+        or not a CANS store.
     """
     from cans.config.kvdb import KvdbConfig
     from cans.kvdb.errors import StoreError
@@ -83,7 +84,10 @@ def load_sqlite_store(path: str | os.PathLike[str], config: Any = None) -> Any:
     if not p.is_file():
         raise StoreError(f"{p}: no map file")
     cfg = config or KvdbConfig()
-    backend = SqliteBackend.open(p, None, cfg)
+    try:
+        backend = SqliteBackend.open(p, None, cfg)
+    except InputError:  # empty, or no tables yet: the writer is creating it right now
+        raise StoreError(f"{p}: holds no map yet (being created?)") from None
     try:
         arrays = backend.load()
         metrics = backend.metrics

@@ -130,6 +130,13 @@ class AgentSpec(Section):
         description="Keep a warm spare process (imports done, session open) to restart from, "
         "so a restart skips the interpreter start and the imports",
     )
+    nice: int = Field(
+        0,
+        ge=0,
+        le=19,
+        description="Niceness of the agent's process (set before its session opens, so every "
+        "thread has it): 0 = normal; higher gives the CPU to the others when cores are short",
+    )
     max_queries_per_s: float = Field(
         500.0,
         gt=0,
@@ -214,7 +221,8 @@ def default_agents() -> dict[str, AgentSpec]:
             rate_hz=2.0,
             store="read",
         ),
-        "query": _spec(queryables=["kvdb/query"], idle_s=1.0, store="read"),
+        # answering clients must not take the cores from the pipeline (a query flood)
+        "query": _spec(queryables=["kvdb/query"], idle_s=1.0, store="read", nice=10),
     }
 
 

@@ -199,3 +199,35 @@ def test_a_runner_stops_when_its_recorded_parent_is_gone():
     bus.close()
     assert not done.is_alive() and runner.state == "stopped"
     assert steps == ["finish"]
+
+
+def test_set_niceness_ranks_the_process_and_its_session_autogroup():
+    # every agent runs in a session of its own; with autogroup scheduling only the session's
+    # niceness ranks it against the other agents, so both are set
+    code = (
+        "import os, pathlib; from cans.agents.process import set_niceness; set_niceness(7); "
+        "p = pathlib.Path('/proc/self/autogroup'); "
+        "print(os.getpriority(os.PRIO_PROCESS, 0), p.read_text().split()[-1] if p.exists() else 7)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env=env(),
+        cwd=ROOT,
+        start_new_session=True,
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    base = os.getpriority(os.PRIO_PROCESS, 0)  # os.nice adds to what the process inherited
+    assert out.stdout.split() == [str(min(19, base + 7)), "7"]
+
+
+def test_the_query_agent_yields_the_cpu_by_default():
+    from cans.config import CansConfig, ConfigError, load_config
+
+    agents = CansConfig().launch.agents
+    assert agents["query"].nice == 10
+    assert all(a.nice == 0 for n, a in agents.items() if n != "query")
+    with pytest.raises(ConfigError, match="nice"):
+        load_config(None, ["launch.agents.query.nice=20"])

@@ -135,6 +135,27 @@ def test_store_source_reads_sqlite_and_follows_commits(tmp_path):
     assert len(load_sqlite_store(path)) == 15
 
 
+def test_a_map_file_being_created_is_no_map_yet_not_an_error(tmp_path):
+    # dbutil creates map.sqlite: for an instant it is empty, then it has no tables yet; a
+    # reader (query, planner, match) polling it then used to raise InputError and exit 2
+    import sqlite3
+
+    from cans.kvdb.errors import StoreError
+
+    path = tmp_path / "map.sqlite"
+    path.touch()
+    src = StoreSource("r1", path, KvdbConfig(), refresh_s=0.0)
+    assert src.store() is None and src.kind == "none"
+    with pytest.raises(StoreError, match="no map yet"):
+        load_sqlite_store(path)
+    sqlite3.connect(path).execute("PRAGMA journal_mode=WAL").fetchall()  # a file, no tables
+    assert src.store() is None
+    with Store.open(path, METRICS) as s:  # the writer finishes creating it
+        s.add(np.zeros((2, len(METRICS))), None, "ellipsoid")
+        s.commit()
+        assert len(src.store()) == 2
+
+
 def test_store_source_prefers_shared_memory_and_reattaches_after_a_restart():
     from cans.kvdb.shm import SharedStoreWriter, list_segments
 
