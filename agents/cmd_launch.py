@@ -16,7 +16,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Start every enabled agent of the launch manifest ([launch] in the "
         "configuration) as its own process, watch them through Zenoh liveliness, restart them "
         "per policy and stop them in order on SIGINT/SIGTERM or at the end of a recorded "
-        "source. With --check, only validate the manifest: exit 0 when valid, 2 otherwise.",
+        "source. An existing run folder is refused unless --resume or --force. With "
+        "--check, only validate the manifest: exit 0 when valid, 2 otherwise.",
     )
     p.add_argument("--check", action="store_true", help="validate the manifest and exit")
     p.add_argument("--source", metavar="SRC", help="the sensor's source (tum:PATH, synthetic...)")
@@ -26,6 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--run-id", help="run id (letters, digits, '-'; default: time and random)")
     p.add_argument("--frames", type=int, metavar="N", help="the sensor reads at most N frames")
+    p.add_argument("--resume", action="store_true", help="continue from the map in DIR")
+    p.add_argument("--force", action="store_true", help="replace the outputs in DIR")
     add_config_options(p)
     p.set_defaults(func=main)
 
@@ -49,9 +52,13 @@ def main(args: argparse.Namespace) -> int:
         return 2
     from pathlib import Path
 
+    from cans.agents.lockstep import prepare_run_dir
     from cans.agents.supervisor import new_run_id, run_realtime
 
     run_id = args.run_id or new_run_id()
     out = Path(args.out) if args.out else Path("runs") / run_id
+    # as cans run: an existing folder is refused unless --resume or --force (its
+    # trajectory.tum would otherwise be appended to)
+    prepare_run_dir(out, resume=args.resume, force=args.force)
     print(f"cans launch: run {run_id} in {out}; Zenoh on {config.launch.zenoh.listen}", flush=True)
     return run_realtime(config, args.source, out, args.rate, run_id=run_id, frames=args.frames)

@@ -115,6 +115,19 @@ def test_launch_check_exit_codes(tmp_path, capsys):
     assert "unknown agent 'ghost'" in capsys.readouterr().out
 
 
+def test_launch_refuses_a_run_folder_that_holds_files(tmp_path, capsys):
+    # as cans run: its trajectory.tum would otherwise be appended to
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "trajectory.tum").write_text("0 0 0 0 0 0 0 1\n")
+    assert cli_main(["launch", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "already holds files" in err and "--resume" in err and "--force" in err
+    assert cli_main(["launch", "--out", str(out), "--resume"]) == 2  # no map to resume from
+    assert "map.sqlite" in capsys.readouterr().err
+    assert (out / "trajectory.tum").read_text() == "0 0 0 0 0 0 0 1\n"  # nothing touched
+
+
 def test_launch_config_round_trips_through_toml(tmp_path):
     from cans.config import config_to_toml
 
