@@ -625,11 +625,15 @@ class Supervisor:
         n_features = _write_map_json(self.out_dir, self.config)
         stage_medians = _merge_timing(self.out_dir)
         dropped = {}
+        skipped: dict[str, int] = {}
         for n, a in self.agents.items():
             counters = a.health.get("counters", {})
             dropped[n] = {
                 k: v for k, v in counters.items() if k.endswith(".dropped") or k == "bus_dropped"
             }
+            for k in ("skipped_busy", "skipped_late"):  # a replaying sensor's flow control
+                if k in counters:
+                    skipped[k] = skipped.get(k, 0) + int(counters[k])
         summary = {
             "mode": "realtime",
             "run_id": self.run_id,
@@ -645,6 +649,7 @@ class Supervisor:
             "features": n_features,
             "stage_ms_median": stage_medians,
             "dropped_messages": dropped,
+            "frames_skipped_by_sensor": skipped,
             "supervisor_bus_dropped": self.bus.drop_summary() if self.bus is not None else {},
             "agents": {
                 n: {**a.as_json(), "restart_delays_s": a.delays, "health": a.health}

@@ -188,6 +188,23 @@ class MapWriter(_Logged):
         return True
 
 
+class SkippingSensor(_Logged):
+    """Counts 7 frames skipped by a flow control (as the sensor's ``skipped_busy``) and 2 as
+    ``skipped_late``, then finishes."""
+
+    name = "sensor"
+
+    def __init__(self, bus, context) -> None:
+        super().__init__(bus, context)
+        self.finished = False
+
+    def step(self, now_s: float) -> bool:
+        self.counters["skipped_busy"] = 7
+        self.counters["skipped_late"] = 2
+        self.finished = True
+        return True
+
+
 class Zombie(_Logged):
     """On its first step it closes its session (its token vanishes) and hangs: a process that
     is alive but cut off, which only the liveliness timeout can detect."""

@@ -173,6 +173,16 @@ def test_the_summary_counts_frames_through_imaging(tmp_path, endpoint):
     assert 0 < summary["imaging_fps_while_running"] <= 60  # paced at 50 Hz
 
 
+def test_the_summary_reports_the_frames_the_sensor_skipped(tmp_path, endpoint):
+    agents = {"sensor": dummy("SkippingSensor")}
+    proc, out = _run(tmp_path, endpoint, agents, stop_order=["sensor"], finish_agent="sensor")
+    assert proc.wait(60) == 0, launch_log(out)
+    import json
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames_skipped_by_sensor"] == {"skipped_busy": 7, "skipped_late": 2}
+
+
 def _wait_pid_exit(pid: int, timeout: float) -> bool:
     """Wait for a process that is not our child to exit (pidfd: an event, not a poll)."""
     import select
