@@ -106,6 +106,7 @@ class FlowGate:
         self._pending: deque[int] = deque()
         self._progress = time.monotonic()
         self._producers: set[str] = set()
+        self._seen: set[str] = set()  # producers that had a token at some point
         #: Frames answered, and times the gate opened on its timeout.
         self.answered = 0
         self.timeouts = 0
@@ -143,13 +144,19 @@ class FlowGate:
             self._cond.notify_all()
 
     def on_token(self, _robot: str, agent: str, alive: bool) -> None:
-        """Liveliness callback for the producers' tokens: a new token resets the frames in
-        flight (a restarted consumer lost them); with no producer alive the gate is open."""
+        """Liveliness callback for the producers' tokens. A token that reappears after it was
+        lost resets the frames in flight (the restarted consumer lost them); the first sighting
+        and repeated reports of a live token change nothing. With no producer alive the gate
+        is open."""
         with self._cond:
             if alive:
+                if agent in self._producers:
+                    return
+                if agent in self._seen:
+                    self._pending.clear()
+                    self._progress = time.monotonic()
+                self._seen.add(agent)
                 self._producers.add(agent)
-                self._pending.clear()
-                self._progress = time.monotonic()
             else:
                 self._producers.discard(agent)
             self._cond.notify_all()
@@ -212,6 +219,7 @@ class SensorAgent(Agent):
         #: The flow control of a realtime replay (None: every frame is published).
         self.flow: FlowGate | None = None
         self._flow_subs: list[Any] = []
+        self._flow_producers: list[str] = []
         self._held: FrameHandle | None = None  # a due frame waiting for credit
         self._ahead: FrameHandle | None = None  # the next handle, read ahead (not due yet)
 
@@ -243,6 +251,7 @@ class SensorAgent(Agent):
         )
         if not producers:
             return
+        self._flow_producers = producers
         gate = FlowGate(launch.sensor_max_in_flight, launch.sensor_flow_timeout_s)
         self._flow_subs.append(self.bus.subscribe(topic, gate.on_answer))
         for agent in producers:
@@ -308,6 +317,12 @@ class SensorAgent(Agent):
             )
         else:
             _log.info("sensor: consumers ready after %.2f s", self.waited_s)
+        if self.flow is not None:  # its own token subscription may report them later
+            with self._ready_lock:
+                alive = set(self._alive)
+            for agent in self._flow_producers:
+                if agent in alive:
+                    self.flow.on_token("", agent, True)
         self._stop_waiting()
         return True
 

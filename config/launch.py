@@ -221,8 +221,7 @@ def default_agents() -> dict[str, AgentSpec]:
             rate_hz=2.0,
             store="read",
         ),
-        # answering clients must not take the cores from the pipeline (a query flood)
-        "query": _spec(queryables=["kvdb/query"], idle_s=1.0, store="read", nice=10),
+        "query": _spec(queryables=["kvdb/query"], idle_s=1.0, store="read"),
     }
 
 

@@ -223,11 +223,11 @@ def test_set_niceness_ranks_the_process_and_its_session_autogroup():
     assert out.stdout.split() == [str(min(19, base + 7)), "7"]
 
 
-def test_the_query_agent_yields_the_cpu_by_default():
+def test_niceness_is_validated_and_off_by_default():
     from cans.config import CansConfig, ConfigError, load_config
 
-    agents = CansConfig().launch.agents
-    assert agents["query"].nice == 10
-    assert all(a.nice == 0 for n, a in agents.items() if n != "query")
+    # measured: nice 10 on the query agent cost the replay 10 % of its rate (docs/realtime.md)
+    assert all(a.nice == 0 for a in CansConfig().launch.agents.values())
+    assert load_config(None, ["launch.agents.query.nice=10"]).launch.agents["query"].nice == 10
     with pytest.raises(ConfigError, match="nice"):
         load_config(None, ["launch.agents.query.nice=20"])

@@ -71,10 +71,23 @@ def test_the_gate_opens_on_its_timeout_and_when_the_producer_goes():
     assert 0.09 <= time.monotonic() - t0 < 2.0
     assert g.timeouts == 1 and g.in_flight == 0
     g.sent(1)
+    g.on_token("r0", "imaging", True)  # a repeated report of the live token changes nothing
+    assert g.in_flight == 1
     g.on_token("r0", "imaging", False)  # the consumer died: no waiting for it
     assert g.wait(time.monotonic()) and g.in_flight == 1
     g.on_token("r0", "imaging", True)  # its restart lost what was in flight
     assert g.in_flight == 0
+
+
+def test_a_late_first_report_of_the_producer_does_not_forget_the_frames_in_flight():
+    # the sensor learns the producer is alive from its wait for warm consumers and publishes;
+    # the gate's own token subscription may report the same token afterwards
+    g = FlowGate(2, timeout_s=5.0)
+    g.on_token("", "imaging", True)
+    g.sent(0)
+    g.sent(1)
+    g.on_token("r0", "imaging", True)
+    assert g.in_flight == 2 and not g.wait(time.monotonic())
 
 
 @pytest.mark.parametrize("args", [(0, 1.0), (2, 0.0), (2, -1.0), (1.5, 1.0)])
