@@ -238,7 +238,7 @@ def test_cans_query_end_to_end_over_shared_memory(tmp_path, capsys):
             "agent_class": "realtime_dummies:MapWriter",
             "store": "write",
             "trigger": "rate",
-            "rate_hz": 25.0,  # 50 features in 2 s
+            "rate_hz": 10.0,  # 50 features in 5 s, longer than the query agent's start
             "health_period_s": 0.1,
         },
         # its runner steps it once at start, then every 10 s: the answers must follow the

@@ -204,7 +204,9 @@ def test_at_rate_1_a_slow_consumer_gets_the_newest_frames_and_skipped_ones_are_n
     published = s.counters["frames"]
     skipped = s.counters["skipped_busy"] + s.counters["skipped_late"]
     assert published + skipped == 60
-    assert 5 <= published <= 40 and skipped >= 20
+    # two go out on the initial credit; then at most one per 20 ms answer over the 0.3 s
+    # recording (and the last frame's wait): about 15 published here
+    assert 2 <= published <= 30 and skipped >= 30
     assert rec.loads == published  # a skipped frame costs no decoding
     assert consumer.seen == sorted(consumer.seen) and len(consumer.seen) == published
     assert max(consumer.in_flight_at_arrival) <= 2
