@@ -308,6 +308,28 @@ def _median(a, n):
     return (lo + hi) / 2
 
 
+@njit(inline="always", **_JIT)
+def _add_to_region(sums, counts, vsum, r, w, x, y, z):
+    """Region ``r`` of a point (x, y, z) with weight ``w`` (its squared distance): the sum of
+    weights, the count and the vector sum."""
+    sums[r] += w
+    counts[r] += 1
+    vsum[r, 0] += x
+    vsum[r, 1] += y
+    vsum[r, 2] += z
+
+
+@njit(inline="always", **_JIT)
+def _largest_region(sums, counts):
+    """The region with the largest sum of weights among the non-empty ones (the first of
+    equals), -1 when all are empty."""
+    best = -1
+    for r in range(sums.shape[0]):
+        if counts[r] > 0 and (best < 0 or sums[r] > sums[best]):
+            best = r
+    return best
+
+
 @njit(**_JIT)
 def _octant(x, y, z):
     return (1 if x >= 0 else 0) + (2 if y >= 0 else 0) + (4 if z >= 0 else 0)
@@ -380,20 +402,9 @@ def _fit_one(pts, m_all, fraction, R2, buf, d2, d, code, qcode):
         b = 8 + _octant(rx, ry, rz)
         code[i, 0] = a
         code[i, 1] = b
-        sums[a] += r2
-        counts[a] += 1
-        vsum[a, 0] += x
-        vsum[a, 1] += y
-        vsum[a, 2] += z
-        sums[b] += r2
-        counts[b] += 1
-        vsum[b, 0] += x
-        vsum[b, 1] += y
-        vsum[b, 2] += z
-    best = -1
-    for r in range(16):
-        if counts[r] > 0 and (best < 0 or sums[r] > sums[best]):
-            best = r
+        _add_to_region(sums, counts, vsum, a, r2, x, y, z)
+        _add_to_region(sums, counts, vsum, b, r2, x, y, z)
+    best = _largest_region(sums, counts)
     frame = np.eye(3)
     rms = np.zeros(3)
     e10 = vsum[best, 0] / counts[best]
@@ -435,20 +446,9 @@ def _fit_one(pts, m_all, fraction, R2, buf, d2, d, code, qcode):
         qcode[i, 0] = a
         qcode[i, 1] = b
         p2 = pu * pu + pw * pw
-        s2[a] += p2
-        c2[a] += 1
-        v2[a, 0] += x
-        v2[a, 1] += y
-        v2[a, 2] += z
-        s2[b] += p2
-        c2[b] += 1
-        v2[b, 0] += x
-        v2[b, 1] += y
-        v2[b, 2] += z
-    best2 = -1
-    for r in range(8):
-        if c2[r] > 0 and (best2 < 0 or s2[r] > s2[best2]):
-            best2 = r
+        _add_to_region(s2, c2, v2, a, p2, x, y, z)
+        _add_to_region(s2, c2, v2, b, p2, x, y, z)
+    best2 = _largest_region(s2, c2)
     g0 = v2[best2, 0] / c2[best2]
     g1 = v2[best2, 1] / c2[best2]
     g2 = v2[best2, 2] / c2[best2]

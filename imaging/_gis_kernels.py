@@ -356,6 +356,13 @@ def _tri(ux, uy, uz, vx, vy, vz):
     return math.sqrt(nx * nx + ny * ny + nz * nz), abs(nz)
 
 
+@njit(**_INLINE)
+def _add_tri(a3, a2, ux, uy, uz, vx, vy, vz):
+    """``(a3, a2)`` plus :func:`_tri` of u and v."""
+    t3, t2 = _tri(ux, uy, uz, vx, vy, vz)
+    return a3 + t3, a2 + t2
+
+
 @njit(**_JIT)
 def roughness(x, y, h, sok, k, out, vok):
     """Jenness (2004) surface-area ratio of the 8 triangles around each pixel.
@@ -383,27 +390,13 @@ def roughness(x, y, h, sok, k, out, vok):
             wx, wy, wz = xb[jm] - cx, yb[jm] - cy, hb[jm] - cz
             nwx, nwy, nwz = xa[jm] - cx, ya[jm] - cy, ha[jm] - cz
             a3, a2 = _tri(nx_, ny_, nz_, nex, ney, nez)
-            t3, t2 = _tri(nex, ney, nez, ex, ey, ez)
-            a3 += t3
-            a2 += t2
-            t3, t2 = _tri(ex, ey, ez, sex, sey, sez)
-            a3 += t3
-            a2 += t2
-            t3, t2 = _tri(sex, sey, sez, sx, sy, sz)
-            a3 += t3
-            a2 += t2
-            t3, t2 = _tri(sx, sy, sz, swx, swy, swz)
-            a3 += t3
-            a2 += t2
-            t3, t2 = _tri(swx, swy, swz, wx, wy, wz)
-            a3 += t3
-            a2 += t2
-            t3, t2 = _tri(wx, wy, wz, nwx, nwy, nwz)
-            a3 += t3
-            a2 += t2
-            t3, t2 = _tri(nwx, nwy, nwz, nx_, ny_, nz_)
-            a3 += t3
-            a2 += t2
+            a3, a2 = _add_tri(a3, a2, nex, ney, nez, ex, ey, ez)
+            a3, a2 = _add_tri(a3, a2, ex, ey, ez, sex, sey, sez)
+            a3, a2 = _add_tri(a3, a2, sex, sey, sez, sx, sy, sz)
+            a3, a2 = _add_tri(a3, a2, sx, sy, sz, swx, swy, swz)
+            a3, a2 = _add_tri(a3, a2, swx, swy, swz, wx, wy, wz)
+            a3, a2 = _add_tri(a3, a2, wx, wy, wz, nwx, nwy, nwz)
+            a3, a2 = _add_tri(a3, a2, nwx, nwy, nwz, nx_, ny_, nz_)
             good = sok_[j] & (a2 > 0.0)
             v = a3 / a2 if good else np.float32(0.0)
             good = good & math.isfinite(v)
