@@ -54,22 +54,6 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _renice(pid: int, nice: int) -> None:
-    """Set the niceness of every thread of process ``pid`` (Linux: per thread) and of its
-    session's autogroup (see :func:`cans.agents.process.set_niceness`); the load process is
-    started in a session of its own for that."""
-    for tid in os.listdir(f"/proc/{pid}/task"):
-        try:
-            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
-        except (ProcessLookupError, PermissionError):
-            pass
-    try:
-        with open(f"/proc/{pid}/autogroup", "w") as f:
-            f.write(str(nice))
-    except OSError:
-        pass
-
-
 def _all_ids(path: Path) -> set[int]:
     a, b = _confirmed_ids(path)
     return a | b
@@ -239,8 +223,10 @@ def fault_run(
             from cans.agents.bench_bus import _Peer
 
             loader = _Peer("zenoh-load", sup_ep, flood_qps, timeout_s, session=True)
-            if flood_nice:
-                _renice(loader.proc.pid, flood_nice)
+            if flood_nice:  # its own session, so its autogroup is its own to renice
+                from cans.agents.process import set_niceness
+
+                set_niceness(flood_nice, pid=loader.proc.pid)
             loader.go()
         if garbage:
             report["garbage_sent"] = _inject_garbage(watch, until=proc)

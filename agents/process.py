@@ -494,20 +494,30 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
 
-def set_niceness(nice: int) -> None:
-    """Make this process (and the threads it starts afterwards) ``nice`` (0..19).
+def set_niceness(nice: int, pid: int | None = None) -> None:
+    """Make this process (and the threads it starts afterwards) ``nice`` (0..19), or with
+    ``pid`` every thread of that process.
 
     With the kernel's autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled``),
     the CPU is shared between sessions first, and every agent runs in a session of its own:
     a process's niceness then only ranks the threads of its own session. So the session's
-    autogroup gets the niceness too (``/proc/self/autogroup``), which is what ranks the agent
-    against the others; without autogroup that file is absent and ``os.nice`` is what counts.
+    autogroup gets the niceness too (``/proc/<pid>/autogroup``), which is what ranks the
+    process against the others; without autogroup that file is absent and the threads'
+    niceness is what counts. ``os.nice`` adds to the niceness this process inherited; another
+    process's threads are set to ``nice``.
     """
-    os.nice(int(nice))
+    if pid is None:
+        os.nice(int(nice))
+    else:
+        for tid in os.listdir(f"/proc/{int(pid)}/task"):
+            try:
+                os.setpriority(os.PRIO_PROCESS, int(tid), int(nice))
+            except (ProcessLookupError, PermissionError):
+                pass  # a thread that just ended, or not ours
     try:
-        with open("/proc/self/autogroup", "w") as f:
+        with open(f"/proc/{'self' if pid is None else int(pid)}/autogroup", "w") as f:
             f.write(str(int(nice)))
-    except OSError:  # no autogroup in this kernel, or not permitted: os.nice is what counts
+    except OSError:  # no autogroup in this kernel, or not permitted: the threads' niceness counts
         pass
 
 
