@@ -26,7 +26,7 @@ from cans.agents.match import feature_arrays
 from cans.agents.messages import BufferEntry, BufferEntryMsg, FeaturesMsg, SlamStateMsg
 from cans.config.errors import InputError
 from cans.slam.association import centroid_gate, globalise_values
-from cans.slam.odometry import VisualOdometry
+from cans.slam.odometry import VisualOdometry, frame_gap
 from cans.slam.ukf import PoseUKF, SlamState, quat_from_matrix
 
 __all__ = ["SlamAgent", "buffer_message", "initial_pose"]
@@ -222,10 +222,9 @@ class SlamAgent(Agent):
         T_inc = None
         if motion in ("auto", "odometry"):
             # frame periods since the last frame it tracked (> 1 when frames were skipped)
-            last = self._vo_frame
-            gap = msg.frame_index - last if last is not None and msg.frame_index > last else 1
+            gap = frame_gap(self._vo_frame, msg.frame_index)
             self._vo_frame = msg.frame_index
-            res = self.vo.step_clean(msg.rgb, msg.depth_m, frames=min(gap, 10000))
+            res = self.vo.step_clean(msg.rgb, msg.depth_m, frames=gap)
             if res.ok and res.reference != "none":
                 T_inc = res.T_prev_curr
             else:

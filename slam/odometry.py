@@ -48,7 +48,7 @@ from cans.config.errors import InputError
 from cans.imaging.frames import Intrinsics, check_depth_image, check_rgb_image
 from cans.slam._odometry_kernels import depth_at, refine_pose
 
-__all__ = ["OdometryResult", "VisualOdometry"]
+__all__ = ["MAX_FRAME_GAP", "OdometryResult", "VisualOdometry", "frame_gap"]
 
 #: Huber threshold on a point's normalised residual norm (1.345 σ of a 1-D residual, widened
 #: for the 2–3 residuals of a point).
@@ -89,13 +89,28 @@ class OdometryResult:
     landmarks: int = 0
 
 
+#: Largest ``frames`` a step accepts (frame periods since the previous frame).
+MAX_FRAME_GAP = 10000
+
+
+def frame_gap(prev_index: int | None, index: int) -> int:
+    """The ``frames`` argument of :meth:`VisualOdometry.step` for a frame of recording index
+    ``index`` after one of ``prev_index``: their difference, 1 for the first frame or an index
+    not after the previous one, at most :data:`MAX_FRAME_GAP`."""
+    if prev_index is None or index <= prev_index:
+        return 1
+    return min(int(index - prev_index), MAX_FRAME_GAP)
+
+
 def _check_frames(frames: Any) -> int:
     if (
         isinstance(frames, bool)
         or not isinstance(frames, (int, np.integer))
-        or not (1 <= frames <= 10000)
+        or not (1 <= frames <= MAX_FRAME_GAP)
     ):
-        raise InputError(f"frames: expected an integer 1..10000 (frame periods), got {frames!r}")
+        raise InputError(
+            f"frames: expected an integer 1..{MAX_FRAME_GAP} (frame periods), got {frames!r}"
+        )
     return int(frames)
 
 

@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 from cans.config.errors import InputError
 from cans.imaging.frames import RGBDFrame
 from cans.slam.evaluation import EvalResult, Trajectory, evaluate_trajectories
-from cans.slam.odometry import OdometryResult, VisualOdometry
+from cans.slam.odometry import OdometryResult, VisualOdometry, frame_gap
 
 __all__ = ["OdometryRun", "orb_baseline_ms", "run_odometry", "trajectory_from_poses"]
 
@@ -140,10 +140,10 @@ def run_odometry(
             raise InputError(f"frames: expected RGBDFrame items, got {type(frame).__name__}")
         if vo is None:
             vo = odometry(frame) if callable(odometry) else VisualOdometry(frame.intrinsics)
-        gap = frame.index - prev_index if prev_index is not None else 1
+        gap = frame_gap(prev_index, frame.index)
         prev_index = frame.index
         t0 = time.perf_counter()
-        res = vo.step(frame.rgb, frame.depth_m, frames=gap if 1 <= gap <= 10000 else 1)
+        res = vo.step(frame.rgb, frame.depth_m, frames=gap)
         times.append((time.perf_counter() - t0) * 1e3)
         results.append(res)
         stamps.append(frame.stamp_s)

@@ -247,3 +247,12 @@ def test_frame_gaps_scale_the_prediction_and_the_prior():
     for bad in (0, -1, 1.5, True, "2", 10**6):
         with pytest.raises(InputError, match="frames"):
             a.step(frames[5].rgb, frames[5].depth_m, frames=bad)
+
+
+def test_frame_gap_between_recording_indices():
+    from cans.slam.odometry import MAX_FRAME_GAP, frame_gap
+
+    assert frame_gap(None, 7) == 1  # the first frame
+    assert frame_gap(3, 4) == 1 and frame_gap(3, 6) == 3
+    assert frame_gap(6, 6) == 1 and frame_gap(6, 2) == 1  # not after the previous one
+    assert frame_gap(0, 10**9) == MAX_FRAME_GAP
