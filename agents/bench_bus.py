@@ -309,7 +309,13 @@ def _peer_tcp_query(port: int, n: int) -> None:
 
 
 def _peer_zenoh_load(endpoint: str, qps: float, seconds: float) -> None:
-    """Send ``qps`` queries a second for ``seconds`` (asynchronous gets, paced by a timer)."""
+    """Send ``qps`` queries a second for ``seconds`` (asynchronous gets, paced by a timer), or
+    until a line (or the end) on stdin; then print ``{"sent", "replies", "qps"}``.
+
+    Replies are counted on Zenoh's own thread (``indirect=False``: no hand-over to a Python
+    thread per reply), the cheapest a Python client gets: 0.34 instead of 0.57 of a core at
+    2000 queries/s here.
+    """
     import zenoh
 
     from cans.agents import messages
@@ -326,20 +332,30 @@ def _peer_zenoh_load(endpoint: str, qps: float, seconds: float) -> None:
         key = "cans/r0/kvdb/query"
         print("ready", flush=True)
         sys.stdin.readline()
+        stop = threading.Event()
+
+        def until_told() -> None:
+            sys.stdin.readline()
+            stop.set()
+
+        threading.Thread(target=until_told, daemon=True).start()
         t0 = time.monotonic()
         sent = 0
-        stop = threading.Event()
-        while True:
+        while not stop.is_set():
             now = time.monotonic() - t0
             if now >= seconds:
                 break
             due = int(now * qps)
             while sent < due:
-                s.get(key, on_reply, payload=payloads[sent % 17], timeout=2.0)
+                handler = zenoh.handlers.Callback(on_reply, indirect=False)
+                s.get(key, handler, payload=payloads[sent % 17], timeout=2.0)
                 sent += 1
             stop.wait(max(0.0, (sent + 1) / qps - (time.monotonic() - t0)))
         elapsed = time.monotonic() - t0
-        print(json.dumps({"sent": sent, "replies": done[0], "qps": sent / elapsed}), flush=True)
+        time.sleep(0.2)  # the last replies
+        with lock:
+            replies = done[0]
+        print(json.dumps({"sent": sent, "replies": replies, "qps": sent / elapsed}), flush=True)
 
 
 def _peer_tcp_load(port: int, qps: float, seconds: float) -> None:

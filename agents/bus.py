@@ -613,8 +613,15 @@ class Bus(ABC):
         return box
 
     @abstractmethod
-    def declare_queryable(self, topic: str, handler: QueryHandler) -> Subscription:
-        """Answer queries on ``cans/<robot>/<topic>`` with ``handler(key, request)``."""
+    def declare_queryable(
+        self, topic: str, handler: QueryHandler, *, admit: Callable[[], Any] | None = None
+    ) -> Subscription:
+        """Answer queries on ``cans/<robot>/<topic>`` with ``handler(key, request)``.
+
+        ``admit``, when given, is called first, before the request is decoded: None lets the
+        query through to ``handler``; a message is the reply instead (load shedding that costs
+        no decoding; a message returned again and again is encoded once).
+        """
 
     def get(
         self,
@@ -703,6 +710,13 @@ def _parse_liveliness_key(key: str) -> tuple[str, str] | None:
     return None
 
 
+def _check_handlers(handler: object, admit: object) -> None:
+    if not callable(handler):
+        raise InputError(f"handler must be callable, got {type(handler).__name__}")
+    if admit is not None and not callable(admit):
+        raise InputError(f"admit must be callable or None, got {type(admit).__name__}")
+
+
 def _check_timeout(timeout_s: float) -> float:
     if not isinstance(timeout_s, int | float) or not timeout_s >= 0:
         raise InputError(f"timeout_s must be a number >= 0 (seconds), got {timeout_s!r}")
@@ -767,12 +781,13 @@ class InProcessBus(Bus):
         pattern = key_pattern(self._robot_or_self(robot), topic)
         return self._own(self.network.add("sub", pattern, (self, callback)))
 
-    def declare_queryable(self, topic: str, handler: QueryHandler) -> Subscription:
+    def declare_queryable(
+        self, topic: str, handler: QueryHandler, *, admit: Callable[[], Any] | None = None
+    ) -> Subscription:
         self._check_open()
-        if not callable(handler):
-            raise InputError(f"handler must be callable, got {type(handler).__name__}")
+        _check_handlers(handler, admit)
         key = key_pattern(self.robot, topic)
-        return self._own(self.network.add("queryable", key, (self, handler)))
+        return self._own(self.network.add("queryable", key, (self, handler, admit)))
 
     def get_bytes(
         self,
@@ -788,9 +803,9 @@ class InProcessBus(Bus):
         if payload is not None:
             payload = _check_bytes(payload, "payload")
         replies: list[Reply] = []
-        for qkey, (owner, handler) in self.network.matching("queryable", selector):
+        for qkey, (owner, handler, admit) in self.network.matching("queryable", selector):
             reply_key = qkey if _is_concrete(qkey) else selector
-            reply = owner._answer(reply_key, selector, payload, handler)
+            reply = owner._answer(reply_key, selector, payload, handler, admit)
             if reply is None:
                 continue
             if reply.ok:
@@ -802,9 +817,23 @@ class InProcessBus(Bus):
         return replies
 
     def _answer(
-        self, reply_key: str, query_key: str, payload: bytes | None, handler: QueryHandler
+        self,
+        reply_key: str,
+        query_key: str,
+        payload: bytes | None,
+        handler: QueryHandler,
+        admit: Callable[[], Any] | None = None,
     ) -> Reply | None:
         """Run a handler the way the Zenoh queryable does; ``message`` holds encoded bytes."""
+        try:
+            refusal = None if admit is None else admit()
+        except Exception as exc:  # as on Zenoh's thread: counted, an error reply
+            self._count(query_key, f"callback:{type(exc).__name__}", str(exc), exc_info=True)
+            return Reply(query_key, error=f"internal error: {type(exc).__name__}")
+        if refusal is not None:
+            if not _is_concrete(reply_key):
+                return Reply(query_key, error="the queryable's key expression is not concrete")
+            return Reply(reply_key, self._encode(refusal))
         request = None
         if payload is not None:
             ok, request = self._decode(query_key, payload, "request:")
@@ -1130,16 +1159,38 @@ class ZenohBus(Bus):
 
         return self._own(pattern, self._session.declare_subscriber(pattern, on_sample))
 
-    def declare_queryable(self, topic: str, handler: QueryHandler) -> Subscription:
+    def declare_queryable(
+        self, topic: str, handler: QueryHandler, *, admit: Callable[[], Any] | None = None
+    ) -> Subscription:
         self._check_open()
-        if not callable(handler):
-            raise InputError(f"handler must be callable, got {type(handler).__name__}")
+        _check_handlers(handler, admit)
         qkey = key_pattern(self.robot, topic)
         # Replies of a concrete queryable go out on its own key, parsed once here.
         reply_ke = self._z.KeyExpr(qkey) if _is_concrete(qkey) else None
+        refusals: list[tuple[Any, bytes]] = []  # the last refusal and its bytes
+
+        def refuse(query: Any, refusal: Any) -> None:
+            if reply_ke is None:
+                query.reply_err(b"the queryable's key expression is not concrete")
+                return
+            if not refusals or refusals[0][0] is not refusal:
+                refusals[:] = [(refusal, self._encode(refusal))]
+            query.reply(reply_ke, refusals[0][1], encoding=self._encoding)
 
         def on_query(query: Any) -> None:
             with query:
+                try:
+                    refusal = None if admit is None else admit()
+                    if refusal is not None:
+                        refuse(query, refusal)
+                        return
+                except Exception as exc:  # never raise into Zenoh's thread
+                    self._count(qkey, f"callback:{type(exc).__name__}", str(exc), exc_info=True)
+                    try:
+                        query.reply_err(f"internal error: {type(exc).__name__}".encode())
+                    except self._z.ZError:
+                        pass
+                    return
                 key = str(query.key_expr)
                 try:
                     self._serve(query, key, key if reply_ke is None else reply_ke, handler)

@@ -49,13 +49,21 @@ def add_client_options(p: argparse.ArgumentParser) -> None:
         "--connect",
         action="append",
         metavar="ENDPOINT",
-        help=f"Zenoh endpoint of the run (repeatable; default {DEFAULT_CONNECT})",
+        help="Zenoh endpoint of the run (repeatable; default: the configured router, "
+        f"launch.zenoh.listen, i.e. {DEFAULT_CONNECT}; cans query tries the query agent's own "
+        "endpoint, launch.agents.query.listen, first)",
     )
     p.add_argument("--robot", help="robot name (default: bus.robot of the configuration)")
 
 
-def client_bus(args: argparse.Namespace, config: Any) -> Any:
+def client_bus(args: argparse.Namespace, config: Any, *, direct: str | None = None) -> Any:
     """A client :class:`~cans.agents.bus.ZenohBus` connecting to ``args.connect``.
+
+    Without ``--connect``: the run's router (``launch.zenoh.listen``), preceded, with
+    ``direct`` (a queryable topic), by the own endpoints of the agents answering it
+    (``listen`` of their manifest entries). A Zenoh client connects to the first endpoint that
+    answers, so a query goes to the query agent in one hop when it listens, and through the
+    router otherwise.
 
     Raises
     ------
@@ -65,7 +73,10 @@ def client_bus(args: argparse.Namespace, config: Any) -> Any:
     from cans.agents.bus import BusError, ZenohBus
     from cans.config.bus import BusConfig
 
-    connect = args.connect or [DEFAULT_CONNECT]
+    connect = args.connect
+    if not connect:
+        first = config.launch.query_endpoints(direct) if direct is not None else []
+        connect = first + [e for e in config.launch.zenoh.listen if e not in first]
     cfg = BusConfig(
         robot=args.robot or config.bus.robot,
         mode="client",
@@ -129,7 +140,7 @@ def main(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise InputError(f"invalid query: {exc}") from None
     config = config_from_args(args)
-    with client_bus(args, config) as bus:
+    with client_bus(args, config, direct=Topic.QUERY) as bus:
         key = key_expr(bus.robot, Topic.QUERY)
         if not bus.wait_for_queryable(Topic.QUERY, args.timeout):
             raise BusError(

@@ -187,6 +187,7 @@ def fault_run(
     kill_at: int = 60,
     flood_qps: float | None = None,
     flood_nice: int = 0,
+    flood_via: str = "direct",
     garbage: bool = False,
     rate: str = "1",
     config_file: str | None = None,
@@ -207,6 +208,15 @@ def fault_run(
     cfg_path = out.parent / f"{out.name}.toml"
     data = base.model_dump(mode="json", exclude_none=True)
     data["launch"]["zenoh"] = {"listen": [sup_ep], "connect": [watch_ep]}
+    query_spec = data["launch"]["agents"].get("query")
+    if query_spec is not None and query_spec.get("listen"):  # its own endpoint, a free port
+        query_spec["listen"] = [f"tcp/127.0.0.1:{_free_port()}"]
+    # the loader queries where `cans query` would: the query agent's own endpoint, else the
+    # router
+    if flood_via not in ("direct", "router"):
+        raise ValueError(f"flood_via: expected 'direct' or 'router', got {flood_via!r}")
+    direct = flood_via == "direct" and query_spec is not None and query_spec.get("enabled", True)
+    flood_ep = (query_spec.get("listen") if direct else None) or [sup_ep]
     cfg_path.write_text(tomli_w.dumps(data), encoding="utf-8")
     watch = _Watch(watch_ep, base.bus.robot)
     report: dict[str, Any] = {"victim": victim, "frames": frames, "rate": rate}
@@ -222,7 +232,7 @@ def fault_run(
         if flood_qps:
             from cans.agents.bench_bus import _Peer
 
-            loader = _Peer("zenoh-load", sup_ep, flood_qps, timeout_s, session=True)
+            loader = _Peer("zenoh-load", flood_ep[0], flood_qps, timeout_s, session=True)
             if flood_nice:  # its own session, so its autogroup is its own to renice
                 from cans.agents.process import set_niceness
 
@@ -262,6 +272,11 @@ def fault_run(
             report["committed_before_kill"] = len(confirmed | tentative)
         rc = proc.wait(timeout_s)
         report["rc"] = rc
+        if loader is not None:  # what the loader sent and got back while the run went on
+            loader.proc.stdin.write("stop\n")
+            loader.proc.stdin.flush()
+            report["flood"] = json.loads(loader.result())
+            report["flood"]["endpoint"] = flood_ep[0]
         report["frame_to_state_ms"] = watch.latency_ms()
         if victim is not None:
             final_c, final_t = _confirmed_ids(out / "map.sqlite")
@@ -300,6 +315,10 @@ def fault_run(
     report["frames_seen"] = summary.get("frames")
     imaging = summary.get("agents", {}).get("imaging", {}).get("health", {}).get("counters", {})
     report["imaging_frames"] = imaging.get("frames")
+    query = summary.get("agents", {}).get("query", {}).get("health", {}).get("counters", {})
+    report["query_counters"] = {
+        k: query[k] for k in ("queries", "query_overloaded", "query_errors") if k in query
+    }
     report["states"] = {n: a["state"] for n, a in agents.items()}
     report["restarts"] = {n: a["restarts"] for n, a in agents.items() if a["restarts"]}
     report["bus_dropped"] = {
@@ -344,6 +363,13 @@ def main(argv: list[str] | None = None) -> int:
         "19 leaves the cores to the run, 0: the load competes with it)",
     )
     p.add_argument(
+        "--flood-via",
+        choices=["direct", "router"],
+        default="direct",
+        help="where the load connects: the query agent's own endpoint (launch.agents.query."
+        "listen, where `cans query` goes first) or the router",
+    )
+    p.add_argument(
         "--garbage", action="store_true", help="also a run with garbage injected on every topic"
     )
     p.add_argument("--rate", choices=["1", "max"], default="1")
@@ -376,8 +402,8 @@ def main(argv: list[str] | None = None) -> int:
         for name, q in (("baseline", None), ("flood", args.flood_qps)):
             r = fault_run(
                 out / name, source=args.source, frames=args.frames, flood_qps=q,
-                flood_nice=args.flood_nice, rate=args.rate, config_file=args.config,
-                overrides=tuple(args.overrides),
+                flood_nice=args.flood_nice, flood_via=args.flood_via, rate=args.rate,
+                config_file=args.config, overrides=tuple(args.overrides),
             )  # fmt: skip
             r["flood_qps"] = q
             r["flood_nice"] = args.flood_nice if q else None

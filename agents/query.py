@@ -407,7 +407,15 @@ class QueryAgent(Agent):
 
     Counters: ``queries``, ``query_errors`` (refused queries), ``query_overloaded`` (beyond
     ``max_queries_per_s`` of its manifest entry: an immediate ``overloaded`` error reply),
-    ``features_sent``.
+    ``features_sent``, ``direct_endpoint_failed`` (1 when its own endpoint could not be bound).
+
+    In a realtime run the same queries are also answered on the agent's own endpoints
+    (``listen`` of its manifest entry, default ``tcp/127.0.0.1:7448``): a second Zenoh session,
+    a peer that only listens, opened in :meth:`setup` (so a warm spare never holds the port).
+    A client connecting there reaches the agent in one hop instead of two through the router,
+    and a query flood there never loads the router the pipeline's messages go through. When
+    the endpoint cannot be bound (another run holds it) the agent logs a warning and answers
+    through the router only.
     """
 
     name = "query"
@@ -420,7 +428,9 @@ class QueryAgent(Agent):
         self._source: StoreSource | None = None
         self._own_source = False
         self._queryable: Any = None
+        self._direct: Any = None  # the own-endpoint session (realtime)
         spec = context.extras.get("agent_spec") or context.config.launch.agents.get(self.name)
+        self._listen = [] if spec is None else list(spec.listen)
         rate = 500.0 if spec is None else float(spec.max_queries_per_s)
         self._bucket = TokenBucket(rate, max(10.0, rate / 10))
         self._overloaded = RangeReplyMsg.failure(
@@ -443,7 +453,35 @@ class QueryAgent(Agent):
                     self.config.kvdb,
                     writer=self.config.launch.store_writer() or "dbutil",
                 )
-        self._queryable = self.bus.declare_queryable(Topic.QUERY, self._handle)
+        self._queryable = self.bus.declare_queryable(Topic.QUERY, self._handle, admit=self._admit)
+        if self._listen and self.context.extras.get("runtime") == "realtime":
+            self._open_direct()
+
+    def _open_direct(self) -> None:
+        """The own-endpoint session (class notes); a warning when it cannot be opened."""
+        from cans.agents.bus import BusError, ZenohBus
+        from cans.config.bus import BusConfig
+
+        cfg = BusConfig(
+            robot=self.bus.robot,
+            mode="peer",
+            listen=self._listen,
+            connect=[],
+            max_message_bytes=self.config.bus.max_message_bytes,
+        )
+        try:
+            self._direct = ZenohBus(cfg)
+            self._direct.declare_queryable(Topic.QUERY, self._handle, admit=self._admit)
+        except BusError as exc:
+            if self._direct is not None:
+                self._direct.close()
+                self._direct = None
+            self.counters["direct_endpoint_failed"] = 1
+            _log.warning(
+                "query: cannot answer on %s (%s); queries come through the router only",
+                self._listen,
+                exc,
+            )
 
     def warm_up(self) -> None:
         """Answer a few queries on a small private store (the N-D and the 1-D index paths,
@@ -470,11 +508,16 @@ class QueryAgent(Agent):
             return self._source.store()
         return self.context.store
 
+    def _admit(self) -> RangeReplyMsg | None:
+        """The rate limit, before the request is even decoded: None, or the ``overloaded``
+        reply (immutable, so the bus encodes it once)."""
+        if self._bucket.take():
+            return None
+        with self._lock:
+            self.counters["query_overloaded"] += 1
+        return self._overloaded
+
     def _handle(self, _key: str, request: Any) -> RangeReplyMsg:
-        if not self._bucket.take():
-            with self._lock:
-                self.counters["query_overloaded"] += 1
-            return self._overloaded  # immutable: the same reply every time
         with self._lock:
             self.counters["queries"] += 1
             try:
@@ -503,9 +546,17 @@ class QueryAgent(Agent):
             out = super().stats()
         if self._source is not None:
             out["store"] = self._source.kind
+        if self._direct is not None:  # malformed requests that came in on the own endpoint
+            out["counters"] = {
+                **out.get("counters", {}),
+                "direct_bus_dropped": self._direct.dropped_total(),
+            }
         return out
 
     def close(self) -> None:
+        if self._direct is not None:
+            self._direct.close()
+            self._direct = None
         if self._queryable is not None:
             self._queryable.close()
             self._queryable = None

@@ -9,7 +9,7 @@ from pydantic import Field, field_validator
 
 from cans.config.base import Section
 
-__all__ = ["BusConfig"]
+__all__ = ["BusConfig", "check_endpoints"]
 
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")
 
@@ -23,6 +23,28 @@ def _is_unspecified(endpoint: str) -> bool:
         return ipaddress.ip_address(addr).is_unspecified
     except ValueError:
         return False
+
+
+def check_endpoints(v: list[str]) -> list[str]:
+    """``v`` unchanged when every entry is a Zenoh endpoint ``proto/address`` that names a
+    host (never the unspecified address, which binds every interface).
+
+    Raises
+    ------
+    ValueError
+        The first bad endpoint, named.
+    """
+    for e in v:
+        if not _ENDPOINT.match(e):
+            raise ValueError(
+                f"endpoint {e!r} is not of the form proto/address, e.g. tcp/127.0.0.1:7447"
+            )
+        if _is_unspecified(e):
+            raise ValueError(
+                f"endpoint {e!r} names the unspecified address (all interfaces); "
+                "name an address explicitly"
+            )
+    return v
 
 
 class BusConfig(Section):
@@ -44,14 +66,4 @@ class BusConfig(Section):
     @field_validator("listen", "connect")
     @classmethod
     def _endpoints(cls, v: list[str]) -> list[str]:
-        for e in v:
-            if not _ENDPOINT.match(e):
-                raise ValueError(
-                    f"endpoint {e!r} is not of the form proto/address, e.g. tcp/127.0.0.1:7447"
-                )
-            if _is_unspecified(e):
-                raise ValueError(
-                    f"endpoint {e!r} names the unspecified address (all interfaces); "
-                    "name an address explicitly"
-                )
-        return v
+        return check_endpoints(v)

@@ -22,7 +22,7 @@ Example (TOML)::
     restart = "always"
 
     [launch.agents.query]
-    enabled = false
+    listen = ["tcp/127.0.0.1:7448"]   # its own endpoint for direct clients (the default)
 """
 
 from __future__ import annotations
@@ -33,9 +33,18 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 
 from cans.config.base import Section
-from cans.config.bus import BusConfig
+from cans.config.bus import check_endpoints
 
-__all__ = ["AgentSpec", "LaunchConfig", "ZenohEndpoints", "default_agents"]
+__all__ = [
+    "DEFAULT_QUERY_ENDPOINT",
+    "AgentSpec",
+    "LaunchConfig",
+    "ZenohEndpoints",
+    "default_agents",
+]
+
+#: Where the query agent answers range queries directly (beside the router's 7447).
+DEFAULT_QUERY_ENDPOINT = "tcp/127.0.0.1:7448"
 
 _NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
 _TOPIC = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")
@@ -69,6 +78,14 @@ class AgentSpec(Section):
     outputs: list[str] = Field(default_factory=list, description="Topics the agent publishes")
     queryables: list[str] = Field(
         default_factory=list, description="Topics the agent answers queries on"
+    )
+    listen: list[str] = Field(
+        default_factory=list,
+        description="Agents with queryables: endpoints of a second Zenoh session of the agent "
+        "(a peer that only listens) answering the same queries, so a client connecting here "
+        "skips the router: one hop less, and a query flood never passes the router the "
+        "pipeline's messages go through. [] = answer through the router only. An endpoint "
+        "that cannot be bound is a warning (queries still come through the router)",
     )
     store: Literal["none", "read", "write"] = Field(
         "none",
@@ -156,6 +173,11 @@ class AgentSpec(Section):
     def _topics(cls, v: list[str], info) -> list[str]:
         return _check_topics(v, info.field_name)
 
+    @field_validator("listen")
+    @classmethod
+    def _listen(cls, v: list[str]) -> list[str]:
+        return check_endpoints(v)  # the bus's checks: form, no unspecified address
+
     @field_validator("agent_class")
     @classmethod
     def _cls(cls, v: str | None) -> str | None:
@@ -193,8 +215,7 @@ class ZenohEndpoints(Section):
     @field_validator("listen", "connect")
     @classmethod
     def _endpoints(cls, v: list[str]) -> list[str]:
-        BusConfig(listen=v)  # the same checks as the bus: form, no unspecified address
-        return v
+        return check_endpoints(v)  # the bus's checks: form, no unspecified address
 
 
 def _spec(**kw) -> AgentSpec:
@@ -221,7 +242,12 @@ def default_agents() -> dict[str, AgentSpec]:
             rate_hz=2.0,
             store="read",
         ),
-        "query": _spec(queryables=["kvdb/query"], idle_s=1.0, store="read"),
+        "query": _spec(
+            queryables=["kvdb/query"],
+            listen=[DEFAULT_QUERY_ENDPOINT],
+            idle_s=1.0,
+            store="read",
+        ),
     }
 
 
@@ -319,7 +345,22 @@ class LaunchConfig(Section):
             raise ValueError(f"more than one agent writes the store: {writers}")
         if len(set(self.stop_order)) != len(self.stop_order):
             raise ValueError(f"stop_order lists an agent twice: {self.stop_order}")
+        taken = {e: "launch.zenoh.listen" for e in self.zenoh.listen}
+        for n, s in self.enabled().items():
+            if s.listen and not s.queryables:
+                raise ValueError(
+                    f"agents.{n}.listen {s.listen}: the agent has no queryables to answer there"
+                )
+            for e in s.listen:
+                if e in taken:
+                    raise ValueError(f"agents.{n}.listen: {e!r} is already {taken[e]}'s")
+                taken[e] = f"agents.{n}.listen"
         return self
+
+    def query_endpoints(self, topic: str = "kvdb/query") -> list[str]:
+        """The own endpoints of the enabled agents answering ``topic`` (``listen``), for
+        clients that query directly instead of through the router."""
+        return [e for s in self.enabled().values() if topic in s.queryables for e in s.listen]
 
     def store_writer(self) -> str | None:
         """The enabled agent with ``store = "write"`` (the shared store's owner), or None."""

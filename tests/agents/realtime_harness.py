@@ -50,6 +50,10 @@ def manifest(
     """A config dict whose manifest holds ``agents`` (the default agents disabled unless kept)."""
     table = {n: {"enabled": False} for n in DEFAULT_AGENTS if n not in keep_defaults}
     table.update(agents)
+    q = table.get("query")
+    if "query" in keep_defaults and not (q or {}).get("listen"):
+        # its own endpoint on a free port, not the default 7448: tests run side by side
+        table["query"] = {**(q or {}), "listen": [f"tcp/127.0.0.1:{free_port()}"]}
     zenoh = {"listen": [endpoint], "connect": [watch] if watch else []}
     launch_cfg: dict[str, Any] = {"agents": table, "zenoh": zenoh, **launch}
     return {"launch": launch_cfg}

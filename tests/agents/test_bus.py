@@ -287,6 +287,57 @@ def test_in_process_queryable():
     assert [r.key for r in replies] == ["cans/r0/kvdb/query", "cans/r0/kvdb/other"]
 
 
+def _admit_case(bus, get, get_bytes):
+    """Shared by both buses: ``admit`` answers before the request is decoded."""
+    gate = {"refuse": False, "raise": False}
+    handled = []
+    refusal = note("overloaded", 0)
+
+    def admit():
+        if gate["raise"]:
+            raise RuntimeError("gate broke")
+        return refusal if gate["refuse"] else None
+
+    def handler(key, request):
+        handled.append(request)
+        return note("answer", request.pid)
+
+    bus.declare_queryable(Topic.QUERY, handler, admit=admit)
+    assert [r.message for r in get(note("q", 1))] == [note("answer", 1)]
+    gate["refuse"] = True
+    for _ in range(3):  # the same refusal each time, the handler never asked
+        assert [r.message for r in get(note("q", 2))] == [refusal]
+    (r,) = get_bytes(GARBAGE)  # not even decoded
+    assert r.message == refusal
+    assert handled == [note("q", 1)]
+    gate["raise"] = True
+    (err,) = get(note("q", 3))
+    assert not err.ok and "internal error: RuntimeError" in err.error
+    return bus
+
+
+def test_in_process_admit_sheds_queries_before_decoding():
+    bus = make_bus()
+    _admit_case(
+        bus,
+        lambda m: bus.get(Topic.QUERY, m),
+        lambda data: bus.get_bytes(Topic.QUERY, data),
+    )
+    with pytest.raises(InputError, match="admit must be callable"):
+        bus.declare_queryable(Topic.QUERY, lambda k, r: None, admit=3)
+
+
+@pytest.mark.zenoh
+def test_zenoh_admit_sheds_queries_before_decoding(zpair):
+    a, b = zpair
+    _admit_case(
+        a,
+        lambda m: b.get(Topic.QUERY, m, timeout_s=WAIT_S),
+        lambda data: b.get_bytes(Topic.QUERY, data, timeout_s=WAIT_S),
+    )
+    assert a.drop_counts() == {("cans/r0/kvdb/query", "callback:RuntimeError"): 1}
+
+
 def test_in_process_liveliness():
     bus = make_bus()
     events = []

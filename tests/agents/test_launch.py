@@ -90,6 +90,10 @@ def test_resolve_agent_class_errors_name_the_agent():
         ('launch.zenoh.listen=["tcp/0.0.0.0:7447"]', "unspecified address"),
         ('launch.agents.imaging.inputs=["sensor/*"]', "no wildcards"),
         ('launch.agents.query.store="write"', "more than one agent writes the store"),
+        ('launch.agents.query.listen=["tcp/0.0.0.0:7448"]', "unspecified address"),
+        ('launch.agents.query.listen=["7448"]', "not of the form proto/address"),
+        ('launch.agents.query.listen=["tcp/127.0.0.1:7447"]', "already launch.zenoh.listen's"),
+        ('launch.agents.planner.listen=["tcp/127.0.0.1:7449"]', "no queryables to answer"),
     ],
 )
 def test_form_errors_are_config_errors_naming_the_key(override, match):
@@ -139,3 +143,13 @@ def test_launch_config_round_trips_through_toml(tmp_path):
     again = load_config(path)
     assert again.launch == cfg.launch
     assert "query" not in again.launch.enabled()
+
+
+def test_query_endpoints_are_the_enabled_query_agents_own():
+    cfg = load_config()
+    assert cfg.launch.query_endpoints() == ["tcp/127.0.0.1:7448"]  # the default
+    assert cfg.launch.query_endpoints("planning/goal") == []
+    off = load_config(overrides=["launch.agents.query.enabled=false"])
+    assert off.launch.query_endpoints() == []
+    none = load_config(overrides=["launch.agents.query.listen=[]"])
+    assert none.launch.query_endpoints() == []

@@ -407,3 +407,62 @@ def test_warm_up_leaves_no_trace():
     q = RangeQueryMsg(bounds={"x": [-1, 1]})
     (r,) = bus.get(Topic.QUERY, q)
     np.testing.assert_array_equal(r.message.ids, truth(store, q))
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(60)
+def test_the_agent_answers_on_its_own_endpoint_and_cans_query_goes_there_first(capsys):
+    from cans.agents.bus import ZenohBus
+    from cans.config.bus import BusConfig
+    from cans.config.launch import AgentSpec
+
+    store = random_store(np.random.default_rng(7), 80)
+    q = RangeQueryMsg(bounds={"x": [-1.0, 1.0]})
+    want = truth(store, q).tolist()
+    router_ep, own = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
+    spec = AgentSpec(queryables=["kvdb/query"], listen=[own])
+
+    def agent_on(bus):
+        extras = {"agent_spec": spec, "runtime": "realtime"}
+        agent = QueryAgent(bus, RunContext(config=CansConfig(), store=store, extras=extras))
+        agent.setup()
+        return agent
+
+    def client(ep):
+        return ZenohBus(BusConfig(mode="client", listen=[], connect=[ep]))
+
+    def ids(replies):
+        assert [r.message.error for r in replies] == [None] * len(replies)
+        return [r.message.ids.tolist() for r in replies]
+
+    sets = ["--set", f'launch.zenoh.listen=["{router_ep}"]']
+    sets += ["--set", f'launch.agents.query.listen=["{own}"]']
+    router = ZenohBus(BusConfig(mode="router", listen=[router_ep], connect=[]))
+    a_bus = client(router_ep)
+    b_bus = client(router_ep)
+    try:
+        a = agent_on(a_bus)
+        assert "direct_endpoint_failed" not in a.counters
+        with client(own) as direct, client(router_ep) as routed:
+            assert direct.wait_for_queryable(Topic.QUERY, 10)
+            assert routed.wait_for_queryable(Topic.QUERY, 10)
+            assert ids(direct.get(Topic.QUERY, q, timeout_s=5)) == [want]  # one hop
+            assert ids(routed.get(Topic.QUERY, q, timeout_s=5)) == [want]  # through the router
+            # a second agent cannot take the endpoint: a warning, router only
+            b = agent_on(b_bus)
+            assert b.counters["direct_endpoint_failed"] == 1
+            assert ids(routed.get(Topic.QUERY, q, timeout_s=5)) == [want, want]
+            assert ids(direct.get(Topic.QUERY, q, timeout_s=5)) == [want]
+        r = cans_here(capsys, "query", *sets, "--range", "x=-1:1", "--json")
+        assert r.returncode == 0, r.stderr
+        assert [f["id"] for f in json.loads(r.stdout)["features"]] == want  # a only
+        assert a.counters["queries"] == 5 and b.counters["queries"] == 1
+        a.close()  # its endpoint closes: cans query falls back to the router
+        r = cans_here(capsys, "query", *sets, "--range", "x=-1:1", "--json")
+        assert r.returncode == 0, r.stderr
+        assert [f["id"] for f in json.loads(r.stdout)["features"]] == want
+        assert b.counters["queries"] == 2
+        b.close()
+    finally:
+        for bus in (a_bus, b_bus, router):
+            bus.close()
