@@ -358,6 +358,54 @@ def _peer_zenoh_load(endpoint: str, qps: float, seconds: float) -> None:
         print(json.dumps({"sent": sent, "replies": replies, "qps": sent / elapsed}), flush=True)
 
 
+def _peer_zenoh_probe(endpoint: str, qps: float, seconds: float) -> None:
+    """Range queries at ``qps`` through :class:`ZenohBus` (``get`` and the decoded reply), one
+    at a time, for ``seconds`` or until a line on stdin; then print the round trips of the
+    answered ones (``p50_us``, ``p99_us``, ``max_us``, ``answered``) and the count of the
+    others (``refused``: an error reply such as ``overloaded`` or ``no map yet``; ``failed``:
+    no reply)."""
+    from cans.agents.bus import Topic, ZenohBus
+    from cans.config.bus import BusConfig
+
+    queries = [_query(i) for i in range(17)]
+    with ZenohBus(BusConfig(mode="client", listen=[], connect=[endpoint])) as bus:
+        print("ready", flush=True)
+        sys.stdin.readline()
+        stop = threading.Event()
+
+        def until_told() -> None:
+            sys.stdin.readline()
+            stop.set()
+
+        threading.Thread(target=until_told, daemon=True).start()
+        pacer = _Pacer(qps)
+        rtts: list[float] = []
+        refused = failed = 0
+        t_end = time.monotonic() + seconds
+        i = 0
+        while not stop.is_set() and time.monotonic() < t_end:
+            pacer.wait()
+            t0 = time.perf_counter()
+            replies = bus.get(Topic.QUERY, queries[i % 17], timeout_s=2.0)
+            dt = time.perf_counter() - t0
+            i += 1
+            if len(replies) != 1 or not replies[0].ok:
+                failed += 1
+            elif replies[0].message.error is not None:
+                refused += 1
+            else:
+                rtts.append(dt)
+    res = {
+        "answered": len(rtts),
+        "refused": refused,
+        "failed": failed,
+        "p50_us": round(1e6 * _pct(rtts, 50)) if rtts else None,
+        "p99_us": round(1e6 * _pct(rtts, 99)) if rtts else None,
+        "max_us": round(1e6 * max(rtts)) if rtts else None,
+    }
+    print(json.dumps(res), flush=True)
+
+
 def _peer_tcp_load(port: int, qps: float, seconds: float) -> None:
     from cans.agents import messages
 
@@ -398,6 +446,7 @@ _ROLES = {
     "tcp-query": lambda a: _peer_tcp_query(int(a[0]), int(a[1])),
     "zenoh-load": lambda a: _peer_zenoh_load(a[0], float(a[1]), float(a[2])),
     "tcp-load": lambda a: _peer_tcp_load(int(a[0]), float(a[1]), float(a[2])),
+    "zenoh-probe": lambda a: _peer_zenoh_probe(a[0], float(a[1]), float(a[2])),
 }
 
 

@@ -187,7 +187,8 @@ def fault_run(
     kill_at: int = 60,
     flood_qps: float | None = None,
     flood_nice: int = 0,
-    flood_via: str = "direct",
+    query_via: str = "direct",
+    probe_qps: float | None = None,
     garbage: bool = False,
     rate: str = "1",
     config_file: str | None = None,
@@ -213,14 +214,14 @@ def fault_run(
         query_spec["listen"] = [f"tcp/127.0.0.1:{_free_port()}"]
     # the loader queries where `cans query` would: the query agent's own endpoint, else the
     # router
-    if flood_via not in ("direct", "router"):
-        raise ValueError(f"flood_via: expected 'direct' or 'router', got {flood_via!r}")
-    direct = flood_via == "direct" and query_spec is not None and query_spec.get("enabled", True)
-    flood_ep = (query_spec.get("listen") if direct else None) or [sup_ep]
+    if query_via not in ("direct", "router"):
+        raise ValueError(f"query_via: expected 'direct' or 'router', got {query_via!r}")
+    direct = query_via == "direct" and query_spec is not None and query_spec.get("enabled", True)
+    query_ep = (query_spec.get("listen") if direct else None) or [sup_ep]
     cfg_path.write_text(tomli_w.dumps(data), encoding="utf-8")
     watch = _Watch(watch_ep, base.bus.robot)
     report: dict[str, Any] = {"victim": victim, "frames": frames, "rate": rate}
-    loader = None
+    loader = probe = None
     log = open(out.parent / f"{out.name}-launch.log", "wb")
     cmd = [sys.executable, "-m", "cans.agents.cli", "launch", "--config", str(cfg_path)]
     cmd += ["--out", str(out), "--source", source, "--rate", rate, "--frames", str(frames)]
@@ -232,12 +233,17 @@ def fault_run(
         if flood_qps:
             from cans.agents.bench_bus import _Peer
 
-            loader = _Peer("zenoh-load", flood_ep[0], flood_qps, timeout_s, session=True)
+            loader = _Peer("zenoh-load", query_ep[0], flood_qps, timeout_s, session=True)
             if flood_nice:  # its own session, so its autogroup is its own to renice
                 from cans.agents.process import set_niceness
 
                 set_niceness(flood_nice, pid=loader.proc.pid)
             loader.go()
+        if probe_qps:
+            from cans.agents.bench_bus import _Peer
+
+            probe = _Peer("zenoh-probe", query_ep[0], probe_qps, timeout_s)
+            probe.go()
         if garbage:
             report["garbage_sent"] = _inject_garbage(watch, until=proc)
         if victim is not None:
@@ -276,7 +282,12 @@ def fault_run(
             loader.proc.stdin.write("stop\n")
             loader.proc.stdin.flush()
             report["flood"] = json.loads(loader.result())
-            report["flood"]["endpoint"] = flood_ep[0]
+            report["flood"]["endpoint"] = query_ep[0]
+        if probe is not None:  # query round trips while the run went on
+            probe.proc.stdin.write("stop\n")
+            probe.proc.stdin.flush()
+            report["probe"] = json.loads(probe.result())
+            report["probe"].update(endpoint=query_ep[0], qps=probe_qps)
         report["frame_to_state_ms"] = watch.latency_ms()
         if victim is not None:
             final_c, final_t = _confirmed_ids(out / "map.sqlite")
@@ -302,9 +313,10 @@ def fault_run(
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(10)
-        if loader is not None:
-            loader.proc.kill()
-            loader.close()
+        for peer in (loader, probe):
+            if peer is not None:
+                peer.proc.kill()
+                peer.close()
         log.close()
         watch.close()
     summary = (
@@ -363,11 +375,17 @@ def main(argv: list[str] | None = None) -> int:
         "19 leaves the cores to the run, 0: the load competes with it)",
     )
     p.add_argument(
-        "--flood-via",
+        "--query-via",
         choices=["direct", "router"],
         default="direct",
-        help="where the load connects: the query agent's own endpoint (launch.agents.query."
-        "listen, where `cans query` goes first) or the router",
+        help="where the load and the probe connect: the query agent's own endpoint "
+        "(launch.agents.query.listen, where `cans query` goes first) or the router",
+    )
+    p.add_argument(
+        "--probe-qps",
+        type=float,
+        help="with --flood-qps: also time range queries sent one at a time at this rate in "
+        "both runs (round trips while the pipeline runs, without and with the flood)",
     )
     p.add_argument(
         "--garbage", action="store_true", help="also a run with garbage injected on every topic"
@@ -402,7 +420,8 @@ def main(argv: list[str] | None = None) -> int:
         for name, q in (("baseline", None), ("flood", args.flood_qps)):
             r = fault_run(
                 out / name, source=args.source, frames=args.frames, flood_qps=q,
-                flood_nice=args.flood_nice, flood_via=args.flood_via, rate=args.rate,
+                flood_nice=args.flood_nice, query_via=args.query_via,
+                probe_qps=args.probe_qps, rate=args.rate,
                 config_file=args.config, overrides=tuple(args.overrides),
             )  # fmt: skip
             r["flood_qps"] = q

@@ -335,6 +335,11 @@ class AgentRunner:
         self.warm_up_ms = (time.perf_counter() - t0) * 1e3
         _log.info("agent %s: warm-up %.1f ms", agent.name, self.warm_up_ms)
         self._token = self.bus.declare_token(agent.name)
+        if spec.nice:
+            # Only now: the start (or a spare's promotion) runs at full priority, so a niced
+            # agent restarts as fast as any; from here on every thread, and the session's
+            # autogroup, yield to the others when the cores are short.
+            set_niceness(spec.nice, pid=os.getpid())
         self.state = "running"
         if on_ready is not None:
             on_ready()
@@ -471,9 +476,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         config = load_config(args.config_file, args.overrides)
-        spec = config.launch.agents.get(args.agent)
-        if spec is not None and spec.nice:
-            set_niceness(spec.nice)  # before the Zenoh session starts its threads
         return run_agent(
             config,
             args.agent,
@@ -503,8 +505,9 @@ def set_niceness(nice: int, pid: int | None = None) -> None:
     a process's niceness then only ranks the threads of its own session. So the session's
     autogroup gets the niceness too (``/proc/<pid>/autogroup``), which is what ranks the
     process against the others; without autogroup that file is absent and the threads'
-    niceness is what counts. ``os.nice`` adds to the niceness this process inherited; another
-    process's threads are set to ``nice``.
+    niceness is what counts. ``os.nice`` adds to the niceness this process inherited; with
+    ``pid`` (this process's own included) every thread existing now is set to ``nice``, and
+    threads started later inherit it from theirs.
     """
     if pid is None:
         os.nice(int(nice))

@@ -151,8 +151,9 @@ class AgentSpec(Section):
         0,
         ge=0,
         le=19,
-        description="Niceness of the agent's process (set before its session opens, so every "
-        "thread has it): 0 = normal; higher gives the CPU to the others when cores are short",
+        description="Niceness of the agent's process and of its session's autogroup, set "
+        "once it is up (token declared), so its start and a spare's promotion run at full "
+        "priority: 0 = normal; higher gives the CPU to the others when cores are short",
     )
     max_queries_per_s: float = Field(
         500.0,
@@ -242,9 +243,12 @@ def default_agents() -> dict[str, AgentSpec]:
             rate_hz=2.0,
             store="read",
         ),
+        # nice 19: range queries come from outside the pipeline and get the CPU it leaves
+        # (a 2000 q/s flood cost 31-36 % of the frame rate at nice 0, 8-14 % at 19)
         "query": _spec(
             queryables=["kvdb/query"],
             listen=[DEFAULT_QUERY_ENDPOINT],
+            nice=19,
             idle_s=1.0,
             store="read",
         ),

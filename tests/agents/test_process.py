@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -223,11 +224,50 @@ def test_set_niceness_ranks_the_process_and_its_session_autogroup():
     assert out.stdout.split() == [str(min(19, base + 7)), "7"]
 
 
-def test_niceness_is_validated_and_off_by_default():
+def _thread_nices(pid: int) -> set[int]:
+    out = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+        except FileNotFoundError:  # a thread that just ended
+            continue
+        out.add(int(stat.rsplit(")", 1)[1].split()[16]))  # field 19: nice
+    return out
+
+
+def test_an_agent_is_niced_once_up_every_thread_and_its_autogroup(tmp_path, watcher):
+    cfg = {"launch": {"agents": {"ticker": {"agent_class": "realtime_dummies:Ticker"}}}}
+    cfg["launch"]["agents"]["ticker"].update(nice=7, trigger="rate", rate_hz=20.0)
+    path = write_config(tmp_path / "t.toml", cfg)
+    cmd = [sys.executable, "-m", "cans.agents.process", "--agent", "ticker", "--run-dir"]
+    cmd += [str(tmp_path), "--config-file", str(path), "--connect", watcher.endpoint]
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    proc = subprocess.Popen(
+        cmd + ["--run-id", "n" + os.urandom(3).hex()],
+        env=env(),
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,  # its own autogroup, as under the supervisor
+    )
+    try:
+        watcher.wait_alive("ticker")
+        watcher.wait(lambda: "ticker" in watcher.health, what="a health report")
+        assert _thread_nices(proc.pid) == {max(base, 7)}  # the Zenoh threads included
+        group = Path(f"/proc/{proc.pid}/autogroup")
+        if group.exists():
+            assert group.read_text().split()[-1] == "7"
+    finally:
+        finish(proc)
+
+
+def test_niceness_is_validated_and_only_the_query_agent_yields_by_default():
     from cans.config import CansConfig, ConfigError, load_config
 
-    # measured: nice 10 on the query agent cost the replay 10 % of its rate (docs/realtime.md)
-    assert all(a.nice == 0 for a in CansConfig().launch.agents.values())
+    # the pipeline at full priority; range queries from outside get what it leaves
+    # (measured under a query flood, docs/realtime.md)
+    nices = {n: a.nice for n, a in CansConfig().launch.agents.items()}
+    assert nices.pop("query") == 19 and set(nices.values()) == {0}
     assert load_config(None, ["launch.agents.query.nice=10"]).launch.agents["query"].nice == 10
     with pytest.raises(ConfigError, match="nice"):
         load_config(None, ["launch.agents.query.nice=20"])

@@ -221,6 +221,7 @@ def test_garbage_on_every_topic_is_counted_and_no_agent_dies(tmp_path, endpoint,
     }
     proc, out = _run(tmp_path, endpoint, agents, watcher, keep_defaults=("query",))
     w = watcher
+    c = w.health
     w.wait_alive("omnivore", "mapwriter", "query")
     topics = [t for t in TOPIC_MESSAGES if t != "kvdb/query"]
     for t in topics:
@@ -242,9 +243,21 @@ def test_garbage_on_every_topic_is_counted_and_no_agent_dies(tmp_path, endpoint,
         assert "malformed request" in r.error
     (r,) = w.bus.get("kvdb/query", RangeQueryMsg(bounds={"nope": [0, 1]}), timeout_s=5)
     assert "unknown metric(s) nope" in r.message.error
+    # the same garbage on the query agent's own endpoint: refused there too, counted
+    import tomllib
+
+    from cans.agents.bus import ZenohBus
+    from cans.config.bus import BusConfig
+
+    own = tomllib.loads((out / "config.toml").read_text())["launch"]["agents"]["query"]["listen"]
+    with ZenohBus(BusConfig(mode="client", listen=[], connect=own)) as direct:
+        assert direct.wait_for_queryable("kvdb/query", 10)
+        for raw in (b"\xc1", b"\x92\x01"):
+            (r,) = direct.get_bytes("kvdb/query", raw, timeout_s=5)
+            assert "malformed request" in r.error
+    w.wait(lambda: c.get("query") and c["query"].counters.get("direct_bus_dropped") == 2)
     # every payload reached the omnivore and every one was dropped before its mailboxes:
     # random bytes, truncated messages, and valid messages of the wrong kind for the topic
-    c = w.health
 
     def counted() -> bool:
         h = c.get("omnivore")
