@@ -352,9 +352,13 @@ def _peer_zenoh_load(endpoint: str, qps: float, seconds: float) -> None:
                 sent += 1
             stop.wait(max(0.0, (sent + 1) / qps - (time.monotonic() - t0)))
         elapsed = time.monotonic() - t0
-        time.sleep(0.2)  # the last replies
-        with lock:
-            replies = done[0]
+        t_last = time.monotonic() + 2.5  # the last replies, at most the gets' timeout later
+        while time.monotonic() < t_last:
+            with lock:
+                replies = done[0]
+            if replies >= sent:
+                break
+            time.sleep(0.01)
         print(json.dumps({"sent": sent, "replies": replies, "qps": sent / elapsed}), flush=True)
 
 

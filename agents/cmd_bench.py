@@ -1,4 +1,4 @@
-"""``cans bench kvdb|imaging|bus|planning``: benchmarks that report ratios against a peer.
+"""``cans bench kvdb|imaging|bus|planning|realtime``: benchmarks that report ratios against a peer.
 
 Each benchmark lives in its package as a module with ``add_arguments(parser)`` and
 ``main(args) -> int``; those modules keep their top-level imports light (heavy ones inside
@@ -15,6 +15,7 @@ BENCHES = {
     "kvdb": "cans.kvdb.bench",
     "imaging": "cans.imaging.bench",
     "bus": "cans.agents.bench_bus",
+    "realtime": "cans.agents.bench_realtime",
     "planning": "cans.planning.bench",
 }
 

@@ -1,7 +1,7 @@
-"""Fault runs of the realtime system: kill an agent mid-run, flood the query agent, check.
+"""Fault runs of the realtime system: kill an agent mid-run, inject garbage, check.
 
 ``python -m cans.agents.faults --source synthetic --frames 150 --victims imaging,dbutil
---out DIR [--flood-qps 2000] [--json]`` runs, per victim, a whole realtime run (``cans launch``
+--out DIR [--garbage] [--json]`` runs, per victim, a whole realtime run (``cans launch``
 as a subprocess, the default manifest unless ``--config`` says otherwise) and, when the sensor
 has read ``--kill-at`` frames of the recording (published or skipped by its flow control),
 SIGKILLs the victim and measures:
@@ -21,10 +21,9 @@ SIGKILLs the victim and measures:
 
 With ``--garbage`` a run gets random, truncated and wrong-kind payloads on every topic and
 malformed queries while it goes on: no agent may restart, and the drops show in every agent's
-``bus_dropped``. With ``--flood-qps`` a baseline run without load and a run with an open-loop query load
-(a separate process sending range queries at that rate for the whole run) compare the frame
-rate through imaging (``fps_while_running`` of ``summary.json`` and imaging's frame counter).
-The watcher is a Zenoh router the supervisor connects to (``launch.zenoh.connect``); every wait
+``bus_dropped``. :func:`fault_run` also takes an open-loop query load and a latency probe
+(``flood_qps``, ``probe_qps``): ``cans bench realtime`` (:mod:`cans.agents.bench_realtime`)
+compares runs with and without them. The watcher is a Zenoh router the supervisor connects to (``launch.zenoh.connect``); every wait
 is on an event (token, health message, process exit) with an upper bound.
 """
 
@@ -364,29 +363,6 @@ def main(argv: list[str] | None = None) -> int:
         help="the sensor's position in the recording at the kill, frames",
     )
     p.add_argument("--victims", default=",".join(AGENTS), help="comma-separated agents")
-    p.add_argument("--flood-qps", type=float, help="also compare a run under this query load")
-    p.add_argument(
-        "--flood-nice",
-        type=int,
-        default=0,
-        choices=range(20),
-        metavar="0..19",
-        help="niceness of the load process (a client on another host costs this one nothing; "
-        "19 leaves the cores to the run, 0: the load competes with it)",
-    )
-    p.add_argument(
-        "--query-via",
-        choices=["direct", "router"],
-        default="direct",
-        help="where the load and the probe connect: the query agent's own endpoint "
-        "(launch.agents.query.listen, where `cans query` goes first) or the router",
-    )
-    p.add_argument(
-        "--probe-qps",
-        type=float,
-        help="with --flood-qps: also time range queries sent one at a time at this rate in "
-        "both runs (round trips while the pipeline runs, without and with the flood)",
-    )
     p.add_argument(
         "--garbage", action="store_true", help="also a run with garbage injected on every topic"
     )
@@ -416,19 +392,6 @@ def main(argv: list[str] | None = None) -> int:
         results.append(r)
         if not args.json:
             print(json.dumps(r), flush=True)
-    if args.flood_qps:
-        for name, q in (("baseline", None), ("flood", args.flood_qps)):
-            r = fault_run(
-                out / name, source=args.source, frames=args.frames, flood_qps=q,
-                flood_nice=args.flood_nice, query_via=args.query_via,
-                probe_qps=args.probe_qps, rate=args.rate,
-                config_file=args.config, overrides=tuple(args.overrides),
-            )  # fmt: skip
-            r["flood_qps"] = q
-            r["flood_nice"] = args.flood_nice if q else None
-            results.append(r)
-            if not args.json:
-                print(json.dumps(r), flush=True)
     if args.garbage:
         r = fault_run(
             out / "garbage", source=args.source, frames=args.frames, garbage=True,

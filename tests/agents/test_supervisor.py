@@ -6,6 +6,7 @@ announcement on ``health/supervisor``, process exit) with an upper bound.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 
@@ -342,3 +343,43 @@ def test_an_agent_without_a_token_within_the_startup_timeout_is_killed(tmp_path,
     assert info["restarts"] == 0
     assert stop(proc) == 1
     assert "neverready: no liveliness token after" in launch_log(out)
+
+
+def test_a_query_flood_is_shed_and_every_query_gets_an_answer(tmp_path, endpoint, watcher):
+    """1000 q/s for 2 s on the query agent's own endpoint, beside a map writer: the excess over
+    its rate limit is refused, every query gets a reply (answer or refusal), nothing restarts.
+    (What the flood costs the frame rate is measured by ``cans bench realtime``.)"""
+    import tomllib
+
+    from cans.agents.bench_bus import _Peer
+
+    agents = {
+        "mapwriter": dummy("MapWriter", store="write", trigger="rate", rate_hz=50.0),
+        "query": {"store": "read", "health_period_s": 0.1, "max_queries_per_s": 200.0},
+    }
+    proc, out = _run(tmp_path, endpoint, agents, watcher, keep_defaults=("query",))
+    w = watcher
+    w.wait_alive("mapwriter", "query")
+    own = tomllib.loads((out / "config.toml").read_text())["launch"]["agents"]["query"]["listen"]
+    loader = _Peer("zenoh-load", own[0], 1000.0, 2.0)
+    try:
+        loader.go()
+        got = json.loads(loader.result())
+    finally:
+        loader.close()
+    assert got["sent"] >= 1000 and got["replies"] == got["sent"], got
+    c = w.health
+    w.wait(
+        lambda: (
+            "query" in c
+            and c["query"].counters.get("queries", 0)
+            + c["query"].counters.get("query_overloaded", 0)
+            >= got["sent"]
+        ),
+        what="every load query counted",
+    )
+    q = c["query"].counters
+    assert q["query_overloaded"] > 0 and 0 < q["queries"] < got["sent"]
+    sup = w.wait_supervisor(lambda c: True)
+    assert all(sup[f"{n}.restarts"] == 0 for n in agents), launch_log(out)
+    assert stop(proc) == 0, launch_log(out)
