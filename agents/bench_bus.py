@@ -308,6 +308,21 @@ def _peer_tcp_query(port: int, n: int) -> None:
             threading.Thread(target=serve, args=(conn,), daemon=True).start()
 
 
+def _ready_go_stop() -> threading.Event:
+    """A peer's protocol on stdin: say "ready", wait for a line ("go"), then return an event
+    that is set by the next line (or the end of stdin)."""
+    print("ready", flush=True)
+    sys.stdin.readline()
+    stop = threading.Event()
+
+    def until_told() -> None:
+        sys.stdin.readline()
+        stop.set()
+
+    threading.Thread(target=until_told, daemon=True).start()
+    return stop
+
+
 def _peer_zenoh_load(endpoint: str, qps: float, seconds: float) -> None:
     """Send ``qps`` queries a second for ``seconds`` (asynchronous gets, paced by a timer), or
     until a line (or the end) on stdin; then print ``{"sent", "replies", "qps"}``.
@@ -330,15 +345,7 @@ def _peer_zenoh_load(endpoint: str, qps: float, seconds: float) -> None:
 
     with zenoh.open(_zconf([], [endpoint], mode="client")) as s:
         key = "cans/r0/kvdb/query"
-        print("ready", flush=True)
-        sys.stdin.readline()
-        stop = threading.Event()
-
-        def until_told() -> None:
-            sys.stdin.readline()
-            stop.set()
-
-        threading.Thread(target=until_told, daemon=True).start()
+        stop = _ready_go_stop()
         t0 = time.monotonic()
         sent = 0
         while not stop.is_set():
@@ -373,15 +380,7 @@ def _peer_zenoh_probe(endpoint: str, qps: float, seconds: float) -> None:
 
     queries = [_query(i) for i in range(17)]
     with ZenohBus(BusConfig(mode="client", listen=[], connect=[endpoint])) as bus:
-        print("ready", flush=True)
-        sys.stdin.readline()
-        stop = threading.Event()
-
-        def until_told() -> None:
-            sys.stdin.readline()
-            stop.set()
-
-        threading.Thread(target=until_told, daemon=True).start()
+        stop = _ready_go_stop()
         pacer = _Pacer(qps)
         rtts: list[float] = []
         refused = failed = 0

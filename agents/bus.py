@@ -1179,20 +1179,13 @@ class ZenohBus(Bus):
 
         def on_query(query: Any) -> None:
             with query:
+                key = qkey
                 try:
                     refusal = None if admit is None else admit()
                     if refusal is not None:
                         refuse(query, refusal)
                         return
-                except Exception as exc:  # never raise into Zenoh's thread
-                    self._count(qkey, f"callback:{type(exc).__name__}", str(exc), exc_info=True)
-                    try:
-                        query.reply_err(f"internal error: {type(exc).__name__}".encode())
-                    except self._z.ZError:
-                        pass
-                    return
-                key = str(query.key_expr)
-                try:
+                    key = str(query.key_expr)
                     self._serve(query, key, key if reply_ke is None else reply_ke, handler)
                 except Exception as exc:  # never raise into Zenoh's thread
                     self._count(key, f"callback:{type(exc).__name__}", str(exc), exc_info=True)

@@ -287,7 +287,7 @@ def test_in_process_queryable():
     assert [r.key for r in replies] == ["cans/r0/kvdb/query", "cans/r0/kvdb/other"]
 
 
-def _admit_case(bus, get, get_bytes):
+def _admit_case(bus, get, get_bytes, ready=lambda: True):
     """Shared by both buses: ``admit`` answers before the request is decoded."""
     gate = {"refuse": False, "raise": False}
     handled = []
@@ -303,6 +303,7 @@ def _admit_case(bus, get, get_bytes):
         return note("answer", request.pid)
 
     bus.declare_queryable(Topic.QUERY, handler, admit=admit)
+    assert ready()
     assert [r.message for r in get(note("q", 1))] == [note("answer", 1)]
     gate["refuse"] = True
     for _ in range(3):  # the same refusal each time, the handler never asked
@@ -334,6 +335,7 @@ def test_zenoh_admit_sheds_queries_before_decoding(zpair):
         a,
         lambda m: b.get(Topic.QUERY, m, timeout_s=WAIT_S),
         lambda data: b.get_bytes(Topic.QUERY, data, timeout_s=WAIT_S),
+        lambda: b.wait_for_queryable(Topic.QUERY, WAIT_S),
     )
     assert a.drop_counts() == {("cans/r0/kvdb/query", "callback:RuntimeError"): 1}
 
