@@ -297,19 +297,26 @@ class SharedStoreReader:
 
     def __init__(self, run_id: str, agent: str, *, max_retries: int = 100000) -> None:
         self.prefix = segment_prefix(run_id, agent)
+        self._ctl: shared_memory.SharedMemory | None = None
+        self._cw: np.ndarray | None = None
+        self._seg: shared_memory.SharedMemory | None = None
+        self._segv: np.ndarray | None = None
         try:
             self._ctl = _attach(self.prefix + "_ctl")
         except FileNotFoundError:
             raise StoreError(f"no shared store {self.prefix!r} (is the writer running?)") from None
+        except ValueError:  # "cannot mmap an empty file": the writer is creating it right now
+            raise StoreError(f"shared store {self.prefix!r} is being created") from None
         self._cw = np.frombuffer(self._ctl.buf, dtype=np.uint64, count=8)
-        if int(self._cw[0]) != _MAGIC_CTL:
+        if int(self._cw[0]) != _MAGIC_CTL:  # the writer fills the block, the magic last
             self.close()
-            raise StoreError(f"shared memory {self.prefix}_ctl is not a CANS control block")
+            raise StoreError(
+                f"shared memory {self.prefix}_ctl is not a CANS control block "
+                "(or its writer is still creating it)"
+            )
         nmeta = int(self._cw[5])
         self.metrics = tuple(json.loads(bytes(self._ctl.buf[_META_OFF : _META_OFF + nmeta])))
         self.max_retries = int(max_retries)
-        self._seg: shared_memory.SharedMemory | None = None
-        self._segv: np.ndarray | None = None
         self.retries = 0
         self._cache: tuple[int, object] | None = None
 

@@ -7,6 +7,7 @@ import json
 import pytest
 
 from cans.agents.cli import main as cli_main
+from cans.agents.faults import AGENTS
 
 
 def test_bad_options_are_refused(capsys) -> None:
@@ -24,6 +25,7 @@ def test_one_pair_accounts_for_the_load_and_the_probe(tmp_path, capsys) -> None:
         ["bench", "realtime", "--json", "--source", "synthetic", "--frames", "30"]
         + ["--flood-qps", "400", "--probe-qps", "20", "--out", str(tmp_path)]
         + ["--set", "launch.agents.query.max_queries_per_s=100"]
+        + [x for a in AGENTS for x in ("--set", f"launch.agents.{a}.standby=false")]  # lighter
     )
     assert rc == 0
     res = json.loads(capsys.readouterr().out)

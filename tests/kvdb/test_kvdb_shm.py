@@ -196,3 +196,22 @@ def test_cleanup_run_removes_segments_of_a_killed_writer():
     finally:
         p.kill()
         p.communicate(timeout=30)
+
+
+def test_a_reader_racing_the_writers_creation_gets_a_store_error():
+    # the writer creates the control block (empty, then sized), fills it and writes the
+    # magic last: a reader in between must see "no store yet", never crash
+    prefix = segment_prefix("race" + os.urandom(3).hex(), "dbutil")
+    run, agent = prefix.split("_")[1], "dbutil"
+    path = f"/dev/shm/{prefix}_ctl"
+    fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o600)  # created, not yet sized
+    try:
+        with pytest.raises(StoreError, match="being created"):
+            SharedStoreReader(run, agent)
+        os.ftruncate(fd, 4096)  # sized, still zeros: no magic yet
+        with pytest.raises(StoreError, match="still creating it"):
+            SharedStoreReader(run, agent)
+    finally:
+        os.close(fd)
+        os.unlink(path)
+    assert not os.path.exists(path)
