@@ -355,7 +355,9 @@ def test_a_query_flood_is_shed_and_every_query_gets_an_answer(tmp_path, endpoint
 
     agents = {
         "mapwriter": dummy("MapWriter", store="write", trigger="rate", rate_hz=50.0),
-        "query": {"store": "read", "health_period_s": 0.1, "max_queries_per_s": 200.0},
+        # nice 0: on a loaded machine a nice-19 agent could be starved past the gets' timeout,
+        # and this test is about shedding and accounting, not about the CPU share
+        "query": {"store": "read", "health_period_s": 0.1, "max_queries_per_s": 200.0, "nice": 0},
     }
     proc, out = _run(tmp_path, endpoint, agents, watcher, keep_defaults=("query",))
     w = watcher
