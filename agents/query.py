@@ -407,7 +407,8 @@ class QueryAgent(Agent):
 
     Counters: ``queries``, ``query_errors`` (refused queries), ``query_overloaded`` (beyond
     ``max_queries_per_s`` of its manifest entry: an immediate ``overloaded`` error reply),
-    ``features_sent``, ``direct_endpoint_failed`` (1 when its own endpoint could not be bound).
+    ``features_sent``, ``direct_endpoint_failed`` (1 when its own endpoint could not be bound),
+    ``direct_bus_dropped`` (malformed requests that came in on its own endpoint).
 
     In a realtime run the same queries are also answered on the agent's own endpoints
     (``listen`` of its manifest entry, default ``tcp/127.0.0.1:7448``): a second Zenoh session,
