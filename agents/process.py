@@ -617,9 +617,35 @@ def run_agent(
         writer = config.launch.store_writer()
         try:
             runner = AgentRunner(agent, spec, bus, stop, store_writer=writer, parent_pid=parent_pid)
-            return runner.run()
+            code = runner.run()
         finally:
             timer.close()
+        # the work is done and reported: closing the session and the interpreter's exit
+        # must not hold the stop (SIGKILL after stop_timeout_s would count as a failure)
+        _exit_watchdog(name, min(5.0, spec.stop_timeout_s / 2), code)
+        return code
+
+
+def _exit_watchdog(name: str, seconds: float, code: int) -> None:
+    """End this process with ``code`` if it is still alive ``seconds`` from now (a daemon
+    thread: a normal exit before then leaves no trace). Once, in CI, a promoted spare that
+    had finished did not exit within 10 s of SIGTERM, with an empty log; if that comes back,
+    this turns it into a clean exit and a log line saying where the time went."""
+
+    def fire() -> None:
+        time.sleep(seconds)
+        _log.warning(
+            "agent %s: still not exited %.1f s after it finished (session close or "
+            "interpreter exit hanging); exiting now",
+            name,
+            seconds,
+        )
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+
+    threading.Thread(target=fire, name="exit-watchdog", daemon=True).start()
 
 
 def _warm_spare(cls: type, bus: Any, context: Any, kwargs: dict[str, Any]) -> None:

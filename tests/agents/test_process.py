@@ -271,3 +271,16 @@ def test_niceness_is_validated_and_only_the_query_agent_yields_by_default():
     assert load_config(None, ["launch.agents.query.nice=10"]).launch.agents["query"].nice == 10
     with pytest.raises(ConfigError, match="nice"):
         load_config(None, ["launch.agents.query.nice=20"])
+
+
+def test_the_exit_watchdog_ends_a_finished_agent_that_hangs():
+    code = (
+        "import logging, time; logging.basicConfig(); "
+        "from cans.agents.process import _exit_watchdog; "
+        "_exit_watchdog('x', 0.2, 3); time.sleep(30)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env(), timeout=20
+    )
+    assert out.returncode == 3
+    assert "still not exited 0.2 s after it finished" in out.stderr
