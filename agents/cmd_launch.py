@@ -53,12 +53,13 @@ def main(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from cans.agents.lockstep import prepare_run_dir
-    from cans.agents.supervisor import new_run_id, run_realtime
+    from cans.agents.supervisor import check_agent_endpoints, new_run_id, run_realtime
 
     run_id = args.run_id or new_run_id()
     out = Path(args.out) if args.out else Path("runs") / run_id
     # as cans run: an existing folder is refused unless --resume or --force (its
     # trajectory.tum would otherwise be appended to)
+    check_agent_endpoints(config.launch)  # before --force removes anything
     prepare_run_dir(out, resume=args.resume, force=args.force)
     print(f"cans launch: run {run_id} in {out}; Zenoh on {config.launch.zenoh.listen}", flush=True)
     return run_realtime(config, args.source, out, args.rate, run_id=run_id, frames=args.frames)

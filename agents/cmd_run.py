@@ -44,7 +44,7 @@ def _run(args: argparse.Namespace) -> int:
         from pathlib import Path
 
         from cans.agents.lockstep import prepare_run_dir
-        from cans.agents.supervisor import run_realtime
+        from cans.agents.supervisor import check_agent_endpoints, run_realtime
         from cans.config import DataError
         from cans.imaging.sources import parse_src
 
@@ -52,6 +52,7 @@ def _run(args: argparse.Namespace) -> int:
         spec = parse_src(args.source)
         if spec.scheme in ("tum", "oni", "mat") and not Path(spec.arg).exists():
             raise DataError(f"--source {args.source!r}: {spec.arg!r} does not exist")
+        check_agent_endpoints(cfg.launch)  # before --force removes anything
         prepare_run_dir(args.out, resume=args.resume, force=args.force)
         return run_realtime(cfg, args.source, args.out, args.rate, frames=args.frames)
     from cans.agents.lockstep import run_lockstep

@@ -60,7 +60,14 @@ from cans.config import CansConfig, config_to_toml
 from cans.config.errors import ConfigError, InputError
 from cans.config.launch import AgentSpec
 
-__all__ = ["AgentProc", "Supervisor", "new_run_id", "run_realtime", "write_json_atomic"]
+__all__ = [
+    "AgentProc",
+    "Supervisor",
+    "check_agent_endpoints",
+    "new_run_id",
+    "run_realtime",
+    "write_json_atomic",
+]
 
 _log = logging.getLogger(__name__)
 
@@ -137,6 +144,40 @@ class AgentProc:
             "restart_s": None if self.restart_s is None else round(self.restart_s, 4),
             "spare_pid": None if self.spare is None else self.spare.pid,
         }
+
+
+def check_agent_endpoints(launch: Any) -> None:
+    """Refuse to start when an agent's own endpoint (``listen``, e.g. the query agent's) is
+    already bound on this host, as the router's own port is: otherwise that agent would
+    answer through the router only, and clients trying its endpoint first (``cans query``)
+    would reach whoever holds it, such as another run's query agent.
+
+    Raises
+    ------
+    ConfigError
+        Names the agent, the endpoint and the way out.
+    """
+    import socket
+
+    for name, spec in launch.enabled().items():
+        for ep in spec.listen:
+            proto, _, rest = ep.partition("/")
+            if proto not in ("tcp", "udp"):
+                continue  # nothing to try beforehand
+            host, _, port = rest.split("#", 1)[0].split("?", 1)[0].rpartition(":")
+            host = host.strip("[]")
+            try:
+                family = socket.AF_INET6 if ":" in host else socket.AF_INET
+                kind = socket.SOCK_STREAM if proto == "tcp" else socket.SOCK_DGRAM
+                with socket.socket(family, kind) as sock:
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                    sock.bind((host, int(port)))
+            except (OSError, ValueError) as exc:
+                raise ConfigError(
+                    f"launch.agents.{name}.listen: cannot listen on {ep} ({exc}); is another "
+                    "run on this host using it? Give this run another port, or listen = [] "
+                    "to answer through the router only"
+                ) from None
 
 
 class Supervisor:
@@ -526,6 +567,7 @@ class Supervisor:
         """
         from cans.agents.bus import Topic
 
+        check_agent_endpoints(self.launch)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         (self.out_dir / "config.toml").write_text(config_to_toml(self.config), encoding="utf-8")
         old = self._install_signals()

@@ -153,3 +153,28 @@ def test_query_endpoints_are_the_enabled_query_agents_own():
     assert off.launch.query_endpoints() == []
     none = load_config(overrides=["launch.agents.query.listen=[]"])
     assert none.launch.query_endpoints() == []
+
+
+def test_launch_refuses_an_agent_endpoint_already_in_use(tmp_path, capsys):
+    import socket
+
+    from realtime_harness import free_port
+
+    with socket.create_server(("127.0.0.1", 0)) as held:  # another run's query agent, say
+        port = held.getsockname()[1]
+        cfg = tmp_path / "c.toml"
+        cfg.write_text(
+            f'[launch.zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n'
+            f'[launch.agents.query]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
+        )
+        out = tmp_path / "run"
+        out.mkdir()
+        (out / "trajectory.tum").write_text("0 0 0 0 0 0 0 1\n")  # an earlier run's
+        for cmd in (["launch"], ["run", "--mode", "realtime", "--source", "synthetic"]):
+            rc = cli_main([*cmd, "--config", str(cfg), "--out", str(out), "--force"])
+            assert rc == 2, cmd
+            err = capsys.readouterr().err
+            assert f"launch.agents.query.listen: cannot listen on tcp/127.0.0.1:{port}" in err
+            assert "listen = []" in err
+            # refused before --force removed anything
+            assert [p.name for p in out.iterdir()] == ["trajectory.tum"]
