@@ -84,8 +84,9 @@ class AgentSpec(Section):
         description="Agents with queryables: endpoints of a second Zenoh session of the agent "
         "(a peer that only listens) answering the same queries, so a client connecting here "
         "skips the router: one hop less, and a query flood never passes the router the "
-        "pipeline's messages go through. [] = answer through the router only. An endpoint "
-        "that cannot be bound is a warning (queries still come through the router)",
+        "pipeline's messages go through. [] = answer through the router only. cans launch "
+        "refuses to start when one is already bound on this host; one lost later is a "
+        "warning (queries still come through the router)",
     )
     store: Literal["none", "read", "write"] = Field(
         "none",
