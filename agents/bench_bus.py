@@ -375,33 +375,24 @@ def _peer_zenoh_probe(endpoint: str, qps: float, seconds: float) -> None:
     answered ones (``p50_us``, ``p99_us``, ``max_us``, ``answered``) and the count of the
     others (``refused``: an error reply such as ``overloaded`` or ``no map yet``; ``failed``:
     no reply)."""
-    from cans.agents.bus import Topic, ZenohBus
+    from cans.agents.bus import ZenohBus
     from cans.config.bus import BusConfig
 
     queries = [_query(i) for i in range(17)]
     with ZenohBus(BusConfig(mode="client", listen=[], connect=[endpoint])) as bus:
         stop = _ready_go_stop()
         pacer = _Pacer(qps)
-        rtts: list[float] = []
-        refused = failed = 0
+        probes: list[Probe] = []
         t_end = time.monotonic() + seconds
-        i = 0
         while not stop.is_set() and time.monotonic() < t_end:
             pacer.wait()
-            t0 = time.perf_counter()
-            replies = bus.get(Topic.QUERY, queries[i % 17], timeout_s=2.0)
-            dt = time.perf_counter() - t0
-            i += 1
-            if len(replies) != 1 or not replies[0].ok:
-                failed += 1
-            elif replies[0].message.error is not None:
-                refused += 1
-            else:
-                rtts.append(dt)
+            probes.append(_bus_probe(bus, queries[len(probes) % 17]))
+    split = _split(probes)
+    rtts = split["rtts"]
     res = {
         "answered": len(rtts),
-        "refused": refused,
-        "failed": failed,
+        "refused": split["refused"],
+        "failed": split["failed"],
         "p50_us": round(1e6 * _pct(rtts, 50)) if rtts else None,
         "p99_us": round(1e6 * _pct(rtts, 99)) if rtts else None,
         "max_us": round(1e6 * max(rtts)) if rtts else None,
@@ -479,6 +470,12 @@ class _Peer:
 
     def result(self, timeout: float = 60.0) -> str:
         return self.proc.stdout.readline().strip()
+
+    def stop(self) -> dict[str, Any]:
+        """Tell a peer started with :func:`_ready_go_stop` to stop; its JSON result."""
+        self.proc.stdin.write("stop\n")
+        self.proc.stdin.flush()
+        return json.loads(self.result())
 
     def close(self) -> None:
         try:
@@ -700,15 +697,7 @@ def _zenoh_queries(
                 probes = []
                 for i in range(count):
                     pacer.wait()
-                    t0 = time.perf_counter()
-                    replies = bus.get(Topic.QUERY, queries[i % 17], timeout_s=2.0)
-                    dt = time.perf_counter() - t0
-                    if len(replies) != 1 or not replies[0].ok:
-                        probes.append((dt, "failed"))
-                    elif replies[0].message.error is not None:  # "overloaded"
-                        probes.append((dt, "refused"))
-                    else:
-                        probes.append((dt, "ok"))
+                    probes.append(_bus_probe(bus, queries[i % 17]))
                 return probes
 
             measure = measure_raw if server == "raw" else measure_bus
@@ -717,6 +706,19 @@ def _zenoh_queries(
         finally:
             peer.close()
     return out
+
+
+def _bus_probe(bus: Any, query: Any) -> Probe:
+    """One range query through ``bus`` (a :class:`ZenohBus`), timed to the decoded reply, and
+    how it ended: ``ok``, ``refused`` (an error reply such as ``overloaded``) or ``failed``."""
+    from cans.agents.bus import Topic
+
+    t0 = time.perf_counter()
+    replies = bus.get(Topic.QUERY, query, timeout_s=2.0)
+    dt = time.perf_counter() - t0
+    if len(replies) != 1 or not replies[0].ok:
+        return dt, "failed"
+    return dt, "refused" if replies[0].message.error is not None else "ok"
 
 
 def _split(probes: list[Probe]) -> dict[str, Any]:

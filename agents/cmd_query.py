@@ -9,8 +9,6 @@ from typing import Any
 from cans.agents.cli import add_config_options, config_from_args
 from cans.config.errors import InputError
 
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
-
 
 def parse_range(text: str) -> tuple[str, float | None, float | None]:
     """Parse ``metric=lo:hi`` (a missing or empty side is unbounded: ``x=:1``, ``y=0:``).
@@ -45,12 +43,15 @@ def parse_range(text: str) -> tuple[str, float | None, float | None]:
 
 def add_client_options(p: argparse.ArgumentParser) -> None:
     """``--connect`` (repeatable) and ``--robot`` for Zenoh clients."""
+    from cans.config.launch import ZenohEndpoints
+
+    router = ZenohEndpoints().listen[0]
     p.add_argument(
         "--connect",
         action="append",
         metavar="ENDPOINT",
         help="Zenoh endpoint of the run (repeatable; default: the configured router, "
-        f"launch.zenoh.listen, i.e. {DEFAULT_CONNECT}; cans query tries the query agent's own "
+        f"launch.zenoh.listen, i.e. {router}; cans query tries the query agent's own "
         "endpoint, launch.agents.query.listen, first)",
     )
     p.add_argument("--robot", help="robot name (default: bus.robot of the configuration)")

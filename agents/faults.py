@@ -229,9 +229,9 @@ def fault_run(
         enabled = list(base.launch.enabled())
         ok = watch.wait(lambda: {a for a, up, _ in watch.tokens if up} >= set(enabled), 120)
         report["all_started"] = ok
-        if flood_qps:
-            from cans.agents.bench_bus import _Peer
+        from cans.agents.bench_bus import _Peer
 
+        if flood_qps:
             loader = _Peer("zenoh-load", query_ep[0], flood_qps, timeout_s, session=True)
             if flood_nice:  # its own session, so its autogroup is its own to renice
                 from cans.agents.process import set_niceness
@@ -239,8 +239,6 @@ def fault_run(
                 set_niceness(flood_nice, pid=loader.proc.pid)
             loader.go()
         if probe_qps:
-            from cans.agents.bench_bus import _Peer
-
             probe = _Peer("zenoh-probe", query_ep[0], probe_qps, timeout_s)
             probe.go()
         if garbage:
@@ -278,15 +276,9 @@ def fault_run(
         rc = proc.wait(timeout_s)
         report["rc"] = rc
         if loader is not None:  # what the loader sent and got back while the run went on
-            loader.proc.stdin.write("stop\n")
-            loader.proc.stdin.flush()
-            report["flood"] = json.loads(loader.result())
-            report["flood"]["endpoint"] = query_ep[0]
+            report["flood"] = {**loader.stop(), "endpoint": query_ep[0]}
         if probe is not None:  # query round trips while the run went on
-            probe.proc.stdin.write("stop\n")
-            probe.proc.stdin.flush()
-            report["probe"] = json.loads(probe.result())
-            report["probe"].update(endpoint=query_ep[0], qps=probe_qps)
+            report["probe"] = {**probe.stop(), "endpoint": query_ep[0], "qps": probe_qps}
         report["frame_to_state_ms"] = watch.latency_ms()
         if victim is not None:
             final_c, final_t = _confirmed_ids(out / "map.sqlite")
