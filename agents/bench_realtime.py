@@ -72,6 +72,22 @@ def _row(r: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def flood_ratios(runs: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+    """``flood_fps_over_baseline`` (median flooded rate over median baseline rate) and
+    ``per_pair`` (each flooded run over the baseline run before it) of ``runs``
+    (``{"baseline": [...], "flood": [...]}``, rows with ``fps_while_running``; a run without a
+    rate counts as 0). NaN where a baseline rate is 0."""
+    fps = {n: [r["fps_while_running"] or 0.0 for r in runs[n]] for n in ("baseline", "flood")}
+    base, flood = fps["baseline"], fps["flood"]
+    if len(base) != len(flood) or not base:
+        raise ValueError(f"expected pairs of runs, got {len(base)} baselines, {len(flood)} floods")
+    med = statistics.median(base)
+    return {
+        "flood_fps_over_baseline": statistics.median(flood) / med if med > 0 else float("nan"),
+        "per_pair": [f / b if b > 0 else float("nan") for b, f in zip(base, flood, strict=True)],
+    }
+
+
 def main(args: argparse.Namespace) -> int:
     """Run the pairs; print a table (or one JSON object with ``--json``)."""
     from cans.agents.faults import fault_run
@@ -103,21 +119,13 @@ def main(args: argparse.Namespace) -> int:
     finally:
         if tmp is not None:
             tmp.cleanup()
-    fps = {n: [r["fps_while_running"] or 0.0 for r in rs] for n, rs in runs.items()}
     res: dict[str, Any] = {
         "source": args.source,
         "frames": args.frames,
         "flood_qps": args.flood_qps,
         "query_via": args.query_via,
         "runs": runs,
-        "ratios": {
-            "flood_fps_over_baseline": (
-                statistics.median(fps["flood"]) / statistics.median(fps["baseline"])
-                if min(fps["baseline"]) > 0
-                else float("nan")
-            ),
-            "per_pair": [f / b if b else float("nan") for b, f in zip(*fps.values(), strict=True)],
-        },
+        "ratios": flood_ratios(runs),
     }
     if args.json:
         print(json.dumps(res, indent=2))

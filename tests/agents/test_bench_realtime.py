@@ -1,13 +1,23 @@
-"""Smoke test of ``cans bench realtime`` (figures are never asserted, only accounting)."""
+"""``cans bench realtime``: its options and its arithmetic (figures are never asserted).
+
+Its whole runs are not part of the suite: two realtime runs with seven agents each load both
+cores for half a minute, which made the timing tests running beside them fail one time in
+three. Its parts are tested here and elsewhere: the ratios and the probe below, the load in
+``test_supervisor.py`` (the flood test); ``fault_run`` (the faults harness) is run by hand,
+with its figures in docs/realtime.md.
+"""
 
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
+from realtime_harness import free_port
 
+from cans.agents.bench_bus import _Peer, _store
+from cans.agents.bench_realtime import flood_ratios
 from cans.agents.cli import main as cli_main
-from cans.agents.faults import AGENTS
 
 
 def test_bad_options_are_refused(capsys) -> None:
@@ -16,26 +26,46 @@ def test_bad_options_are_refused(capsys) -> None:
         assert "expected" in capsys.readouterr().err
 
 
+def test_flood_ratios_against_a_hand_computation() -> None:
+    rows = lambda *v: [{"fps_while_running": x} for x in v]  # noqa: E731
+    r = flood_ratios({"baseline": rows(16.0, 18.0, 17.0), "flood": rows(12.0, 15.0, None)})
+    assert r["flood_fps_over_baseline"] == pytest.approx(12.0 / 17.0)  # medians 12 and 17
+    assert r["per_pair"] == pytest.approx([0.75, 15.0 / 18.0, 0.0])
+    zero = flood_ratios({"baseline": rows(0.0), "flood": rows(3.0)})
+    assert math.isnan(zero["flood_fps_over_baseline"]) and math.isnan(zero["per_pair"][0])
+    with pytest.raises(ValueError, match="pairs"):
+        flood_ratios({"baseline": rows(1.0), "flood": []})
+
+
 @pytest.mark.zenoh
-@pytest.mark.timeout(300)
-def test_one_pair_accounts_for_the_load_and_the_probe(tmp_path, capsys) -> None:
-    # one short pair: every run completes, the load reaches the query agent (answered and
-    # refused), the probe times its queries; the rates are reported, never judged here
-    rc = cli_main(
-        ["bench", "realtime", "--json", "--source", "synthetic", "--frames", "30"]
-        + ["--flood-qps", "400", "--probe-qps", "20", "--out", str(tmp_path)]
-        + ["--set", "launch.agents.query.max_queries_per_s=100"]
-        + [x for a in AGENTS for x in ("--set", f"launch.agents.{a}.standby=false")]  # lighter
+@pytest.mark.timeout(60)
+def test_the_probe_times_answered_queries_and_counts_refusals() -> None:
+    from cans.agents.agent import RunContext
+    from cans.agents.bus import ZenohBus
+    from cans.agents.query import QueryAgent
+    from cans.config import CansConfig
+    from cans.config.bus import BusConfig
+    from cans.config.launch import AgentSpec
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    store = _store(200, seed=3)
+    spec = AgentSpec(queryables=["kvdb/query"], max_queries_per_s=20.0)  # burst 10
+    with ZenohBus(BusConfig(mode="router", listen=[ep], connect=[])) as bus:
+        agent = QueryAgent(
+            bus, RunContext(config=CansConfig(), store=store, extras={"agent_spec": spec})
+        )
+        agent.setup()
+        probe = _Peer("zenoh-probe", ep, 200.0, 0.5)
+        try:
+            probe.go()
+            got = json.loads(probe.result())  # ends by itself after 0.5 s
+        finally:
+            probe.close()
+        agent.close()
+    sent = got["answered"] + got["refused"] + got["failed"]
+    assert (
+        got["failed"] == 0
+        and sent == agent.counters["queries"] + agent.counters["query_overloaded"]
     )
-    assert rc == 0
-    res = json.loads(capsys.readouterr().out)
-    (base,), (flood,) = res["runs"]["baseline"], res["runs"]["flood"]
-    for r in (base, flood):
-        assert r["rc"] == 0 and r["restarts"] == {} and r["fps_while_running"] > 0
-        p = r["probe"]
-        assert p["answered"] + p["refused"] + p["failed"] > 0
-    assert "flood" not in base and flood["flood"]["sent"] > 0
-    q = flood["query_counters"]
-    assert q["queries"] > 0 and q["query_overloaded"] > 0  # 400 q/s against a limit of 100
-    assert res["ratios"]["flood_fps_over_baseline"] > 0
-    assert len(res["ratios"]["per_pair"]) == 1
+    assert got["answered"] == agent.counters["queries"] > 0 and got["refused"] > 0
+    assert got["p50_us"] > 0 and got["p99_us"] >= got["p50_us"]
