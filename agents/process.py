@@ -31,11 +31,17 @@ process outlives a killed supervisor for longer than one wait. On SIGTERM or SIG
 within ``drain_s``), calls :meth:`~cans.agents.agent.Agent.finish`, withdraws the token, closes
 the session and exits 0. An exception other than a :class:`~cans.config.errors.CansError` is a
 bug: it propagates (exit 1) and the supervisor applies the restart policy.
+
+Stack dumps (:func:`enable_stack_dumps`): ``kill -USR1 PID`` writes the stack of every thread
+of the agent to its log and lets it run on; a crash in native code (SIGSEGV, SIGABRT, ...)
+writes them too. The supervisor sends SIGUSR1 before it kills a hung agent, so its log says
+where it hung.
 """
 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import inspect
 import logging
 import os
@@ -48,12 +54,36 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["AgentRunner", "agent_bus_config", "build_parser", "main"]
+__all__ = ["AgentRunner", "agent_bus_config", "build_parser", "enable_stack_dumps", "main"]
 
 _log = logging.getLogger(__name__)
 _COUNTER_BAD = re.compile(r"[^A-Za-z0-9_:./\-]")
 #: Most consecutive steps in one wake-up of an event-driven agent before health is checked.
 _MAX_BURST = 1000
+
+
+#: The signal that makes a CANS process write every thread's stack to stderr (its log).
+STACK_DUMP_SIGNAL = signal.SIGUSR1
+
+
+def enable_stack_dumps(*, fatal: bool = True) -> bool:
+    """Make :data:`STACK_DUMP_SIGNAL` (SIGUSR1) write every thread's Python stack to stderr,
+    and with ``fatal`` a fatal signal (SIGSEGV, SIGFPE, SIGABRT, SIGBUS, SIGILL) too, via
+    :mod:`faulthandler`.
+
+    The dump is written by the signal handler itself, so it works while the main thread is
+    blocked in native code (a Zenoh call, a lock); the process then runs on. Returns False
+    (nothing installed) when stderr has no file descriptor, as under some test captures;
+    ``faulthandler.unregister(STACK_DUMP_SIGNAL)`` undoes it.
+    """
+    try:
+        sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):
+        return False
+    if fatal:
+        faulthandler.enable(all_threads=True)
+    faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True, chain=False)
+    return True
 
 
 def agent_bus_config(config: Any, connect: Sequence[str]) -> Any:
@@ -452,6 +482,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
         format=f"%(asctime)s {args.agent}[%(process)d] %(levelname)s %(name)s: %(message)s",
     )
+    enable_stack_dumps()
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: Any) -> None:

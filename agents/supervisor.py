@@ -9,7 +9,10 @@ to ``DIR/config.toml``, and starts every enabled agent of the manifest as its ow
 Watching. An agent is ``starting`` until its liveliness token ``cans/<robot>/alive/<agent>``
 appears (then ``running``); a token that does not appear within ``startup_timeout_s``, or a
 running agent's token that stays gone for ``liveliness_timeout_s`` (a hung or cut-off process),
-gets the process group killed. Process exits are seen at once (SIGCHLD wakes the loop).
+gets the process group killed: first SIGUSR1, which makes the agent write every thread's stack
+to its log (:func:`cans.agents.process.enable_stack_dumps`), and SIGKILL
+:data:`STACK_DUMP_WAIT_S` later. Process exits are seen at once (SIGCHLD wakes the loop).
+``kill -USR1`` on the supervisor writes its own stacks to its stderr.
 
 Restarting. Once an agent runs, a warm spare of it is started (``standby = true``, the default:
 ``python -m cans.agents.process ... --standby`` imports everything, opens its session and waits
@@ -32,7 +35,7 @@ Stopping. On SIGINT/SIGTERM, or when ``launch.finish_agent`` (the sensor) report
 state ``finished`` (end of a recorded source), the agents of ``launch.stop_order`` are stopped
 one after the other -- SIGTERM, the agent drains its inputs and calls ``finish`` (dbutil flushes
 the buffer and commits), exit awaited up to ``stop_timeout_s`` -- and then all others together;
-stragglers are killed. Finally every segment of the run is removed
+stragglers get SIGUSR1 (their stacks in their logs) and are killed. Finally every segment of the run is removed
 (:func:`cans.kvdb.shm.cleanup_run`) and ``summary.json`` is written (frames = ``slam/state``
 messages seen, rates, restarts, the agents' last health counters and drops); the agents write
 the rest of the run's files themselves (slam ``trajectory.tum``, dbutil ``map.sqlite`` and
@@ -41,6 +44,7 @@ the rest of the run's files themselves (slam ``trajectory.tum``, dbutil ``map.sq
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import logging
 import os
@@ -56,6 +60,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cans.agents.process import STACK_DUMP_SIGNAL, enable_stack_dumps
 from cans.config import CansConfig, config_to_toml
 from cans.config.errors import ConfigError, InputError
 from cans.config.launch import AgentSpec
@@ -70,6 +75,9 @@ __all__ = [
 ]
 
 _log = logging.getLogger(__name__)
+
+#: Seconds between the SIGUSR1 that makes a hung agent write its stacks and its SIGKILL.
+STACK_DUMP_WAIT_S = 0.25
 
 
 def new_run_id() -> str:
@@ -124,6 +132,7 @@ class AgentProc:
     restart_s: float | None = None
     exits: int = 0
     killing: bool = False
+    kill_at: float | None = None  # when the SIGKILL that follows a stack-dump request is due
     restart_times: deque = field(default_factory=deque)
     delays: list[float] = field(default_factory=list)
     health: dict[str, Any] = field(default_factory=dict)
@@ -378,11 +387,8 @@ class Supervisor:
         try:
             spare.wait(self.launch.kill_timeout_s)
         except subprocess.TimeoutExpired:
-            try:
-                os.killpg(spare.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            spare.wait(5)
+            _log.error("the spare of %s did not exit on EOF: killed (its stacks: its log)", a.name)
+            self._kill_straggler(spare)
 
     def _spawn(self, a: AgentProc, now: float) -> None:
         if not self._promote_spare(a):
@@ -390,6 +396,7 @@ class Supervisor:
         a.state = "starting"
         a.alive = False
         a.killing = False
+        a.kill_at = None
         a.started_at = now
         a.token_lost_at = None
         a.next_start_at = None
@@ -402,6 +409,30 @@ class Supervisor:
             os.killpg(a.proc.pid, sig)
         except ProcessLookupError:
             pass
+
+    def _kill_hung(self, a: AgentProc, now: float) -> None:
+        """Ask the hung agent for its stacks (SIGUSR1, written to its log); :meth:`_check`
+        sends the SIGKILL :data:`STACK_DUMP_WAIT_S` later."""
+        self._signal(a, STACK_DUMP_SIGNAL)
+        a.killing = True
+        a.kill_at = now + STACK_DUMP_WAIT_S
+
+    def _kill_straggler(self, proc: subprocess.Popen) -> None:
+        """SIGUSR1 (its stacks to its log), then SIGKILL the process group of ``proc`` and reap
+        it (blocking: used while stopping)."""
+        for sig in (STACK_DUMP_SIGNAL, signal.SIGKILL):
+            try:
+                os.killpg(proc.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                proc.wait(
+                    STACK_DUMP_WAIT_S if sig == STACK_DUMP_SIGNAL else self.launch.kill_timeout_s
+                )
+                break
+            except subprocess.TimeoutExpired:
+                if sig == signal.SIGKILL:
+                    raise
 
     def _cleanup_segments(self, agent: str | None) -> list[str]:
         from cans.kvdb import shm
@@ -497,23 +528,34 @@ class Supervisor:
                 if a.proc.poll() is not None:
                     self._on_exit(a, now)
                     changed = True
-                elif a.killing:  # SIGKILL sent: SIGCHLD wakes the loop to reap it
-                    pass
+                elif a.killing:  # SIGKILL due or sent: SIGCHLD wakes the loop to reap it
+                    if a.kill_at is not None:
+                        if now >= a.kill_at:
+                            self._signal(a, signal.SIGKILL)
+                            a.kill_at = None
+                        else:
+                            deadline = min(deadline, a.kill_at)
                 elif a.state == "starting":
                     limit = a.started_at + spec.startup_timeout_s
                     if now >= limit:
                         _log.error(
-                            "%s: no liveliness token after %.1f s", a.name, now - a.started_at
+                            "%s: no liveliness token after %.1f s (its stacks: its log)",
+                            a.name,
+                            now - a.started_at,
                         )
-                        self._signal(a, signal.SIGKILL)
-                        a.killing = True
+                        self._kill_hung(a, now)
+                        deadline = min(deadline, a.kill_at)
                     deadline = min(deadline, limit)
                 elif a.token_lost_at is not None:
                     limit = a.token_lost_at + spec.liveliness_timeout_s
                     if now >= limit:
-                        _log.error("%s: liveliness lost for %.1f s", a.name, now - a.token_lost_at)
-                        self._signal(a, signal.SIGKILL)
-                        a.killing = True
+                        _log.error(
+                            "%s: liveliness lost for %.1f s (its stacks: its log)",
+                            a.name,
+                            now - a.token_lost_at,
+                        )
+                        self._kill_hung(a, now)
+                        deadline = min(deadline, a.kill_at)
                     deadline = min(deadline, limit)
             if a.state == "backoff" and a.next_start_at is not None:
                 if now >= a.next_start_at:
@@ -571,6 +613,7 @@ class Supervisor:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         (self.out_dir / "config.toml").write_text(config_to_toml(self.config), encoding="utf-8")
         old = self._install_signals()
+        dumps = bool(old) and enable_stack_dumps(fatal=False)  # kill -USR1: stacks to stderr
         self._t0 = time.monotonic()
         killed = False
         try:
@@ -601,6 +644,8 @@ class Supervisor:
         finally:
             for sig, fn in old.items():
                 signal.signal(sig, fn)
+            if dumps:
+                faulthandler.unregister(STACK_DUMP_SIGNAL)
             for a in self.agents.values():
                 if a.spare is not None and a.spare.poll() is None:
                     os.killpg(a.spare.pid, signal.SIGKILL)
@@ -644,11 +689,12 @@ class Supervisor:
                     a.proc.wait(a.spec.stop_timeout_s)
                 except subprocess.TimeoutExpired:
                     _log.error(
-                        "%s did not stop within %.1f s: killed", a.name, a.spec.stop_timeout_s
+                        "%s did not stop within %.1f s: killed (its stacks: its log)",
+                        a.name,
+                        a.spec.stop_timeout_s,
                     )
-                    self._signal(a, signal.SIGKILL)
+                    self._kill_straggler(a.proc)
                     killed = True
-                    a.proc.wait(self.launch.kill_timeout_s)
                 if a.state in ("exited", "failed", "stopped"):
                     continue  # its exit was handled before the stop
                 a.last_exit = a.proc.returncode

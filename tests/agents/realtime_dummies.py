@@ -161,6 +161,16 @@ class Idle(_Logged):
         return False
 
 
+class HangsInFinish(Idle):
+    """Its ``finish`` never returns: only the supervisor's kill after ``stop_timeout_s`` ends it."""
+
+    name = "hangsinfinish"
+
+    def finish(self) -> None:
+        super().finish()
+        threading.Event().wait()  # hung on purpose
+
+
 class MapWriter(_Logged):
     """Owns an in-memory store and adds one feature (x = 0, 1, 2, ...) per step up to
     ``total``; with ``store = "write"`` the runner shares it after every step."""

@@ -121,13 +121,16 @@ def start_launch(config_file: Path, out_dir: Path, *extra: str) -> subprocess.Po
     """``cans launch --config F --out DIR`` as a subprocess (its own process group)."""
     cmd = [sys.executable, "-m", "cans.agents.cli", "launch", "--config", str(config_file)]
     cmd += ["--out", str(out_dir), "--run-id", "t" + os.urandom(3).hex(), *extra]
-    log = open(out_dir.parent / f"{out_dir.name}-launch.log", "wb")
+    path = out_dir.parent / f"{out_dir.name}-launch.log"
+    log = open(path, "wb")
     try:
-        return subprocess.Popen(
+        proc = subprocess.Popen(
             cmd, stdout=log, stderr=subprocess.STDOUT, env=env(), cwd=ROOT, start_new_session=True
         )
     finally:
         log.close()
+    proc.launch_log = path  # type: ignore[attr-defined]  # for stop()'s failure message
+    return proc
 
 
 def agents_json(out_dir: Path) -> dict[str, Any]:
@@ -135,17 +138,25 @@ def agents_json(out_dir: Path) -> dict[str, Any]:
 
 
 def stop(proc: subprocess.Popen, timeout: float = WAIT_S) -> int:
-    """SIGTERM the supervisor, wait for it; kill its group if it hangs."""
+    """SIGTERM the supervisor, wait for it; if it hangs, ask for its stacks (SIGUSR1), kill its
+    group and fail with the end of its log (where the stacks are)."""
     import signal
+    import time
 
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
     try:
         return proc.wait(timeout)
     except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(1.0)
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(5)
-        raise
+        path = getattr(proc, "launch_log", None)
+        tail = path.read_text(errors="replace")[-6000:] if path and path.exists() else ""
+        raise AssertionError(
+            f"the supervisor did not stop within {timeout} s of SIGTERM; its log ends:\n{tail}"
+        ) from None
 
 
 def launch_log(out_dir: Path) -> str:

@@ -153,6 +153,20 @@ def test_a_busy_producer_stops_promptly_on_sigterm(tmp_path, watcher):
     assert [e for a, e, _, _ in read_events(tmp_path) if a == "slowproducer"][-1] == "finish"
 
 
+def test_sigusr1_writes_every_threads_stack_to_the_log_and_the_agent_runs_on(tmp_path, watcher):
+    proc = spawn(tmp_path, watcher, "echo", "Echo")
+    watcher.wait_alive("echo")
+    proc.send_signal(signal.SIGUSR1)
+    assert watcher.bus.wait_for_subscriber(Topic.GOAL, 10)
+    watcher.bus.publish(Topic.GOAL, GoalMsg(position_m=np.array([1.0, 0.0, 0.0])))
+    counters(watcher, "echo", lambda c: c.get("planning/goal.received") == 1, "a goal after it")
+    rc, out = finish(proc)
+    assert rc == 0, out
+    # faulthandler's dump: every Python thread with its frames, the main one in the runner
+    assert "(most recent call first)" in out, out
+    assert "in run_agent" in out and "in main" in out, out
+
+
 def test_an_idle_event_driven_agent_stops_on_sigterm_without_waiting_out_its_idle(
     tmp_path, watcher
 ):

@@ -128,8 +128,11 @@ def test_sigterm_stops_in_order_and_every_agent_finishes(tmp_path, endpoint, wat
     }
     proc, out = _run(tmp_path, endpoint, agents, watcher, stop_order=["a", "b"])
     watcher.wait_alive("a", "b", "c", "d")
+    proc.send_signal(signal.SIGUSR1)  # its stacks to its log; it runs on
+    watcher.wait(lambda: "(most recent call first)" in launch_log(out), what="the stack dump")
     rc = stop(proc)
     assert rc == 0, launch_log(out)
+    assert "supervisor.py" in launch_log(out) and "in run_realtime" in launch_log(out)
     ev = read_events(out)
     fin = {a: t for a, e, t, _ in ev if e == "finish"}
     assert set(fin) == {"a", "b", "c", "d"}
@@ -146,6 +149,20 @@ def test_sigterm_stops_in_order_and_every_agent_finishes(tmp_path, endpoint, wat
     for v in info.values():
         with pytest.raises(ProcessLookupError):
             os.kill(v["pid"], 0)
+
+
+def test_an_agent_that_does_not_stop_is_killed_after_giving_its_stacks(tmp_path, endpoint, watcher):
+    agents = {"hangsinfinish": dummy("HangsInFinish", stop_timeout_s=1.0), "idle": dummy("Idle")}
+    proc, out = _run(tmp_path, endpoint, agents, watcher)
+    watcher.wait_alive("hangsinfinish", "idle")
+    assert stop(proc) == 1  # a stop that had to kill
+    info = agents_json(out)
+    assert info["hangsinfinish"]["state"] == "failed", info
+    assert info["hangsinfinish"]["last_exit"] == -signal.SIGKILL, info
+    assert info["idle"]["state"] == "stopped", info
+    assert "hangsinfinish did not stop within 1.0 s" in launch_log(out)
+    log = (out / "logs" / "hangsinfinish.log").read_text(errors="replace")
+    assert "(most recent call first)" in log and "in finish" in log, log[-3000:]
 
 
 def test_end_of_source_stops_the_run(tmp_path, endpoint):
@@ -329,6 +346,9 @@ def test_a_process_without_its_token_is_killed_after_the_liveliness_timeout(
     assert info["state"] == "failed" and info["last_exit"] == -signal.SIGKILL
     assert stop(proc) == 1
     assert "zombie: liveliness lost" in launch_log(out)
+    # before the kill it was asked for its stacks: the log shows where it hung
+    log = (out / "logs" / "zombie.log").read_text(errors="replace")
+    assert log.count("(most recent call first)") >= 2 and "in step" in log, log[-3000:]
 
 
 def test_an_agent_without_a_token_within_the_startup_timeout_is_killed(tmp_path, endpoint, watcher):
@@ -343,6 +363,8 @@ def test_an_agent_without_a_token_within_the_startup_timeout_is_killed(tmp_path,
     assert info["restarts"] == 0
     assert stop(proc) == 1
     assert "neverready: no liveliness token after" in launch_log(out)
+    log = (out / "logs" / "neverready.log").read_text(errors="replace")
+    assert "(most recent call first)" in log and "in setup" in log, log[-3000:]
 
 
 def test_a_query_flood_is_shed_and_every_query_gets_an_answer(tmp_path, endpoint, watcher):
