@@ -24,13 +24,23 @@ something on a loaded machine:
   server and the probe: its CPU use (``loader_cpu``, cores) and the server's (``server_cpu``)
   over the load phase are reported with each variant, and so is the server's and the client's
   CPU time per idle probe (``server_cpu_us`` from ``/proc``, ``client_cpu_us``).
+- ``e2e``: a frame's way through the realtime pipeline, a whole ``cans launch`` run of
+  ``--e2e-frames`` frames of ``--e2e-source`` at ``--rate 1`` (:func:`cans.agents.faults.fault_run`,
+  the default manifest): from the frame's publication to its SLAM state (slam's prediction
+  after its visual odometry) and to imaging's features of it, both as a watcher process sees
+  them. The peer in the same run is imaging's own step median from ``summary.json``:
+  ``e2e_features_p50_over_imaging_step`` is what the bus, the hand-overs, the wait for the
+  latest frame and the scheduling add to imaging's compute. slam's step median is printed
+  beside the state's latency but is no peer (its steps are of several kinds: odometry on a
+  frame, an update on matches). There is no TCP baseline for this part: no TCP pipeline
+  exists.
 - ``breakdown``: the steps of that round trip in one process, back to back (process CPU time,
   medians): the query's encode and decode, the answer (``Store.search``, ``Store.get``, the
   reply's columns), the reply's encode and decode, with the pydantic model's decode as the peer
   of the hand-written one. Warm caches make these the floor of each step.
 
 Run ``cans bench bus [--json] [--only query] [--load-qps Q] [--load-s S] [--probe-qps P]
-[--agent-max-qps R]``. Peers are
+[--agent-max-qps R] [--e2e-source SRC] [--e2e-frames N]``. Peers are
 ``python -m cans.agents.bench_bus ROLE ...``.
 """
 
@@ -800,7 +810,7 @@ def _tcp_queries(
 
 
 #: The parts of the benchmark, for ``--only``.
-PARTS = ("frames", "features", "query", "breakdown")
+PARTS = ("frames", "features", "query", "e2e", "breakdown")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -827,10 +837,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "launch.agents.query.max_queries_per_s)",
     )
     parser.add_argument(
+        "--e2e-source", default="synthetic", help="what the e2e part's run replays (synthetic)"
+    )
+    parser.add_argument("--e2e-frames", type=int, default=90, help="frames of the e2e run (90)")
+    parser.add_argument(
         "--only",
         action="append",
         choices=PARTS,
-        help="run only this part (repeatable): frames, features, query or breakdown",
+        help="run only this part (repeatable): " + ", ".join(PARTS),
     )
 
 
@@ -869,6 +883,35 @@ def _features_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
     res["ratios"]["features_zenoh_over_tcp"] = (
         f["zenoh"]["msgs_per_s"] / f["tcp_msgpack"]["msgs_per_s"]
     )
+
+
+def _e2e_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
+    """A frame's latency to its SLAM state and to its features through a whole realtime run,
+    against the step medians of slam and imaging in the same run (module notes)."""
+    import tempfile
+    from pathlib import Path
+
+    from cans.agents.faults import fault_run
+
+    with tempfile.TemporaryDirectory(prefix="cans-bench-e2e-") as tmp:
+        r = fault_run(Path(tmp) / "run", source=args.e2e_source, frames=args.e2e_frames)
+    state, feats = r.get("frame_to_state_ms"), r.get("frame_to_features_ms")
+    if r.get("rc") != 0 or not state or not feats:
+        raise RuntimeError(
+            f"the e2e run did not complete (exit {r.get('rc')}, agents {r.get('states')}, "
+            f"frame to state {state}, frame to features {feats})"
+        )
+    stages = r.get("stage_ms_median") or {}
+    res["e2e"] = {
+        "source": args.e2e_source,
+        "frames": args.e2e_frames,
+        "fps_while_running": r.get("fps_while_running"),
+        "frame_to_state_ms": state,
+        "frame_to_features_ms": feats,
+        "step_ms_median": {a: stages.get(a) for a in ("imaging", "slam")},
+    }
+    if stages.get("imaging"):  # slam's steps are of several kinds: its median is no peer
+        res["ratios"]["e2e_features_p50_over_imaging_step"] = feats["p50"] / stages["imaging"]
 
 
 def _cpu_us(fn, number: int = 2000, repeat: int = 5) -> float:
@@ -984,7 +1027,7 @@ def main(args: argparse.Namespace) -> int:
     """Run the benchmark; print the figures (or one JSON object with ``--json``)."""
     from cans.config.errors import InputError
 
-    for name in ("frames", "feature_msgs", "queries", "store_size"):
+    for name in ("frames", "feature_msgs", "queries", "store_size", "e2e_frames"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')}: expected >= 1")
     if not (args.load_qps > 0 and args.load_s > 0):
@@ -1000,6 +1043,8 @@ def main(args: argparse.Namespace) -> int:
         _features_part(args, res)
     if "query" in parts:
         _query_part(args, res)
+    if "e2e" in parts:
+        _e2e_part(args, res)
     if "breakdown" in parts:
         _breakdown_part(args, res)
     res["cpus"] = os.cpu_count()
@@ -1037,6 +1082,19 @@ def main(args: argparse.Namespace) -> int:
                 f"answered; CPU server {ld['server_cpu']:.2f} loader {ld['loader_cpu']:.2f}): "
                 f"p50 {v['load_p50']:6.0f} p99 {v['load_p99']:6.0f} us over {pl['answered']} "
                 f"answered probes ({pl['refused']} refused, {pl['failed']} failed)"
+            )
+    if "e2e" in res:
+        e = res["e2e"]
+        print(
+            f"Frame to SLAM state and to features, realtime run of {e['frames']} frames of "
+            f"{e['source']} ({e['fps_while_running']} frames/s through imaging), as a watcher "
+            "sees them:"
+        )
+        for what, agent in (("state", "slam"), ("features", "imaging")):
+            lat = e[f"frame_to_{what}_ms"]
+            print(
+                f"  frame to {what:<9} p50 {lat['p50']:7.1f} p90 {lat['p90']:7.1f} ms "
+                f"(n {lat['n']}); {agent} step median {e['step_ms_median'][agent]} ms"
             )
     print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in res["ratios"].items()))
     print(f"(load average {res['loadavg_1min']:.1f} on {res['cpus']} CPUs)")

@@ -13,8 +13,8 @@ otherwise; :func:`cans.agents.faults.fault_run` does each run), alternating:
 
 It reports the rate through imaging of each run (``fps_while_running`` of ``summary.json``),
 the ratio ``flood_fps_over_baseline`` (issue 7 asks for more than 0.8 at 2000 q/s), the
-query agent's answered and refused counts, what the load sent and got back, and, with a
-probe, the round trips of range queries sent one at a time while the pipeline runs (p50,
+query agent's answered and refused counts, what the load sent and got back, the latency from
+a frame to its SLAM state and to its features (as ``cans bench bus --only e2e``), and, with a probe, the round trips of range queries sent one at a time while the pipeline runs (p50,
 p99 of the answered ones).
 """
 
@@ -64,7 +64,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _row(r: dict[str, Any]) -> dict[str, Any]:
-    keep = ("fps_while_running", "imaging_frames", "rc", "restarts", "query_counters")
+    keep = (
+        "fps_while_running",
+        "imaging_frames",
+        "rc",
+        "restarts",
+        "query_counters",
+        "frame_to_state_ms",
+        "frame_to_features_ms",
+    )
     out = {k: r.get(k) for k in keep}
     for k in ("flood", "probe"):
         if k in r:
@@ -140,6 +148,9 @@ def main(args: argparse.Namespace) -> int:
             q = r.get("query_counters") or {}
             line += f"; query agent answered {q.get('queries', 0)}"
             line += f", refused {q.get('query_overloaded', 0)}"
+            e2e = r.get("frame_to_state_ms")
+            if e2e:
+                line += f"; frame to state p50 {e2e['p50']} ms"
             if "flood" in r:
                 line += f"; load sent {r['flood']['sent']}, got {r['flood']['replies']} back"
             if "probe" in r:

@@ -16,8 +16,11 @@ SIGKILLs the victim and measures:
 - ``max_gap_s``: the longest gap between consecutive ``trajectory.tum`` stamps, against the
   frame period and the restart time;
 - the run completing (exit 0 of the supervisor, every agent ``stopped``);
-- ``frame_to_state_ms``: from a frame's publication to the publication of the SLAM state of
-  the same stamp, both as seen by the watcher (p50, p90, max over the frames slam processed).
+- ``frame_to_state_ms``: from a frame's publication to the publication of the first SLAM state
+  of the same stamp (slam's prediction after its visual odometry; in realtime the matches of a
+  frame mostly come after slam moved on, docs/decisions.md), both as seen by the watcher (p50,
+  p90, max over the frames slam processed); ``frame_to_features_ms`` the same to imaging's
+  features of that frame (the map's path).
 
 With ``--garbage`` a run gets random, truncated and wrong-kind payloads on every topic and
 malformed queries while it goes on: no agent may restart, and the drops show in every agent's
@@ -95,27 +98,48 @@ class _Watch:
         self.tokens: list[tuple[str, bool, float]] = []
         self.health: dict[str, Any] = {}
         self.frame_seen: dict[float, float] = {}  # frame stamp -> arrival (monotonic)
-        self.state_seen: dict[float, float] = {}
+        self.state_seen: dict[float, float] = {}  # stamp -> its first state's arrival
+        self.features_seen: dict[float, float] = {}  # stamp -> its features' arrival
         self.bus.subscribe_liveliness(self._on_token)
         self.bus.subscribe("health/*", self._on_health)
-        self.bus.subscribe("sensor/rgbd", self._on_frame)
-        self.bus.subscribe("slam/state", self._on_state)
+        # frames, states and features are timed on arrival, before their decoding (a 2 MB frame
+        # takes milliseconds to decode, and its state could otherwise seem to come first)
+        self._raw = [
+            self._timed("sensor/rgbd", "rgbd_frame", self.frame_seen),
+            self._timed("slam/state", "slam_state", self.state_seen),
+            self._timed("imaging/features", "features", self.features_seen),
+        ]
 
-    def _on_frame(self, _k: str, msg: Any) -> None:
-        if msg.kind == "rgbd_frame":  # the garbage run also sends other kinds here
-            self.frame_seen.setdefault(round(float(msg.stamp_s), 6), time.monotonic())
+    def _timed(self, topic: str, kind: str, seen: dict[float, float]) -> Any:
+        """A raw Zenoh subscriber noting, per stamp, when the first ``kind`` message arrived
+        (other kinds and undecodable payloads, as in the garbage run, are ignored)."""
+        import zenoh
 
-    def _on_state(self, _k: str, msg: Any) -> None:
-        if msg.kind == "slam_state":
-            self.state_seen.setdefault(round(float(msg.stamp_s), 6), time.monotonic())
+        from cans.agents import messages
+        from cans.agents.bus import key_pattern
 
-    def latency_ms(self) -> dict[str, float] | None:
-        """Frame published -> its state published (both as seen here), p50 / p90 / max."""
+        def on(sample: Any) -> None:
+            t = time.monotonic()
+            try:
+                msg = messages.decode(sample.payload.to_bytes())
+            except Exception:  # garbage on the topic
+                return
+            if getattr(msg, "kind", None) == kind:
+                seen.setdefault(round(float(msg.stamp_s), 6), t)
+
+        key = key_pattern(self.bus.robot, topic)
+        handler = zenoh.handlers.Callback(on, indirect=False)
+        return self.bus.session.declare_subscriber(key, handler)
+
+    def latency_ms(self, *, to: str = "state") -> dict[str, float] | None:
+        """Frame published -> its first state (``to="state"``) or its features (``"features"``)
+        published, as seen here: ``n``, p50, p90 and max in ms; None before any pair."""
         import numpy as np
 
+        seen = {"state": self.state_seen, "features": self.features_seen}[to]
         lat = [
             1e3 * (t - self.frame_seen[s])
-            for s, t in self.state_seen.items()
+            for s, t in list(seen.items())
             if s in self.frame_seen and t >= self.frame_seen[s]
         ]
         if not lat:
@@ -143,6 +167,8 @@ class _Watch:
             return self.cond.wait_for(pred, timeout)
 
     def close(self) -> None:
+        for sub in self._raw:
+            sub.undeclare()
         self.bus.close()
 
 
@@ -280,6 +306,7 @@ def fault_run(
         if probe is not None:  # query round trips while the run went on
             report["probe"] = {**probe.stop(), "endpoint": query_ep[0], "qps": probe_qps}
         report["frame_to_state_ms"] = watch.latency_ms()
+        report["frame_to_features_ms"] = watch.latency_ms(to="features")
         if victim is not None:
             final_c, final_t = _confirmed_ids(out / "map.sqlite")
             final = final_c | final_t
@@ -315,6 +342,7 @@ def fault_run(
     )
     agents = json.loads((out / "agents.json").read_text()) if (out / "agents.json").exists() else {}
     report["fps_while_running"] = summary.get("fps_while_running")
+    report["stage_ms_median"] = summary.get("stage_ms_median", {})
     report["frames_seen"] = summary.get("frames")
     imaging = summary.get("agents", {}).get("imaging", {}).get("health", {}).get("counters", {})
     report["imaging_frames"] = imaging.get("frames")
