@@ -11,11 +11,12 @@ equations 4.1-4.4 and the multi-metric search of section IV), never from a scan.
 
 1. ``context.store`` when the runtime provides one (the lockstep run's store);
 2. in realtime, the shared-memory store published by dbutil
-   (:class:`cans.kvdb.shm.SharedStoreReader` on segments ``cans_<run>_dbutil_*``): every query
-   reads the latest published generation (the index is rebuilt only when the generation
-   changed), never a torn one; until the segments exist every query looks for them (one
-   ``stat``), and after a dbutil restart the reader re-attaches to the new segments (checked
-   at most every ``refresh_s``);
+   (:class:`cans.kvdb.shm.SharedStoreReader` on segments ``cans_<run>_dbutil_*``), never a torn
+   generation: a thread of the agent's own builds the index of each new generation
+   (:meth:`StoreSource.start_background`, checked every 10 ms), and every query reads the
+   newest one built, so no query waits for an index build. Until the segments exist they are
+   looked for (one ``stat``), and after a dbutil restart the reader re-attaches to the new
+   segments (checked at most every ``refresh_s``);
 3. when no shared store is published (dbutil not running yet, or a query agent started on its
    own beside a run folder), a snapshot loaded from ``DIR/map.sqlite``, reloaded when the file
    changed (checked at most every ``refresh_s``).
@@ -286,6 +287,9 @@ class StoreSource:
         self._file_sig: tuple[int, ...] | None = None
         self._next_check = 0.0
         self._lock = threading.Lock()
+        self._latest: Any = None  # the newest store the background thread built
+        self._bg: threading.Thread | None = None
+        self._bg_stop = threading.Event()
 
     def _ctl_path(self) -> Path | None:
         from cans.kvdb.shm import segment_prefix
@@ -334,9 +338,55 @@ class StoreSource:
         return tuple(sig)
 
     def store(self) -> Any:
-        """The current store, or None when there is no map at all yet."""
+        """The current store, or None when there is no map at all yet.
+
+        After :meth:`start_background`, the newest store its thread has built (never built
+        here), or, until it built one, the current store as without it.
+        """
+        latest = self._latest
+        if latest is not None:
+            return latest
         with self._lock:
             return self._store()
+
+    def start_background(self, period_s: float = 0.01) -> None:
+        """Build the index of every new generation (or changed map file) on a thread of its
+        own, checked every ``period_s`` seconds, so that :meth:`store` never builds one on the
+        caller's thread.
+
+        Why: a new generation needs a new index (:meth:`cans.kvdb.store.Store.from_arrays`,
+        1.4-2.1 ms for 500-2000 features idle, up to 58 ms while a realtime run keeps both
+        cores busy), and dbutil publishes one every cycle (10 Hz). Built on the query's thread,
+        one query in twenty paid for it at 200 queries/s. The price: a store at most
+        ``period_s`` plus one build older than the latest publication. Idempotent; :meth:`close`
+        stops the thread.
+        """
+        if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
+            raise InputError(f"period_s: expected a finite number > 0, got {period_s!r}")
+        with self._lock:
+            if self._bg is not None:
+                return
+            self._bg_stop.clear()
+            self._bg = threading.Thread(
+                target=self._refresh_loop, args=(float(period_s),), name="cans-store-refresh",
+                daemon=True,
+            )  # fmt: skip
+            self._bg.start()
+
+    def _refresh_loop(self, period_s: float) -> None:
+        logged = False
+        while True:
+            try:
+                with self._lock:
+                    s = self._store()
+                if s is not None:
+                    self._latest = s
+            except Exception as exc:  # a corrupt snapshot or file: keep the last good store
+                if not logged:
+                    logged = True
+                    _log.warning("store refresh failed (further failures not logged): %s", exc)
+            if self._bg_stop.wait(period_s):
+                return
 
     def _store(self) -> Any:
         from cans.kvdb.errors import StoreError
@@ -369,7 +419,12 @@ class StoreSource:
         return None
 
     def close(self) -> None:
-        """Detach from the shared store."""
+        """Stop the background thread (if started) and detach from the shared store."""
+        bg = self._bg
+        if bg is not None:
+            self._bg_stop.set()
+            bg.join(5.0)
+            self._bg = None
         with self._lock:
             if self._reader is not None:
                 self._reader.close()
@@ -454,8 +509,11 @@ class QueryAgent(Agent):
                     self.config.kvdb,
                     writer=self.config.launch.store_writer() or "dbutil",
                 )
+        realtime = self.context.extras.get("runtime") == "realtime"
+        if realtime and self._source is not None:
+            self._source.start_background()  # new generations indexed off the query's thread
         self._queryable = self.bus.declare_queryable(Topic.QUERY, self._handle, admit=self._admit)
-        if self._listen and self.context.extras.get("runtime") == "realtime":
+        if self._listen and realtime:
             self._open_direct()
 
     def _open_direct(self) -> None:

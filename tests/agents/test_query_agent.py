@@ -183,6 +183,67 @@ def test_store_source_prefers_shared_memory_and_reattaches_after_a_restart():
     assert list_segments(run) == []
 
 
+def _wait_until(pred, timeout=5.0):
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.002)
+    return True
+
+
+def test_a_background_refresh_indexes_new_generations_off_the_callers_thread(monkeypatch):
+    import threading
+
+    from cans.kvdb import shm
+    from cans.kvdb.shm import SharedStoreWriter
+
+    built_on: list[str] = []
+    fail = [True]
+    original = shm.Snapshot.store
+
+    def spy(self, config=None):
+        built_on.append(threading.current_thread().name)
+        if len(built_on) == 2 and fail[0]:  # one corrupt generation: the thread survives it
+            fail[0] = False
+            raise ValueError("corrupt generation")
+        return original(self, config)
+
+    monkeypatch.setattr(shm.Snapshot, "store", spy)
+    run = "b" + os.urandom(3).hex()
+    rng = np.random.default_rng(5)
+    store = random_store(rng, 30)
+    src = StoreSource(run, None, KvdbConfig(), refresh_s=0.0)
+    w = SharedStoreWriter(run, "dbutil", store.metrics)
+    try:
+        with pytest.raises(InputError, match="period_s"):
+            src.start_background(0.0)
+        with pytest.raises(InputError, match="period_s"):
+            src.start_background(float("nan"))
+        w.publish(store)
+        src.start_background(0.002)
+        src.start_background(0.002)  # idempotent: one thread
+        assert _wait_until(lambda: len(built_on) >= 1)
+        assert _wait_until(lambda: src.store() is not None)
+        np.testing.assert_array_equal(src.store().ids(), store.ids())
+        for k in range(3):  # the second build fails once; the next generation still comes
+            store.add(rng.uniform(-1, 1, (2, len(METRICS))), None, "prism")
+            w.publish(store)
+            want = store.ids()
+            assert _wait_until(lambda want=want: np.array_equal(src.store().ids(), want)), (
+                f"generation {k + 2} never came"
+            )
+        assert set(built_on) == {"cans-store-refresh"}, built_on  # never on this thread
+        assert src.kind == "shared-memory"
+        assert sum(t.name == "cans-store-refresh" for t in threading.enumerate()) == 1
+    finally:
+        src.close()
+        w.close()
+    assert not any(t.name == "cans-store-refresh" for t in threading.enumerate())
+
+
 @pytest.mark.parametrize(
     ("text", "expected"),
     [
