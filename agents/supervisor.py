@@ -535,27 +535,18 @@ class Supervisor:
                             a.kill_at = None
                         else:
                             deadline = min(deadline, a.kill_at)
-                elif a.state == "starting":
-                    limit = a.started_at + spec.startup_timeout_s
+                elif a.state == "starting" or a.token_lost_at is not None:
+                    if a.state == "starting":
+                        since, timeout = a.started_at, spec.startup_timeout_s
+                        what = "no liveliness token after"
+                    else:
+                        since, timeout = a.token_lost_at, spec.liveliness_timeout_s
+                        what = "liveliness lost for"
+                    limit = since + timeout
                     if now >= limit:
-                        _log.error(
-                            "%s: no liveliness token after %.1f s (its stacks: its log)",
-                            a.name,
-                            now - a.started_at,
-                        )
+                        _log.error("%s: %s %.1f s (its stacks: its log)", a.name, what, now - since)
                         self._kill_hung(a, now)
-                        deadline = min(deadline, a.kill_at)
-                    deadline = min(deadline, limit)
-                elif a.token_lost_at is not None:
-                    limit = a.token_lost_at + spec.liveliness_timeout_s
-                    if now >= limit:
-                        _log.error(
-                            "%s: liveliness lost for %.1f s (its stacks: its log)",
-                            a.name,
-                            now - a.token_lost_at,
-                        )
-                        self._kill_hung(a, now)
-                        deadline = min(deadline, a.kill_at)
+                        limit = a.kill_at
                     deadline = min(deadline, limit)
             if a.state == "backoff" and a.next_start_at is not None:
                 if now >= a.next_start_at:
