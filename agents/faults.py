@@ -6,7 +6,10 @@ as a subprocess, the default manifest unless ``--config`` says otherwise) and, w
 has read ``--kill-at`` frames of the recording (published or skipped by its flow control),
 SIGKILLs the victim and measures:
 
-- ``restart_s``: from the kill to the victim's new liveliness token;
+- ``restart_s``: from the kill to the victim's new liveliness token as the watcher sees it, and
+  ``supervisor_restart_s`` from the victim's exit to its token as the supervisor sees it
+  (``agents.json``). The difference is how long the token takes from the supervisor's router
+  to the watcher's: 0.01-0.9 s while the run goes on (session 5);
 - committed features lost (``committed_lost``; a feature dbutil merged into another, as logged
   in ``merges.jsonl``, counts as kept when the one it went into is): every feature in
   ``map.sqlite`` just before the
@@ -35,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import queue
 import signal
 import subprocess
 import sys
@@ -103,7 +107,12 @@ class _Watch:
         self.bus.subscribe_liveliness(self._on_token)
         self.bus.subscribe("health/*", self._on_health)
         # frames, states and features are timed on arrival, before their decoding (a 2 MB frame
-        # takes milliseconds to decode, and its state could otherwise seem to come first)
+        # takes milliseconds to decode, and its state could otherwise seem to come first); the
+        # decoding is left to a thread of its own, so Zenoh's threads, which also bring the
+        # liveliness tokens the restart times are taken from, are never held up
+        self._arrivals: queue.Queue = queue.Queue()
+        self._decoder = threading.Thread(target=self._decode_arrivals, daemon=True)
+        self._decoder.start()
         self._raw = [
             self._timed("sensor/rgbd", "rgbd_frame", self.frame_seen),
             self._timed("slam/state", "slam_state", self.state_seen),
@@ -111,31 +120,39 @@ class _Watch:
         ]
 
     def _timed(self, topic: str, kind: str, seen: dict[float, float]) -> Any:
-        """A raw Zenoh subscriber noting, per stamp, when the first ``kind`` message arrived
-        (other kinds and undecodable payloads, as in the garbage run, are ignored)."""
+        """A raw Zenoh subscriber noting when each message arrives; the decoder thread keeps,
+        per stamp, the first arrival of a ``kind`` message in ``seen``."""
         import zenoh
 
-        from cans.agents import messages
         from cans.agents.bus import key_pattern
 
         def on(sample: Any) -> None:
-            t = time.monotonic()
-            try:
-                msg = messages.decode(sample.payload.to_bytes())
-            except Exception:  # garbage on the topic
-                return
-            if getattr(msg, "kind", None) == kind:
-                seen.setdefault(round(float(msg.stamp_s), 6), t)
+            self._arrivals.put((time.monotonic(), kind, seen, sample.payload))
 
         key = key_pattern(self.bus.robot, topic)
         handler = zenoh.handlers.Callback(on, indirect=False)
         return self.bus.session.declare_subscriber(key, handler)
+
+    def _decode_arrivals(self) -> None:
+        from cans.agents import messages
+
+        while True:
+            t, kind, seen, payload = self._arrivals.get()
+            try:
+                msg = messages.decode(payload.to_bytes())
+                if getattr(msg, "kind", None) == kind:
+                    seen.setdefault(round(float(msg.stamp_s), 6), t)
+            except Exception:  # garbage on the topic (the garbage run sends it)
+                pass
+            finally:
+                self._arrivals.task_done()
 
     def latency_ms(self, *, to: str = "state") -> dict[str, float] | None:
         """Frame published -> its first state (``to="state"``) or its features (``"features"``)
         published, as seen here: ``n``, p50, p90 and max in ms; None before any pair."""
         import numpy as np
 
+        self._arrivals.join()  # everything that arrived so far decoded
         seen = {"state": self.state_seen, "features": self.features_seen}[to]
         lat = [
             1e3 * (t - self.frame_seen[s])
@@ -351,6 +368,8 @@ def fault_run(
         k: query[k] for k in ("queries", "query_overloaded", "query_errors") if k in query
     }
     report["states"] = {n: a["state"] for n, a in agents.items()}
+    if victim is not None:
+        report["supervisor_restart_s"] = agents.get(victim, {}).get("restart_s")
     report["restarts"] = {n: a["restarts"] for n, a in agents.items() if a["restarts"]}
     report["bus_dropped"] = {
         n: a.get("health", {}).get("counters", {}).get("bus_dropped")
