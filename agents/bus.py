@@ -1050,6 +1050,40 @@ def _endpoint_list(value: Sequence[str], what: str) -> list[str]:
     return list(value)
 
 
+#: The Zenoh buses not closed yet (strong references: a forgotten bus is closed at exit).
+_OPEN_BUSES: set[ZenohBus] = set()
+_EXIT_HOOK: list[bool] = []
+
+
+def _close_open_buses() -> None:
+    """Close every Zenoh bus still open; run when the interpreter exits, before it waits for
+    the non-daemon threads (where zenoh-python's callback threads would keep it forever)."""
+    for bus in list(_OPEN_BUSES):
+        try:
+            bus.close()
+        except Exception as exc:  # at exit: report, close the others
+            _log.warning("closing a Zenoh bus at exit failed: %s", exc)
+
+
+def _track_open_bus(bus: ZenohBus) -> None:
+    _OPEN_BUSES.add(bus)
+    if _EXIT_HOOK:
+        return
+    _EXIT_HOOK.append(True)
+    # threading's own exit hook runs before the non-daemon threads are joined; atexit runs
+    # after, which is too late (kept as the fallback where the hook does not exist)
+    register = getattr(threading, "_register_atexit", None)
+    try:
+        if register is not None:
+            register(_close_open_buses)
+            return
+    except RuntimeError:  # registered during interpreter shutdown
+        pass
+    import atexit
+
+    atexit.register(_close_open_buses)
+
+
 class ZenohBus(Bus):
     """A bus over an eclipse-zenoh 1.x session.
 
@@ -1070,6 +1104,11 @@ class ZenohBus(Bus):
     different subscribers, or for different remote publishers, may run concurrently, so shared
     state needs a lock (:class:`LatestValue` has one). Use as a context manager
     (``with ZenohBus(cfg) as bus:``) or call :meth:`close`.
+
+    A bus still open when the interpreter exits is closed then (:func:`_close_open_buses`).
+    zenoh-python (1.10) runs each Python callback on a non-daemon thread of its own that only
+    ends when the session closes, so a process that forgot to close its session never exited:
+    Python waits for those threads before it runs ``atexit`` handlers.
     """
 
     def __init__(
@@ -1098,6 +1137,7 @@ class ZenohBus(Bus):
             raise BusError(
                 f"cannot open a Zenoh session (listen {self.listen}, connect {self.connect}): {exc}"
             ) from exc
+        _track_open_bus(self)
 
     def __enter__(self) -> ZenohBus:
         return self
@@ -1334,3 +1374,4 @@ class ZenohBus(Bus):
         for p in publishers:
             self._undeclare(p)
         self._session.close()
+        _OPEN_BUSES.discard(self)

@@ -792,3 +792,39 @@ def test_zenoh_open_failure_is_a_bus_error():
         port = s.getsockname()[1]
         with pytest.raises(BusError, match=f"127.0.0.1:{port}"):
             ZenohBus(listen=[f"tcp/127.0.0.1:{port}"], connect=[])
+
+
+_FORGETFUL = """
+import sys, time
+from cans.agents.bus import ZenohBus
+from cans.config.bus import BusConfig
+
+ep = sys.argv[1]
+router = ZenohBus(BusConfig(mode="router", listen=[ep], connect=[]))
+client = ZenohBus(BusConfig(mode="client", listen=[], connect=[ep]))
+router.subscribe("goal", lambda key, msg: None)
+router.subscribe_liveliness(lambda robot, agent, alive: None, history=False)
+router.declare_queryable("kvdb/query", lambda key, request: None)
+client.declare_token("forgetful")
+time.sleep(0.2)
+print("leaving without close", flush=True)
+"""
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(60)
+def test_a_process_that_never_closes_its_buses_still_exits():
+    # zenoh-python runs each Python callback on a non-daemon thread that ends only with its
+    # session; Python joins those threads at exit before atexit runs, so such a process used
+    # to hang forever (found by a scratch script that hung the same way)
+    import subprocess
+    import sys
+
+    from realtime_harness import ROOT, env, free_port
+
+    proc = subprocess.run(
+        [sys.executable, "-c", _FORGETFUL, f"tcp/127.0.0.1:{free_port()}"],
+        env=env(), cwd=ROOT, capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "leaving without close" in proc.stdout
