@@ -50,11 +50,19 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections import deque
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["AgentRunner", "agent_bus_config", "build_parser", "enable_stack_dumps", "main"]
+__all__ = [
+    "AgentRunner",
+    "SignalRelay",
+    "agent_bus_config",
+    "build_parser",
+    "enable_stack_dumps",
+    "main",
+]
 
 _log = logging.getLogger(__name__)
 _COUNTER_BAD = re.compile(r"[^A-Za-z0-9_:./\-]")
@@ -84,6 +92,71 @@ def enable_stack_dumps(*, fatal: bool = True) -> bool:
         faulthandler.enable(all_threads=True)
     faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True, chain=False)
     return True
+
+
+class SignalRelay:
+    """Run what a signal should do on a thread of its own, never in the signal handler.
+
+    A Python signal handler runs on the main thread between two bytecodes, possibly while that
+    thread holds a lock, for instance the lock of a :class:`threading.Event` it is waiting on
+    (``Event.wait`` holds it until the wait proper begins). A handler that calls ``set()`` on
+    that event then waits for a lock its own thread holds, forever. That is what CI saw: an
+    agent whose SIGTERM handler hung in ``Event.set`` inside the runner's ``stop.wait``, killed
+    after ``stop_timeout_s``; and a supervisor that did not react to SIGTERM.
+
+    :meth:`handler` makes a signal handler that only appends to a deque and writes a byte to a
+    pipe (no Python-level lock); the relay thread, woken by the pipe, calls the callback.
+
+    Examples
+    --------
+    >>> stop = threading.Event()
+    >>> relay = SignalRelay()
+    >>> signal.signal(signal.SIGTERM, relay.handler(lambda signum: stop.set()))  # doctest: +SKIP
+    """
+
+    def __init__(self) -> None:
+        self._pending: deque[tuple[Callable[[int], None], int]] = deque()
+        self._r, self._w = os.pipe()
+        os.set_blocking(self._w, False)
+        self._thread = threading.Thread(target=self._relay, name="signal-relay", daemon=True)
+        self._thread.start()
+
+    def handler(self, callback: Callable[[int], None]) -> Callable[[int, Any], None]:
+        """A signal handler that has ``callback(signum)`` called on the relay thread."""
+        if not callable(callback):
+            raise TypeError(f"callback: expected a callable, got {type(callback).__name__}")
+
+        def on_signal(signum: int, _frame: Any) -> None:
+            self._pending.append((callback, signum))
+            try:
+                os.write(self._w, b"\0")
+            except (BlockingIOError, OSError):  # the pipe is full: a wake-up is pending anyway
+                pass
+
+        return on_signal
+
+    def close(self) -> None:
+        """End the relay thread (after the handlers are gone; a late signal is dropped)."""
+        w, self._w = self._w, -1
+        if w >= 0:
+            os.close(w)  # the relay reads end-of-file and ends
+            self._thread.join(5.0)
+
+    def _relay(self) -> None:
+        while True:
+            try:
+                data = os.read(self._r, 512)
+            except OSError:
+                data = b""
+            if not data:
+                os.close(self._r)
+                return
+            while self._pending:
+                callback, signum = self._pending.popleft()
+                try:
+                    callback(signum)
+                except Exception:  # a callback's bug must not end the relay
+                    _log.exception("signal %d: its callback failed", signum)
 
 
 def agent_bus_config(config: Any, connect: Sequence[str]) -> Any:
@@ -484,9 +557,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     enable_stack_dumps()
     stop = threading.Event()
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        stop.set()
+    # stop.set() on the relay's thread: in the handler itself it can deadlock (SignalRelay)
+    on_signal = SignalRelay().handler(lambda _signum: stop.set())
 
     def install() -> None:
         signal.signal(signal.SIGTERM, on_signal)

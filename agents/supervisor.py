@@ -60,7 +60,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cans.agents.process import STACK_DUMP_SIGNAL, enable_stack_dumps
+from cans.agents.process import STACK_DUMP_SIGNAL, SignalRelay, enable_stack_dumps
 from cans.config import CansConfig, config_to_toml
 from cans.config.errors import ConfigError, InputError
 from cans.config.launch import AgentSpec
@@ -248,6 +248,7 @@ class Supervisor:
         self.agents = {n: AgentProc(n, s) for n, s in self.launch.enabled().items()}
         self.stop_requested = threading.Event()
         self.wake = threading.Event()
+        self._relay: Any = None  # turns the signals into events (cans.agents.process.SignalRelay)
         self.finished_source = threading.Event()
         self.stopping = False
         self._events: deque = deque()
@@ -577,14 +578,18 @@ class Supervisor:
             return {}
         old = {}
 
-        def on_stop(signum: int, _frame: Any) -> None:
+        def on_stop(signum: int) -> None:
             self.reason = signal.Signals(signum).name
             self.stop_requested.set()
             self.wake.set()
 
-        def on_child(_signum: int, _frame: Any) -> None:
+        def on_child(_signum: int) -> None:
             self.wake.set()
 
+        # the events are set on the relay's thread: set() in the handler itself can deadlock
+        # with the main loop's wake.wait() (cans.agents.process.SignalRelay)
+        self._relay = relay = SignalRelay()
+        on_stop, on_child = relay.handler(on_stop), relay.handler(on_child)
         for sig, fn in (
             (signal.SIGTERM, on_stop),
             (signal.SIGINT, on_stop),
@@ -635,6 +640,9 @@ class Supervisor:
         finally:
             for sig, fn in old.items():
                 signal.signal(sig, fn)
+            if self._relay is not None:
+                self._relay.close()
+                self._relay = None
             if dumps:
                 faulthandler.unregister(STACK_DUMP_SIGNAL)
             for a in self.agents.values():

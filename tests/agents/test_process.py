@@ -298,3 +298,30 @@ def test_the_exit_watchdog_ends_a_finished_agent_that_hangs():
     )
     assert out.returncode == 3
     assert "still not exited 0.2 s after it finished" in out.stderr
+
+
+def test_the_signal_relay_sets_the_event_off_the_handler_so_a_wait_cannot_deadlock_it():
+    # Event.wait holds the event's lock until its wait proper begins; a signal handler that
+    # called set() right then waited for that lock on the same thread, forever (seen in CI:
+    # an agent and a supervisor that did not stop on SIGTERM). Simulated here by holding it.
+    import time
+
+    from cans.agents.process import SignalRelay
+
+    stop = threading.Event()
+    seen = []
+    relay = SignalRelay()
+    handler = relay.handler(lambda signum: (seen.append(signum), stop.set()))
+    bad = relay.handler(lambda signum: 1 / 0)  # a failing callback does not end the relay
+    with pytest.raises(TypeError, match="callable"):
+        relay.handler("stop")
+    with stop._cond:  # the state of a thread inside stop.wait(), before it sleeps
+        t0 = time.monotonic()
+        bad(signal.SIGINT, None)
+        handler(signal.SIGTERM, None)
+        assert time.monotonic() - t0 < 0.5  # the handler returned at once
+        assert not stop.is_set()
+    assert stop.wait(5) and seen == [signal.SIGTERM]
+    relay.close()
+    assert not relay._thread.is_alive()
+    handler(signal.SIGTERM, None)  # after close: dropped, no error
