@@ -100,9 +100,10 @@ class SignalRelay:
     A Python signal handler runs on the main thread between two bytecodes, possibly while that
     thread holds a lock, for instance the lock of a :class:`threading.Event` it is waiting on
     (``Event.wait`` holds it until the wait proper begins). A handler that calls ``set()`` on
-    that event then waits for a lock its own thread holds, forever. That is what CI saw: an
-    agent whose SIGTERM handler hung in ``Event.set`` inside the runner's ``stop.wait``, killed
-    after ``stop_timeout_s``; and a supervisor that did not react to SIGTERM.
+    that event then waits for a lock its own thread holds, forever. A test run caught it with a
+    stack dump: an agent whose SIGTERM handler hung in ``Event.set`` inside the runner's
+    ``stop.wait``, killed after ``stop_timeout_s``. The supervisor's loop had the same hazard
+    (likely the supervisor that once did not react to SIGTERM in CI).
 
     :meth:`handler` makes a signal handler that only appends to a deque and writes a byte to a
     pipe (no Python-level lock); the relay thread, woken by the pipe, calls the callback.

@@ -361,7 +361,8 @@ class StoreSource:
         ``period_s`` plus one build older than the latest publication. Idempotent; :meth:`close`
         stops the thread.
         """
-        if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
+        ok = isinstance(period_s, (int, float)) and not isinstance(period_s, bool)
+        if not (ok and math.isfinite(period_s) and period_s > 0):
             raise InputError(f"period_s: expected a finite number > 0, got {period_s!r}")
         with self._lock:
             if self._bg is not None:

@@ -220,8 +220,9 @@ def test_a_background_refresh_indexes_new_generations_off_the_callers_thread(mon
     try:
         with pytest.raises(InputError, match="period_s"):
             src.start_background(0.0)
-        with pytest.raises(InputError, match="period_s"):
-            src.start_background(float("nan"))
+        for bad in (float("nan"), -1.0, True, "0.01"):
+            with pytest.raises(InputError, match="period_s"):
+                src.start_background(bad)
         w.publish(store)
         src.start_background(0.002)
         src.start_background(0.002)  # idempotent: one thread
