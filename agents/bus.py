@@ -1052,7 +1052,6 @@ def _endpoint_list(value: Sequence[str], what: str) -> list[str]:
 
 #: The Zenoh buses not closed yet (strong references: a forgotten bus is closed at exit).
 _OPEN_BUSES: set[ZenohBus] = set()
-_EXIT_HOOK: list[bool] = []
 
 
 def _close_open_buses() -> None:
@@ -1065,11 +1064,9 @@ def _close_open_buses() -> None:
             _log.warning("closing a Zenoh bus at exit failed: %s", exc)
 
 
-def _track_open_bus(bus: ZenohBus) -> None:
-    _OPEN_BUSES.add(bus)
-    if _EXIT_HOOK:
-        return
-    _EXIT_HOOK.append(True)
+@functools.cache
+def _register_exit_hook() -> None:
+    """Have :func:`_close_open_buses` run at exit (once per process)."""
     # threading's own exit hook runs before the non-daemon threads are joined; atexit runs
     # after, which is too late (kept as the fallback where the hook does not exist)
     register = getattr(threading, "_register_atexit", None)
@@ -1082,6 +1079,11 @@ def _track_open_bus(bus: ZenohBus) -> None:
     import atexit
 
     atexit.register(_close_open_buses)
+
+
+def _track_open_bus(bus: ZenohBus) -> None:
+    _OPEN_BUSES.add(bus)
+    _register_exit_hook()
 
 
 class ZenohBus(Bus):

@@ -131,7 +131,7 @@ class SignalRelay:
             self._pending.append((callback, signum))
             try:
                 os.write(self._w, b"\0")
-            except (BlockingIOError, OSError):  # the pipe is full: a wake-up is pending anyway
+            except OSError:  # the pipe is full (a wake-up is pending anyway) or closed
                 pass
 
         return on_signal
