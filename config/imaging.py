@@ -58,7 +58,7 @@ ChannelName = Literal[CHANNEL_NAMES]  # type: ignore[valid-type]
 
 
 class SyntheticConfig(Section):
-    """The synthetic RGB-D scene generator (cans.imaging.synthetic; docs/synthetic.md)."""
+    """The synthetic RGB-D scene generator (cans.imaging.sources.synthetic; docs/synthetic.md)."""
 
     frames: int = Field(300, ge=1, le=1_000_000, description="Frames of a sequence (300 = 10 s)")
     rate_hz: int = Field(30, ge=1, le=1000, description="Frame rate, Hz")

@@ -9,7 +9,7 @@ an unknown key or an out-of-range value is a :class:`~cans.config.errors.ConfigE
 
 This module only checks the form (names, ranges, consistent back-off). Whether an agent name is
 registered and whether a topic exists and has a producer is checked by
-``cans.agents.manifest.check_manifest`` (``cans launch --check``), because ``cans.config``
+``cans.agents.runtime.manifest.check_manifest`` (``cans launch --check``), because ``cans.config``
 imports nobody.
 
 Example (TOML)::

@@ -1,21 +1,12 @@
-"""Make the realtime test helpers (``realtime_dummies``, ``realtime_harness``) importable, and
-the fixtures the realtime tests share (a free loopback endpoint, a watcher session).
+"""The fixtures the realtime tests share (a free loopback endpoint, a watcher session).
 
-pytest runs with ``--import-mode=importlib``, which puts no test folder on ``sys.path``; the
-agent processes import the dummy agents through ``PYTHONPATH`` (``realtime_harness.env``).
+``realtime_harness`` is in ``tests/support``, which ``tests/conftest.py`` puts on ``sys.path``.
 """
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
-_HERE = str(Path(__file__).resolve().parent)
-if _HERE not in sys.path:
-    sys.path.insert(0, _HERE)
-
-import pytest  # noqa: E402
-from realtime_harness import Watcher, free_port  # noqa: E402
+import pytest
+from realtime_harness import Watcher, free_port
 
 
 @pytest.fixture

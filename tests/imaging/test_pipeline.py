@@ -10,7 +10,7 @@ from cans.config.imaging import PredicateConfig, SegmentationConfig
 from cans.imaging.evaluation import evaluate_result
 from cans.imaging.frames import Intrinsics, RGBDFrame
 from cans.imaging.pipeline import ImagingPipeline
-from cans.imaging.synthetic import SyntheticSource
+from cans.imaging.sources.synthetic import SyntheticSource
 
 # At 320 x 240 a segment has a quarter of the pixels it has at 640 x 480.
 SMALL = ImagingConfig(

@@ -741,7 +741,7 @@ def test_any_input_gives_a_consistent_label_map(seed, method, invalid_fraction):
 
 
 def test_benchmark_helper_runs_on_tum(shared_data: Path):
-    from cans.imaging._segbench import bench_graph_segmentation, load_tum_xyzrgb
+    from cans.agents.bench.segmentation import bench_graph_segmentation, load_tum_xyzrgb
 
     frames = load_tum_xyzrgb(shared_data / "tum_fr1_rpy", 1)
     stack, valid, rgb = frames[0]

@@ -8,7 +8,7 @@ import pytest
 from cans.config import InputError
 from cans.imaging.frames import Intrinsics
 from cans.imaging.sources import open_source
-from cans.imaging.synthetic import SyntheticSource
+from cans.imaging.sources.synthetic import SyntheticSource
 from cans.slam.evaluation import evaluate_trajectories
 from cans.slam.odometry import VisualOdometry
 from cans.slam.vo_eval import run_odometry, trajectory_from_poses

@@ -1,0 +1,214 @@
+"""``cans demo``: the whole system on the embedded synthetic scene, evaluated, with figures.
+
+It runs the lockstep runtime over ``synthetic:SEED`` (300 frames: one loop around the table),
+writes the ground truth beside the run, evaluates the trajectory (ATE, rotation RMSE, RPE) and
+the map (features per true object, centroid error of the mapped objects), and saves:
+
+- ``demo_topview.png``: the aligned trajectory against the truth from above, with the map's
+  ellipsoids (like thesis Fig. V.1 / V.9);
+- ``demo_states.png``: position and attitude time histories, estimate against truth
+  (Figs. V.2–V.3), and the error over time (Fig. V.4);
+- ``demo_timing.png``: time per step and the median per stage (Figs. V.5–V.7).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from cans.agents.runtime.lockstep import run_lockstep
+from cans.config import CansConfig
+from cans.slam.evaluation import (
+    Trajectory,
+    associate,
+    evaluate_trajectories,
+    read_tum_trajectory,
+    umeyama_alignment,
+    write_tum_trajectory,
+)
+
+__all__ = ["map_evaluation", "run_demo"]
+
+
+def map_evaluation(
+    map_doc: dict, scene_objects: list, R: np.ndarray, t: np.ndarray, margin_m: float = 0.03
+) -> dict[str, Any]:
+    """Compare a map's ellipsoids with the true objects of a synthetic scene.
+
+    Each ellipsoid (moved from the run's world into the truth's by ``x ↦ R x + t``) is assigned
+    to the true object whose geometry, grown by ``margin_m``, contains its centroid
+    (:meth:`cans.imaging.sources.synthetic.SceneObject.contains`); ellipsoids on no object (table,
+    walls, floor) stay unassigned.
+
+    Returns
+    -------
+    dict
+        ``objects_mapped``; ``features_per_object`` (assigned ellipsoids / objects mapped);
+        ``centroid_error_m``: median over mapped objects of the distance from the object's
+        centre to the n_obs-weighted mean centroid of its ellipsoids; ``unassigned``.
+    """
+    ell = [f for f in map_doc["features"] if f["kind"] == "ellipsoid"]
+    if not ell or not scene_objects:
+        return {"objects_mapped": 0, "features_per_object": 0.0, "centroid_error_m": None,
+                "unassigned": len(ell)}  # fmt: skip
+    c = np.array([f["centroid"] for f in ell]) @ R.T + t
+    w = np.array([f["n_obs"] for f in ell], dtype=float)
+    owner = np.full(len(ell), -1)
+    for k, o in enumerate(scene_objects):
+        inside = o.contains(c, margin_m) & (owner < 0)
+        owner[inside] = k
+    errs = []
+    for k in np.unique(owner[owner >= 0]):
+        sel = owner == k
+        mean = (w[sel, None] * c[sel]).sum(axis=0) / w[sel].sum()
+        errs.append(float(np.linalg.norm(mean - scene_objects[k].centre_m)))
+    mapped = len(errs)
+    return {
+        "objects_mapped": int(mapped),
+        "features_per_object": round(float((owner >= 0).sum() / max(mapped, 1)), 3),
+        "centroid_error_m": round(float(np.median(errs)), 4) if errs else None,
+        "unassigned": int((owner < 0).sum()),
+    }
+
+
+def _plots(out: Path, gt: Trajectory, est: Trajectory, R, t, map_doc, objects) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Ellipse
+
+    pairs = associate(est.stamps_s, gt.stamps_s, 0.02)
+    e_p = est.positions_m[pairs[:, 0]] @ R.T + t
+    g_p = gt.positions_m[pairs[:, 1]]
+    ts = est.stamps_s[pairs[:, 0]] - est.stamps_s[pairs[0, 0]]
+    # top view
+    fig, ax = plt.subplots(figsize=(7, 7))
+    for f in map_doc["features"]:
+        if f["kind"] != "ellipsoid":
+            continue
+        cxy = (np.array(f["centroid"]) @ R.T + t)[:2]
+        Rf = R @ Rotation.from_quat(f["quat_xyzw"]).as_matrix()
+        ang = np.degrees(np.arctan2(Rf[1, 0], Rf[0, 0]))
+        ax.add_patch(
+            Ellipse(
+                cxy, 2 * f["axes"][0], 2 * f["axes"][1], angle=ang, alpha=0.35, color="tab:orange"
+            )
+        )
+    for o in objects:
+        ax.plot(*o["centre_m"][:2], "k+", ms=8)
+    ax.plot(g_p[:, 0], g_p[:, 1], "b-", label="truth")
+    ax.plot(e_p[:, 0], e_p[:, 1], "r--", label="CANS estimate")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("Trajectory and map ellipsoids (top view; + true objects)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "demo_topview.png", dpi=100)
+    plt.close(fig)
+    # state histories
+    e_R = Rotation.from_matrix(R) * est.rotations()[pairs[:, 0]]
+    g_R = gt.rotations()[pairs[:, 1]]
+
+    def view_angles(rot: Rotation) -> tuple[np.ndarray, np.ndarray]:
+        fwd = rot.apply([0.0, 0.0, 1.0])  # the optical axis in the world
+        heading = np.degrees(np.unwrap(np.arctan2(fwd[:, 1], fwd[:, 0])))
+        return heading, np.degrees(np.arcsin(np.clip(fwd[:, 2], -1, 1)))
+
+    e_h, e_el = view_angles(e_R)
+    g_h, g_el = view_angles(g_R)
+    att_err = np.degrees((g_R.inv() * e_R).magnitude())
+    pos_err = np.linalg.norm(e_p - g_p, axis=1) * 100
+    fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
+    for k, name in enumerate("xyz"):
+        axes[k, 0].plot(ts, g_p[:, k], "b-", ts, e_p[:, k], "r--")
+        axes[k, 0].set_ylabel(f"{name} (m)")
+    axes[0, 1].plot(ts, g_h, "b-", ts, e_h, "r--")
+    axes[0, 1].set_ylabel("heading of the optical axis (deg)")
+    axes[1, 1].plot(ts, g_el, "b-", ts, e_el, "r--")
+    axes[1, 1].set_ylabel("elevation of the optical axis (deg)")
+    axes[2, 1].plot(ts, pos_err, "r-", label="position error (cm)")
+    axes[2, 1].plot(ts, att_err, "g-", label="attitude error (deg)")
+    axes[2, 1].set_ylabel("error")
+    axes[2, 1].legend()
+    axes[2, 0].set_xlabel("time (s)")
+    axes[2, 1].set_xlabel("time (s)")
+    fig.suptitle("State time histories: blue truth, red estimate")
+    fig.tight_layout()
+    fig.savefig(out / "demo_states.png", dpi=100)
+    plt.close(fig)
+
+
+def _timing_plot(out: Path) -> None:
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    per: dict[str, list[float]] = {}
+    total: list[float] = []
+    with open(out / "timing.csv", encoding="utf-8") as fh:
+        for row in csv.DictReader(fh):
+            ms = float(row["ms"])
+            if row["stage"] == "total":
+                total.append(ms)
+            else:
+                per.setdefault(row["stage"], []).append(ms)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    axes[0].plot(total, "k-")
+    axes[0].set_xlabel("frame")
+    axes[0].set_ylabel("ms per step")
+    axes[0].set_title("Time per step")
+    names = sorted(per)
+    axes[1].barh(names, [np.median(per[n]) for n in names])
+    axes[1].set_xlabel("median ms")
+    axes[1].set_title("Time per stage")
+    fig.tight_layout()
+    fig.savefig(out / "demo_timing.png", dpi=100)
+    plt.close(fig)
+
+
+def run_demo(
+    out_dir: str | Path, *, seed: int = 0, frames: int = 300, config: CansConfig | None = None,
+    force: bool = True, progress: bool = True,
+) -> dict[str, Any]:  # fmt: skip
+    """Run, evaluate and plot (module docstring); returns the printed summary."""
+    from cans.imaging.sources.synthetic import SyntheticSource
+
+    cfg = config or CansConfig()
+    out = Path(out_dir)
+    src = SyntheticSource(seed, cfg, frames=frames)
+    summary = run_lockstep(src, out, cfg, force=force, progress=progress)
+    poses, stamps = src.trajectory()
+    gt = Trajectory(stamps, poses[:, :3, 3], Rotation.from_matrix(poses[:, :3, :3]).as_quat())
+    write_tum_trajectory(out / "groundtruth.txt", gt)
+    est = read_tum_trajectory(out / "trajectory.tum")
+    ev = evaluate_trajectories(gt, est)
+    pairs = associate(est.stamps_s, gt.stamps_s, 0.02)
+    R, t, _ = umeyama_alignment(est.positions_m[pairs[:, 0]], gt.positions_m[pairs[:, 1]])
+    map_doc = json.loads((out / "map.json").read_text())
+    objects = list(src.objects)
+    mev = map_evaluation(map_doc, list(src.scene.objects), R, t)
+    _plots(out, gt, est, R, t, map_doc, objects)
+    _timing_plot(out)
+    result = {
+        "frames": summary["frames"],
+        "fps": summary["fps"],
+        "wall_s": summary["wall_s"],
+        "ate_rmse_cm": round(ev.ate_rmse_m * 100, 3),
+        "rotation_rmse_deg": round(ev.rotation_rmse_deg, 3),
+        "rpe_cm_per_frame": round(ev.rpe_trans_rmse_m * 100, 3),
+        "true_objects": len(objects),
+        **mev,
+        "map_features": summary["features"],
+        "figures": ["demo_topview.png", "demo_states.png", "demo_timing.png"],
+    }
+    (out / "demo.json").write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
+    return result

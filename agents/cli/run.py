@@ -1,0 +1,72 @@
+"""``cans run``: the whole system over a source, in lockstep (default) or realtime."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``run`` command."""
+    from cans.agents.cli import add_config_options
+
+    p = sub.add_parser("run", help="run the whole system over a source and write a run folder")
+    p.add_argument(
+        "--source",
+        required=True,
+        metavar="SRC",
+        help="tum:PATH | oni:FILE | openni[:URI] | mat:FILE | synthetic[:SEED]",
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="run folder")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--frames", type=int, metavar="N", help="process at most N frames")
+    p.add_argument("--dump-features", action="store_true", help="also write features.jsonl")
+    p.add_argument("--resume", action="store_true", help="continue from the map in DIR")
+    p.add_argument("--force", action="store_true", help="replace the outputs in DIR")
+    p.add_argument("--rate", choices=("1", "max"), default="1", help="realtime replay rate")
+    p.add_argument(
+        "--read-ahead",
+        type=int,
+        default=2,
+        metavar="N",
+        help="lockstep: frames the imaging thread may run ahead of the agents (0: none; the "
+        "outputs do not depend on it)",
+    )
+    add_config_options(p)
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from cans.agents.cli import config_from_args
+
+    cfg = config_from_args(args)
+    if args.mode == "realtime":
+        from pathlib import Path
+
+        from cans.agents.runtime.lockstep import prepare_run_dir
+        from cans.agents.runtime.supervisor import check_agent_endpoints, run_realtime
+        from cans.config import DataError
+        from cans.imaging.sources import parse_src
+
+        # the sensor agent opens the source in its own process: check SRC before DIR is touched
+        spec = parse_src(args.source)
+        if spec.scheme in ("tum", "oni", "mat") and not Path(spec.arg).exists():
+            raise DataError(f"--source {args.source!r}: {spec.arg!r} does not exist")
+        check_agent_endpoints(cfg.launch)  # before --force removes anything
+        prepare_run_dir(args.out, resume=args.resume, force=args.force)
+        return run_realtime(cfg, args.source, args.out, args.rate, frames=args.frames)
+    from cans.agents.runtime.lockstep import run_lockstep
+
+    s = run_lockstep(
+        args.source,
+        args.out,
+        cfg,
+        frames=args.frames,
+        dump_features=args.dump_features,
+        resume=args.resume,
+        force=args.force,
+        read_ahead=args.read_ahead,
+    )
+    brief = {k: s[k] for k in ("frames", "wall_s", "fps", "features")}
+    print(json.dumps(brief, indent=1, sort_keys=True))
+    return 0

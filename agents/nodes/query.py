@@ -1,0 +1,625 @@
+"""The query agent: range queries on the map over Zenoh (queryable ``cans/<robot>/kvdb/query``).
+
+Any client (``cans query``, another robot, a program in another language following
+``docs/wire-format.md``) sends a :class:`~cans.agents.runtime.messages.RangeQueryMsg` -- a closed
+interval per metric (a missing side unbounded), an optional feature kind, a limit -- and gets a
+:class:`~cans.agents.runtime.messages.RangeReplyMsg` with the matching features in ascending id order
+(at most ``limit``; ``truncated`` says more matched).
+
+The answer comes from the k-vector index (:meth:`cans.kvdb.store.Store.search`, thesis
+equations 4.1-4.4 and the multi-metric search of section IV), never from a scan. Which store:
+
+1. ``context.store`` when the runtime provides one (the lockstep run's store);
+2. in realtime, the shared-memory store published by dbutil
+   (:class:`cans.kvdb.shm.SharedStoreReader` on segments ``cans_<run>_dbutil_*``), never a torn
+   generation: a thread of the agent's own builds the index of each new generation
+   (:meth:`StoreSource.start_background`, checked every 10 ms), and every query reads the
+   newest one built, so no query waits for an index build. Until the segments exist they are
+   looked for (one ``stat``), and after a dbutil restart the reader re-attaches to the new
+   segments (checked at most every ``refresh_s``);
+3. when no shared store is published (dbutil not running yet, or a query agent started on its
+   own beside a run folder), a snapshot loaded from ``DIR/map.sqlite``, reloaded when the file
+   changed (checked at most every ``refresh_s``).
+
+Bad queries never crash the agent: an unknown metric or kind gets a reply whose ``error`` names
+it (counted as ``query_errors``); bytes that do not decode as a query (``lo > hi``, a limit
+above :data:`~cans.agents.runtime.messages.MAX_QUERY_LIMIT`, garbage) get the bus's ``malformed
+request`` error reply (counted by the bus). NaN or missing bounds mean "unbounded on that
+side", as the wire format defines.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cans.agents.runtime.agent import Agent, RunContext
+from cans.agents.runtime.bus import Bus, Topic
+from cans.agents.runtime.messages import RangeQueryMsg, RangeReplyMsg
+from cans.config.errors import CansError, InputError
+from cans.kvdb.store import KINDS
+
+__all__ = [
+    "QueryAgent",
+    "StoreSource",
+    "TokenBucket",
+    "answer_query",
+    "features_from_store",
+    "load_sqlite_store",
+    "reply_from_store",
+]
+
+_log = logging.getLogger(__name__)
+
+_CENTROID = ("x", "y", "z")
+_AXES = ("a", "b", "c")
+_QUAT = ("qx", "qy", "qz", "qw")
+_KIND_CODE = {k: i for i, k in enumerate(KINDS)}  # the store's kind codes
+
+
+def load_sqlite_store(path: str | os.PathLike[str], config: Any = None) -> Any:
+    """A :class:`~cans.kvdb.store.Store` holding the rows of the SQLite map ``path``.
+
+    The file is only read (no commit on close), so a running dbutil keeps sole write access.
+
+    Raises
+    ------
+    StoreError
+        The file is missing, empty or still without its tables (a writer creating it), corrupt,
+        or not a CANS store.
+    """
+    from cans.config.kvdb import KvdbConfig
+    from cans.kvdb.errors import StoreError
+    from cans.kvdb.persist import SqliteBackend
+    from cans.kvdb.store import Store
+
+    p = Path(path)
+    if not p.is_file():
+        raise StoreError(f"{p}: no map file")
+    cfg = config or KvdbConfig()
+    try:
+        backend = SqliteBackend.open(p, None, cfg)
+    except InputError:  # empty, or no tables yet: the writer is creating it right now
+        raise StoreError(f"{p}: holds no map yet (being created?)") from None
+    try:
+        arrays = backend.load()
+        metrics = backend.metrics
+    finally:
+        backend.close()
+    return Store.from_arrays(metrics, arrays, cfg)
+
+
+@functools.lru_cache(maxsize=64)
+def _layout(metrics: tuple[str, ...]) -> tuple[dict[str, int], Any, np.ndarray, np.ndarray]:
+    """Column numbers by metric name; how to take ``x y z``, ``a b c`` and ``qx qy qz qw`` out
+    of a row table: a slice when the columns are consecutive, else a list of columns (None if
+    one of them is missing); and the bounds (1, m) of an unbounded query, ``-inf`` and
+    ``+inf`` (read-only templates, copied per query)."""
+    col = {n: j for j, n in enumerate(metrics)}
+    open_lo = np.full((1, len(metrics)), -math.inf)
+    open_hi = np.full((1, len(metrics)), math.inf)
+    open_lo.flags.writeable = False
+    open_hi.flags.writeable = False
+    try:
+        groups = [[col[n] for n in names] for names in (_CENTROID, _AXES, _QUAT)]
+    except KeyError:
+        return col, None, open_lo, open_hi
+    take = tuple(
+        slice(g[0], g[-1] + 1) if g == list(range(g[0], g[0] + len(g))) else g for g in groups
+    )
+    return col, take, open_lo, open_hi
+
+
+def _columns(store: Any, names: tuple[str, ...], values: np.ndarray, fill: list[float]):
+    cols = {n: j for j, n in enumerate(store.metrics)}
+    out = np.empty((values.shape[0], len(names)))
+    for j, (n, f) in enumerate(zip(names, fill, strict=True)):
+        col = cols.get(n)
+        out[:, j] = values[:, col] if col is not None else f
+    return out
+
+
+def _geometry(store: Any, take: Any, vals: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Centroid, axes and quaternion columns of the rows ``vals`` (see :func:`_layout`)."""
+    if take is not None:  # the usual metrics: one copy each
+        return tuple(np.ascontiguousarray(vals[:, t]) for t in take)
+    nan = math.nan
+    return (
+        _columns(store, _CENTROID, vals, [nan] * 3),
+        _columns(store, _AXES, vals, [nan] * 3),
+        _columns(store, _QUAT, vals, [0.0, 0.0, 0.0, 1.0]),
+    )
+
+
+def reply_from_store(store: Any, ids: np.ndarray, *, truncated: bool = False) -> RangeReplyMsg:
+    """The :class:`RangeReplyMsg` of features ``ids`` of ``store`` (every metric as a column).
+
+    ``centroid_m``, ``axes_m`` and ``quat_xyzw`` come from the metrics ``x y z``, ``a b c`` and
+    ``qx qy qz qw`` (NaN, or the identity quaternion, when the store lacks them).
+    """
+    rows = store.get(np.asarray(ids, dtype=np.int64))
+    vals = np.ascontiguousarray(rows.values, dtype=np.float64)
+    metrics = tuple(store.metrics)
+    _col, take, _lo, _hi = _layout(metrics)
+    cen, axe, qua = _geometry(store, take, vals)
+    # The rows are copies (Store.get), handed over to the reply, which checks them by hand
+    # (ids and counts >= 0, kinds, shapes) instead of through the model: several times faster.
+    return RangeReplyMsg.from_columns(
+        np.ascontiguousarray(rows.ids, dtype=np.int64),
+        list(rows.kinds),
+        cen,
+        axe,
+        qua,
+        np.ascontiguousarray(rows.n_obs, dtype=np.int64),
+        list(metrics),
+        vals,
+        truncated=truncated,
+    )
+
+
+def features_from_store(store: Any, ids: np.ndarray) -> list[dict[str, Any]]:
+    """The features ``ids`` as ``map.json`` entries: ``id kind centroid axes quat_xyzw n_obs``,
+    each metric's value and its uncertainty ``<metric>_sigma``."""
+    ids = np.asarray(ids, dtype=np.int64)
+    if ids.size == 0:
+        return []
+    out = reply_from_store(store, ids).as_dicts()
+    sig = store.get(ids).sigmas
+    for i, d in enumerate(out):
+        for j, name in enumerate(store.metrics):
+            d[f"{name}_sigma"] = float(sig[i, j])
+    return out
+
+
+def answer_query(store: Any, request: Any) -> RangeReplyMsg:
+    """Answer one range query from ``store`` through its k-vector index.
+
+    Parameters
+    ----------
+    store : Store
+        The map.
+    request : RangeQueryMsg
+        The query.
+
+    Returns
+    -------
+    RangeReplyMsg
+        The matches (ascending id, at most ``request.limit``).
+
+    Raises
+    ------
+    InputError
+        Not a :class:`RangeQueryMsg`, or it bounds a metric the store does not have (the text
+        names the unknown metrics and the known ones).
+
+    Notes
+    -----
+    A :class:`RangeQueryMsg` has been validated when it was built or decoded (names, pairs,
+    ``lo <= hi``, kind, limit), so the bounds go to the store's unchecked search
+    (``Store._query_rows``), which returns the rows' columns straight from the table positions
+    of the search: one call instead of :meth:`~cans.kvdb.store.Store.search` followed by
+    :meth:`~cans.kvdb.store.Store.get`, with the same answer.
+    """
+    if not isinstance(request, RangeQueryMsg):
+        got = "no payload" if request is None else type(request).__name__
+        raise InputError(f"expected a range_query request, got {got}")
+    metrics = store.metrics
+    col, take, open_lo, open_hi = _layout(metrics)
+    los = open_lo.copy()
+    his = open_hi.copy()
+    lo_row, hi_row = los[0], his[0]
+    bounded = []
+    isfinite = math.isfinite
+    for name, (a, b) in request.bounds.items():
+        j = col.get(name)
+        if j is None:
+            request.check_metrics(metrics)  # raises, naming every unknown metric
+        # None, NaN and infinities leave the side open (-inf / +inf, the kernels' form)
+        fa = a is not None and isfinite(a)
+        fb = b is not None and isfinite(b)
+        if fa:
+            lo_row[j] = a
+        if fb:
+            hi_row[j] = b
+            if fa and a > b:  # a model built without validation (model_construct)
+                raise InputError(f"bounds[{name!r}]: lo {a!r} > hi {b!r}")
+        if fa or fb:
+            bounded.append(j)
+    bounded.sort()
+    kind = request.feature_kind
+    code = -1 if kind is None else _KIND_CODE[kind]
+    limit = request.limit
+    _sel, ids, kinds, vals, n_obs, n_match = store._query_rows(
+        los, his, np.array(bounded, dtype=np.int64), code, limit
+    )
+    cen, axe, qua = _geometry(store, take, vals)
+    # the arrays are new (gathered from the table), handed over to the reply
+    return RangeReplyMsg.from_columns(
+        ids, kinds, cen, axe, qua, n_obs, list(metrics), vals, truncated=n_match > limit
+    )
+
+
+class StoreSource:
+    """Where a reading agent's store comes from (the module notes, cases 2 and 3).
+
+    Thread-safe: the query agent asks it on Zenoh's threads while its runner refreshes the
+    agent's step-time view on the main thread.
+
+    Parameters
+    ----------
+    run_id : str
+        The run (names the shared segments).
+    map_path : Path or None
+        ``DIR/map.sqlite``.
+    config : KvdbConfig
+    writer : str
+        The agent whose shared store is read (``dbutil``).
+    refresh_s : float
+        Least time between two checks for a new shared store or a changed file, seconds.
+    """
+
+    def __init__(
+        self,
+        run_id: str,
+        map_path: Path | None,
+        config: Any,
+        *,
+        writer: str = "dbutil",
+        refresh_s: float = 0.2,
+    ) -> None:
+        self.run_id = run_id
+        self.map_path = map_path
+        self.config = config
+        self.writer = writer
+        self.refresh_s = refresh_s
+        self.kind = "none"
+        self._reader: Any = None
+        self._reader_inode: int | None = None
+        self._file_store: Any = None
+        self._file_sig: tuple[int, ...] | None = None
+        self._next_check = 0.0
+        self._lock = threading.Lock()
+        self._latest: Any = None  # the newest store the background thread built
+        self._bg: threading.Thread | None = None
+        self._bg_stop = threading.Event()
+
+    def _ctl_path(self) -> Path | None:
+        from cans.kvdb.shm import segment_prefix
+
+        try:
+            return Path("/dev/shm") / (segment_prefix(self.run_id, self.writer) + "_ctl")
+        except InputError:
+            return None
+
+    def _inode(self) -> int | None:
+        p = self._ctl_path()
+        try:
+            return None if p is None else os.stat(p).st_ino
+        except FileNotFoundError:
+            return None
+
+    def _check_reader(self) -> None:
+        from cans.kvdb.errors import StoreError
+        from cans.kvdb.shm import SharedStoreReader
+
+        inode = self._inode()
+        if self._reader is not None and inode == self._reader_inode:
+            return
+        if self._reader is not None:  # the writer restarted (new segments) or went away
+            self._reader.close()
+            self._reader = None
+        if inode is None:
+            return
+        try:
+            self._reader = SharedStoreReader(self.run_id, self.writer)
+            self._reader_inode = inode
+        except (StoreError, InputError) as exc:
+            _log.debug("no shared store yet: %s", exc)
+
+    def _file_signature(self) -> tuple[int, ...] | None:
+        if self.map_path is None:
+            return None
+        sig: list[int] = []
+        for p in (self.map_path, Path(str(self.map_path) + "-wal")):
+            try:
+                st = os.stat(p)
+                sig += [st.st_mtime_ns, st.st_size]
+            except FileNotFoundError:
+                if p == self.map_path:
+                    return None
+        return tuple(sig)
+
+    def store(self) -> Any:
+        """The current store, or None when there is no map at all yet.
+
+        After :meth:`start_background`, the newest store its thread has built (never built
+        here), or, until it built one, the current store as without it.
+        """
+        latest = self._latest
+        if latest is not None:
+            return latest
+        with self._lock:
+            return self._store()
+
+    def start_background(self, period_s: float = 0.01) -> None:
+        """Build the index of every new generation (or changed map file) on a thread of its
+        own, checked every ``period_s`` seconds, so that :meth:`store` never builds one on the
+        caller's thread.
+
+        Why: a new generation needs a new index (:meth:`cans.kvdb.store.Store.from_arrays`,
+        1.4-2.1 ms for 500-2000 features idle, up to 58 ms while a realtime run keeps both
+        cores busy), and dbutil publishes one every cycle (10 Hz). Built on the query's thread,
+        one query in twenty paid for it at 200 queries/s. The price: a store at most
+        ``period_s`` plus one build older than the latest publication. Idempotent; :meth:`close`
+        stops the thread.
+        """
+        ok = isinstance(period_s, (int, float)) and not isinstance(period_s, bool)
+        if not (ok and math.isfinite(period_s) and period_s > 0):
+            raise InputError(f"period_s: expected a finite number > 0, got {period_s!r}")
+        with self._lock:
+            if self._bg is not None:
+                return
+            self._bg_stop.clear()
+            self._bg = threading.Thread(
+                target=self._refresh_loop, args=(float(period_s),), name="cans-store-refresh",
+                daemon=True,
+            )  # fmt: skip
+            self._bg.start()
+
+    def _refresh_loop(self, period_s: float) -> None:
+        logged = False
+        while True:
+            try:
+                with self._lock:
+                    s = self._store()
+                if s is not None:
+                    self._latest = s
+            except Exception as exc:  # a corrupt snapshot or file: keep the last good store
+                if not logged:
+                    logged = True
+                    _log.warning("store refresh failed (further failures not logged): %s", exc)
+            if self._bg_stop.wait(period_s):
+                return
+
+    def _store(self) -> Any:
+        from cans.kvdb.errors import StoreError
+
+        now = time.monotonic()
+        due = now >= self._next_check
+        if due or self._reader is None:  # until a writer is found, look for it every time
+            self._check_reader()
+        if due:
+            self._next_check = now + self.refresh_s
+            if self._reader is None:
+                sig = self._file_signature()
+                if sig is not None and sig != self._file_sig:
+                    try:
+                        self._file_store = load_sqlite_store(self.map_path, self.config)
+                        self._file_sig = sig
+                    except StoreError as exc:
+                        _log.warning("cannot read %s: %s", self.map_path, exc)
+        if self._reader is not None:
+            try:
+                s = self._reader.store(self.config)
+                self.kind = "shared-memory"
+                return s
+            except StoreError:  # nothing published yet
+                pass
+        if self._file_store is not None:
+            self.kind = "sqlite-snapshot"
+            return self._file_store
+        self.kind = "none"
+        return None
+
+    def close(self) -> None:
+        """Stop the background thread (if started) and detach from the shared store."""
+        bg = self._bg
+        if bg is not None:
+            self._bg_stop.set()
+            bg.join(5.0)
+            self._bg = None
+        with self._lock:
+            if self._reader is not None:
+                self._reader.close()
+                self._reader = None
+
+
+class TokenBucket:
+    """``take()`` is True at most ``rate`` times a second on average, ``burst`` at once.
+
+    Thread-safe (queries arrive on Zenoh's threads).
+    """
+
+    def __init__(self, rate: float, burst: float) -> None:
+        if not (rate > 0 and burst >= 1):
+            raise InputError(f"token bucket: expected rate > 0 and burst >= 1, got {rate}, {burst}")
+        self.rate = float(rate)
+        self.burst = float(burst)
+        self._tokens = float(burst)
+        self._t = time.monotonic()
+        self._lock = threading.Lock()
+
+    def take(self) -> bool:
+        with self._lock:
+            now = time.monotonic()
+            self._tokens = min(self.burst, self._tokens + (now - self._t) * self.rate)
+            self._t = now
+            if self._tokens >= 1.0:
+                self._tokens -= 1.0
+                return True
+            return False
+
+
+class QueryAgent(Agent):
+    """Answers :class:`RangeQueryMsg` queries on ``kvdb/query`` (module notes).
+
+    Counters: ``queries``, ``query_errors`` (refused queries), ``query_overloaded`` (beyond
+    ``max_queries_per_s`` of its manifest entry: an immediate ``overloaded`` error reply),
+    ``features_sent``, ``direct_endpoint_failed`` (1 when its own endpoint could not be bound),
+    ``direct_bus_dropped`` (malformed requests that came in on its own endpoint).
+
+    In a realtime run the same queries are also answered on the agent's own endpoints
+    (``listen`` of its manifest entry, default ``tcp/127.0.0.1:7448``): a second Zenoh session,
+    a peer that only listens, opened in :meth:`setup` (so a warm spare never holds the port).
+    A client connecting there reaches the agent in one hop instead of two through the router,
+    and a query flood there never loads the router the pipeline's messages go through. When
+    the endpoint cannot be bound (another run holds it) the agent logs a warning and answers
+    through the router only.
+    """
+
+    name = "query"
+    inputs = ()
+    outputs = ()
+
+    def __init__(self, bus: Bus, context: RunContext) -> None:
+        super().__init__(bus, context)
+        self._lock = threading.Lock()
+        self._source: StoreSource | None = None
+        self._own_source = False
+        self._queryable: Any = None
+        self._direct: Any = None  # the own-endpoint session (realtime)
+        spec = context.extras.get("agent_spec") or context.config.launch.agents.get(self.name)
+        self._listen = [] if spec is None else list(spec.listen)
+        rate = 500.0 if spec is None else float(spec.max_queries_per_s)
+        self._bucket = TokenBucket(rate, max(10.0, rate / 10))
+        self._overloaded = RangeReplyMsg.failure(
+            f"overloaded: more than {rate:g} queries/s; retry later"
+        )
+
+    def setup(self) -> None:
+        if self.context.store is None:
+            # the process runner's reader when there is one (``extras["store_source"]``), else
+            # an own one; asked at every query, never a view frozen at the last step
+            shared = self.context.extras.get("store_source")
+            if isinstance(shared, StoreSource):
+                self._source = shared
+            else:
+                self._own_source = True
+                out = self.context.out_dir
+                self._source = StoreSource(
+                    self.context.run_id,
+                    None if out is None else Path(out) / "map.sqlite",
+                    self.config.kvdb,
+                    writer=self.config.launch.store_writer() or "dbutil",
+                )
+        realtime = self.context.extras.get("runtime") == "realtime"
+        if realtime and self._source is not None:
+            self._source.start_background()  # new generations indexed off the query's thread
+        self._queryable = self.bus.declare_queryable(Topic.QUERY, self._handle, admit=self._admit)
+        if self._listen and realtime:
+            self._open_direct()
+
+    def _open_direct(self) -> None:
+        """The own-endpoint session (class notes); a warning when it cannot be opened."""
+        from cans.agents.runtime.bus import BusError, ZenohBus
+        from cans.config.bus import BusConfig
+
+        cfg = BusConfig(
+            robot=self.bus.robot,
+            mode="peer",
+            listen=self._listen,
+            connect=[],
+            max_message_bytes=self.config.bus.max_message_bytes,
+        )
+        try:
+            self._direct = ZenohBus(cfg)
+            self._direct.declare_queryable(Topic.QUERY, self._handle, admit=self._admit)
+        except BusError as exc:
+            if self._direct is not None:
+                self._direct.close()
+                self._direct = None
+            self.counters["direct_endpoint_failed"] = 1
+            _log.warning(
+                "query: cannot answer on %s (%s); queries come through the router only",
+                self._listen,
+                exc,
+            )
+
+    def warm_up(self) -> None:
+        """Answer a few queries on a small private store (the N-D and the 1-D index paths,
+        with and without a kind filter), so the first real query finds the kvdb kernels
+        loaded. Leaves no trace: no counters, no bus."""
+        from cans.kvdb.store import Store
+
+        kv = self.config.kvdb
+        store = Store(kv.metrics, kv)
+        rng = np.random.default_rng(0)
+        n, m = 64, len(store.metrics)
+        store.add(rng.uniform(-1, 1, (n, m)), None, ["ellipsoid", "prism"] * (n // 2))
+        names = list(store.metrics)
+        queries = [RangeQueryMsg(bounds={names[0]: [-0.5, 0.5]}, feature_kind="prism", limit=4)]
+        if len(names) > 1:
+            queries.append(RangeQueryMsg(bounds={names[0]: [-0.2, 0.2], names[1]: [-0.2, 0.2]}))
+        for q in queries:
+            answer_query(store, q)
+
+    def current_store(self) -> Any:
+        """The store queries are answered from now (None: no map yet): the latest published
+        one in a realtime run, the lockstep run's own store otherwise."""
+        if self._source is not None:
+            return self._source.store()
+        return self.context.store
+
+    def _admit(self) -> RangeReplyMsg | None:
+        """The rate limit, before the request is even decoded: None, or the ``overloaded``
+        reply (immutable, so the bus encodes it once)."""
+        if self._bucket.take():
+            return None
+        with self._lock:
+            self.counters["query_overloaded"] += 1
+        return self._overloaded
+
+    def _handle(self, _key: str, request: Any) -> RangeReplyMsg:
+        with self._lock:
+            self.counters["queries"] += 1
+            try:
+                store = self.current_store()
+                if store is None:
+                    writer = "dbutil" if self._source is None else self._source.writer
+                    raise InputError(
+                        f"no map yet: {writer} has published no store and there is no map.sqlite"
+                    )
+                reply = answer_query(store, request)
+            except CansError as exc:
+                self.counters["query_errors"] += 1
+                kind = type(exc).__name__
+                if kind not in self._logged:
+                    self._logged.add(kind)
+                    _log.warning("query refused: %s (further ones are counted)", exc)
+                return RangeReplyMsg.failure(f"{kind}: {exc}")
+            self.counters["features_sent"] += len(reply)
+            return reply
+
+    def step(self, now_s: float) -> bool:
+        return False
+
+    def stats(self) -> dict[str, Any]:
+        with self._lock:
+            out = super().stats()
+        if self._source is not None:
+            out["store"] = self._source.kind
+        if self._direct is not None:  # malformed requests that came in on the own endpoint
+            out["counters"] = {
+                **out.get("counters", {}),
+                "direct_bus_dropped": self._direct.dropped_total(),
+            }
+        return out
+
+    def close(self) -> None:
+        if self._direct is not None:
+            self._direct.close()
+            self._direct = None
+        if self._queryable is not None:
+            self._queryable.close()
+            self._queryable = None
+        if self._source is not None and self._own_source:
+            self._source.close()
+        super().close()
