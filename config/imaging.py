@@ -189,7 +189,7 @@ class SegmentationConfig(Section):
     connectivity: Literal[8, 4] = Field(
         4,
         description="graph: pixel grid, 4 (edges to the right and lower neighbours; default, "
-        "27 % faster at the same measured quality, docs/segmentation.md) or 8 (also the "
+        "faster at the same measured quality, docs/segmentation.md) or 8 (also the "
         "lower-right and lower-left ones, as in Felzenszwalb & Huttenlocher's experiments)",
     )
     kmeans_clusters: int = Field(50, ge=2, le=1000, description="k-means seed points")

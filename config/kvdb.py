@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import Field
 
 from cans.config.base import Section
+from cans.config.metrics import AXES, CENTROID, COLOUR, QUAT_XYZW, STORE_DEFAULT
 
 __all__ = ["KvdbConfig"]
 
@@ -14,10 +15,10 @@ __all__ = ["KvdbConfig"]
 def _default_uncertainty() -> dict[str, float]:
     # Table V.1 "Data Management": centroid 0.1, axis magnitude 0.25, quaternion element 2,
     # RGB 130, GIS 130 (the latter also applied to L u v).
-    out = {m: 0.1 for m in ("x", "y", "z")}
-    out.update({m: 0.25 for m in ("a", "b", "c")})
-    out.update({m: 2.0 for m in ("qx", "qy", "qz", "qw")})
-    out.update({m: 130.0 for m in ("R", "G", "B", "L", "u", "v")})
+    out = {m: 0.1 for m in CENTROID}
+    out.update({m: 0.25 for m in AXES})
+    out.update({m: 2.0 for m in QUAT_XYZW})
+    out.update({m: 130.0 for m in COLOUR})
     return out
 
 
@@ -25,24 +26,7 @@ class KvdbConfig(Section):
     """The k-vector store."""
 
     metrics: list[str] = Field(
-        default_factory=lambda: [
-            "x",
-            "y",
-            "z",
-            "a",
-            "b",
-            "c",
-            "qx",
-            "qy",
-            "qz",
-            "qw",
-            "R",
-            "G",
-            "B",
-            "L",
-            "u",
-            "v",
-        ],
+        default_factory=lambda: list(STORE_DEFAULT),
         min_length=1,
         description="Metric columns of the Object Set table, in order",
     )

@@ -245,8 +245,7 @@ def default_agents() -> dict[str, AgentSpec]:
             store="read",
         ),
         # nice 19: range queries come from outside the pipeline and get the CPU it leaves
-        # (a 2000 q/s flood from this host cost 31-36 % of the frame rate at nice 0, 15-24 %
-        # at 19, docs/realtime.md)
+        # (the flood figures are in docs/decisions.md and docs/realtime.md)
         "query": _spec(
             queryables=["kvdb/query"],
             listen=[DEFAULT_QUERY_ENDPOINT],

@@ -22,12 +22,13 @@ Speed notes (what is exact and what is not):
   the non-negative float32 weights, two passes of 16 bits with weight and id packed in one 8-byte
   word; identical to a stable sort of the float32 values. :func:`sorted_edges_quantised` (the
   default): one counting pass on a 17-bit logarithmic key (weights within 2**-13 of each other
-  may share a key and then keep their generation order), 40 % less time.
+  may share a key and then keep their generation order): one pass instead of two (the
+  figures are in docs/segmentation.md).
 - :func:`fh_segment_work`: quick-find with union by size and a branch-free block filter that
   drops the edges already inside one component (two loads, no find loop); the second (min-size)
   pass visits only the edges the first rejected; its state lives in the spent weight image,
   component id and member-list link of a pixel side by side (one cache line per relabelled
-  member; 4 % faster than two arrays, the same labels).
+  member rather than two arrays; the same labels).
   Labels equal a plain sequential union-find over the same order.
 - Fast-math: the weight loops use it; the mask, the finiteness test (on bit patterns) and the
   normalising division do not, and the sort key is computed without it, so counting and

@@ -31,6 +31,7 @@ import numpy as np
 
 from cans.config.errors import InputError
 from cans.config.imaging import CHANNEL_NAMES, ChannelConfig, ImagingConfig
+from cans.config.metrics import COLOUR
 from cans.imaging import _gis_kernels as _k
 from cans.imaging.frames import Intrinsics, RGBDFrame, check_depth_image, check_rgb_image
 from cans.imaging.gis import GIS_METRICS, _compute_metrics
@@ -47,7 +48,7 @@ __all__ = [
 #: Channels computed from the depth (valid only where the depth is).
 GEOMETRY_CHANNELS = ("X", "Y", "Z", *GIS_METRICS)
 #: Channels computed from the colour image (valid everywhere).
-COLOUR_CHANNELS = ("R", "G", "B", "L", "u", "v")
+COLOUR_CHANNELS = COLOUR
 
 
 class Channels:

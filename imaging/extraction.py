@@ -35,6 +35,7 @@ from scipy.spatial.transform import Rotation
 
 from cans.config.errors import InputError
 from cans.config.imaging import ExtractionConfig, PredicateConfig
+from cans.config.metrics import AXES, GEOMETRY, QUAT_XYZW
 from cans.config.validation import check_array
 from cans.imaging._extraction_kernels import (
     ellipsoid_fit,
@@ -61,7 +62,7 @@ _R45_Y = Rotation.from_euler("y", 45, degrees=True).as_matrix()
 #: Rotation applied to ``d`` for the second octant set: 45° about x, then 45° about y.
 _R_SECOND = _R45_Y @ _R45_X
 #: The fixed store metrics, in the order of :func:`store_metric_sigmas`.
-_FIXED_SIGMA_KEYS = ("x", "y", "z", "a", "b", "c", "qx", "qy", "qz", "qw")
+_FIXED_SIGMA_KEYS = GEOMETRY
 
 
 @dataclass(frozen=True)
@@ -345,9 +346,9 @@ def store_metric_sigmas(
         _kinect_sigma_m(z) + float(np.max(axes_m)) / np.sqrt(n) + view_sigma * float(np.max(axes_m))
     )
     out = {"x": base, "y": base, "z": base}
-    for name, a in zip(("a", "b", "c"), axes_m, strict=True):
+    for name, a in zip(AXES, axes_m, strict=True):
         out[name] = 0.1 * float(a) + 0.005
-    for name in ("qx", "qy", "qz", "qw"):
+    for name in QUAT_XYZW:
         out[name] = 0.5
     for name, s in spreads.items():
         out[name] = float(s) / np.sqrt(n) + 2.0

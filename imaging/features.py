@@ -110,8 +110,8 @@ def _feature_unchecked(
 
     For producers that have already checked, for all their features at once, what
     ``__post_init__`` checks one by one: ``kind`` valid, float64 (3,) finite centroid and
-    non-negative axes, float64 (4,) finite unit quaternion. About 20× cheaper than the checked
-    constructor (≈ 3 vs 60 µs), which matters at tens of features per frame.
+    non-negative axes, float64 (4,) finite unit quaternion. It skips the per-feature checks of
+    the checked constructor, which matter at tens of features per frame.
     """
     f = object.__new__(Feature)
     f.__dict__.update(

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cans.config import CansConfig, ImagingConfig, InputError
+from cans.config.metrics import COLOUR
 from cans.imaging._extraction_kernels import count_nearby_invalid
 from cans.imaging.channels import compute_channels
 from cans.imaging.extraction import extract_features
@@ -33,7 +34,7 @@ from cans.imaging.segmentation import segment
 
 __all__ = ["ImagingPipeline", "ImagingResult", "imaging_config"]
 
-_COLOUR = ("R", "G", "B", "L", "u", "v")
+_COLOUR = COLOUR
 _XYZ = ("X", "Y", "Z")
 
 

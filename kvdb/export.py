@@ -12,15 +12,16 @@ import math
 import numpy as np
 
 from cans.config.errors import InputError
+from cans.config.metrics import AXES, CENTROID, QUAT_XYZW
 from cans.imaging.features import Feature
 from cans.kvdb.store import Rows, Store
 
 __all__ = ["features_from_rows", "map_json"]
 
 _GEOM = {
-    "centroid": ("x", "y", "z"),
-    "axes": ("a", "b", "c"),
-    "quat_xyzw": ("qx", "qy", "qz", "qw"),
+    "centroid": CENTROID,
+    "axes": AXES,
+    "quat_xyzw": QUAT_XYZW,
 }
 _FIXED = {n for names in _GEOM.values() for n in names}
 

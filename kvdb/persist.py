@@ -31,7 +31,14 @@ from cans.config.errors import InputError
 from cans.config.kvdb import KvdbConfig
 from cans.kvdb.errors import SchemaError, StoreError
 
-__all__ = ["SCHEMA_VERSION", "SqliteBackend", "column_names"]
+__all__ = [
+    "SCHEMA_VERSION",
+    "SqliteBackend",
+    "column_names",
+    "is_store_file",
+    "load_sqlite_store",
+    "read_feature_rows",
+]
 
 SCHEMA_VERSION = 1
 _KINDS = ("ellipsoid", "prism")
@@ -242,3 +249,99 @@ class SqliteBackend:
             self.con.close()
         except sqlite3.Error:
             pass
+
+
+def is_store_file(path: str | Path) -> bool:
+    """Whether ``path`` is an SQLite file with the store's ``cans_meta`` table (a map CANS
+    wrote), without opening it for writing; False for JSON, foreign SQLite or unreadable files."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as fh:
+            if not fh.read(16).startswith(b"SQLite format 3"):
+                return False
+        con = sqlite3.connect(f"file:{p}?mode=ro", uri=True)
+    except (OSError, sqlite3.Error):
+        return False
+    try:
+        return (
+            con.execute(
+                "SELECT 1 FROM sqlite_master WHERE type='table' AND name='cans_meta'"
+            ).fetchone()
+            is not None
+        )
+    except sqlite3.DatabaseError:
+        return False
+    finally:
+        con.close()
+
+
+def load_sqlite_store(path: str | Path, config: KvdbConfig | None = None):
+    """A :class:`~cans.kvdb.store.Store` holding the rows of the SQLite map ``path``, in memory.
+
+    The file is only read (no commit on close), so a running writer keeps sole write access;
+    the store's metrics are the file's.
+
+    Parameters
+    ----------
+    path : str or Path
+        A ``map.sqlite`` written by CANS.
+    config : KvdbConfig, optional
+        Index settings of the in-memory store (defaults if omitted).
+
+    Raises
+    ------
+    StoreError
+        The file is missing, empty or still without its tables (a writer creating it), corrupt,
+        or not a CANS store.
+    """
+    from cans.kvdb.store import Store
+
+    p = Path(path)
+    if not p.is_file():
+        raise StoreError(f"{p}: no map file")
+    cfg = config or KvdbConfig()
+    try:
+        backend = SqliteBackend.open(p, None, cfg)
+    except InputError:  # empty, or no tables yet: the writer is creating it right now
+        raise StoreError(f"{p}: holds no map yet (being created?)") from None
+    try:
+        arrays = backend.load()
+        metrics = backend.metrics
+    finally:
+        backend.close()
+    return Store.from_arrays(metrics, arrays, cfg)
+
+
+def read_feature_rows(path: str | Path, columns: Sequence[str]) -> list[tuple]:
+    """Rows ``(id, kind, *columns)`` of the table ``features`` of an SQLite map, by ascending id.
+
+    Read-only and without the store's schema checks, so it also reads a foreign map that keeps
+    the thesis's Object Set table (``kind`` as text or as the object type id 0/1).
+
+    Raises
+    ------
+    DataError
+        The file does not open as SQLite, has no table ``features``, lacks one of the columns,
+        or cannot be read (the message names the file and the missing columns).
+    """
+    from cans.config.errors import DataError
+
+    p = Path(path)
+    try:
+        con = sqlite3.connect(f"file:{p}?mode=ro", uri=True)
+    except sqlite3.Error as exc:
+        raise DataError(f"{p}: cannot open as SQLite ({exc})") from None
+    try:
+        cols = [r[1] for r in con.execute("PRAGMA table_info(features)")]
+        if not cols:
+            raise DataError(f"{p}: no table 'features'")
+        missing = [c for c in ("id", "kind", *columns) if c not in cols]
+        if missing:
+            raise DataError(f"{p}: table 'features' lacks columns {missing}")
+        return con.execute(
+            "SELECT id, kind, " + ", ".join(_q(c) for c in columns) + " FROM features ORDER BY id"
+        ).fetchall()
+    except sqlite3.DatabaseError as exc:
+        raise DataError(f"{p}: not a readable SQLite map ({exc})") from None
+    finally:
+        con.close()

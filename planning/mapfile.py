@@ -3,8 +3,9 @@
 ``map.json``: ``{"features": [{"id", "kind", "centroid", "axes", "quat_xyzw", ...}]}``; other
 keys are ignored. ``map.sqlite``: the kvdb store's table ``features`` with an integer primary
 key ``id``, a ``kind`` column (text ``ellipsoid``/``prism``, or the thesis's object type id,
-0 = ellipsoid, 1 = prism) and the metric columns ``x y z a b c qx qy qz qw``; it is read with
-:mod:`sqlite3` directly (read-only), so the planner does not need the store's index.
+0 = ellipsoid, 1 = prism) and the metric columns ``x y z a b c qx qy qz qw``; its rows are read
+by :func:`cans.kvdb.persist.read_feature_rows` (read-only), so the planner does not need the
+store's index.
 
 Quaternions are normalised (the store averages their elements, so a map's are rarely unit); one
 too short to give an orientation makes the obstacle its enclosing sphere
@@ -14,16 +15,16 @@ too short to give an orientation makes the obstacle its enclosing sphere
 from __future__ import annotations
 
 import json
-import sqlite3
 from pathlib import Path
 from typing import Any
 
 from cans.config.errors import CansError, DataError
+from cans.config.metrics import GEOMETRY
+from cans.kvdb.persist import read_feature_rows
 from cans.planning.obstacles import Obstacle
 
 __all__ = ["load_map"]
 
-_METRICS = ("x", "y", "z", "a", "b", "c", "qx", "qy", "qz", "qw")
 _KIND_IDS = {0: "ellipsoid", 1: "prism"}
 
 
@@ -69,26 +70,8 @@ def _load_json(path: Path) -> list[Obstacle]:
 
 
 def _load_sqlite(path: Path) -> list[Obstacle]:
-    try:
-        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
-    except sqlite3.Error as exc:
-        raise DataError(f"{path}: cannot open as SQLite ({exc})") from None
-    try:
-        cols = [r[1] for r in con.execute("PRAGMA table_info(features)")]
-        if not cols:
-            raise DataError(f"{path}: no table 'features'")
-        missing = [c for c in ("id", "kind", *_METRICS) if c not in cols]
-        if missing:
-            raise DataError(f"{path}: table 'features' lacks columns {missing}")
-        rows = con.execute(
-            "SELECT id, kind, " + ", ".join(_METRICS) + " FROM features ORDER BY id"
-        ).fetchall()
-    except sqlite3.DatabaseError as exc:
-        raise DataError(f"{path}: not a readable SQLite map ({exc})") from None
-    finally:
-        con.close()
     out = []
-    for r in rows:
+    for r in read_feature_rows(path, GEOMETRY):
         where = f"{path}: feature id={r[0]}"
         if any(v is None for v in r[2:]):
             raise DataError(f"{where}: NULL metric")

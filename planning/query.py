@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from cans.config.errors import InputError
+from cans.config.metrics import GEOMETRY
 from cans.config.validation import check_array
 from cans.planning.astro import Trajectory, ensure_compiled, plan, planning_config
 from cans.planning.obstacles import Obstacle, to_obstacles
@@ -179,7 +180,7 @@ class StoreSource:
         optionally ``kinds``), or an object with those attributes.
     """
 
-    NAMES = ("x", "y", "z", "a", "b", "c", "qx", "qy", "qz", "qw")
+    NAMES = GEOMETRY
 
     def __init__(self, store: Any, kinds: dict[int, str] | None = None) -> None:
         metrics = list(getattr(store, "metrics", []))

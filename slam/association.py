@@ -27,6 +27,7 @@ import numpy as np
 
 from cans.config.errors import InputError
 from cans.config.kvdb import KvdbConfig
+from cans.config.metrics import CENTROID, QUAT_XYZW
 from cans.config.validation import check_array
 from cans.imaging.features import Feature
 from cans.kvdb.ops import define_search_range
@@ -43,8 +44,8 @@ __all__ = [
 ]
 
 #: Store metrics that change with the frame: the centroid and the orientation quaternion.
-_XYZ = ("x", "y", "z")
-_QUAT = ("qx", "qy", "qz", "qw")
+_XYZ = CENTROID
+_QUAT = QUAT_XYZW
 _KIND_CODES = {"ellipsoid": 0, "prism": 1}
 
 
@@ -148,7 +149,7 @@ def observation_arrays(
     if pose_sigma_m is not None:
         ps = check_array(pose_sigma_m, "pose_sigma_m", shape=(n,), finite=True)
         for j, name in enumerate(metrics):
-            if name in ("x", "y", "z"):
+            if name in CENTROID:
                 sig[:, j] = np.hypot(sig[:, j], ps)
     return vals, sig
 

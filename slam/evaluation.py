@@ -23,18 +23,21 @@ from __future__ import annotations
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cans.config.errors import DataError, InputError
 from cans.config.validation import check_array
+from cans.imaging.sources.tum import tum_pose_line
 
 __all__ = [
     "EvalResult",
     "Trajectory",
     "associate",
     "evaluate_trajectories",
+    "map_evaluation",
     "plot_evaluation",
     "read_tum_trajectory",
     "umeyama_alignment",
@@ -126,10 +129,7 @@ def write_tum_trajectory(path: str | os.PathLike[str], traj: Trajectory) -> None
     """Write ``traj`` in TUM format with fixed precision (byte-identical for identical input)."""
     lines = ["# timestamp tx ty tz qx qy qz qw"]
     for t, pos, q in zip(traj.stamps_s, traj.positions_m, traj.quat_xyzw, strict=True):
-        lines.append(
-            f"{t:.6f} {pos[0]:.6f} {pos[1]:.6f} {pos[2]:.6f} "
-            f"{q[0]:.6f} {q[1]:.6f} {q[2]:.6f} {q[3]:.6f}"
-        )
+        lines.append(tum_pose_line(t, pos, q))
     Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
@@ -328,3 +328,44 @@ def plot_evaluation(
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def map_evaluation(
+    map_doc: dict, scene_objects: list, R: np.ndarray, t: np.ndarray, margin_m: float = 0.03
+) -> dict[str, Any]:
+    """Compare a map's ellipsoids with the true objects of a synthetic scene.
+
+    Each ellipsoid (moved from the run's world into the truth's by ``x ↦ R x + t``) is assigned
+    to the true object whose geometry, grown by ``margin_m``, contains its centroid
+    (:meth:`cans.imaging.sources.synthetic.SceneObject.contains`); ellipsoids on no object (table,
+    walls, floor) stay unassigned.
+
+    Returns
+    -------
+    dict
+        ``objects_mapped``; ``features_per_object`` (assigned ellipsoids / objects mapped);
+        ``centroid_error_m``: median over mapped objects of the distance from the object's
+        centre to the n_obs-weighted mean centroid of its ellipsoids; ``unassigned``.
+    """
+    ell = [f for f in map_doc["features"] if f["kind"] == "ellipsoid"]
+    if not ell or not scene_objects:
+        return {"objects_mapped": 0, "features_per_object": 0.0, "centroid_error_m": None,
+                "unassigned": len(ell)}  # fmt: skip
+    c = np.array([f["centroid"] for f in ell]) @ R.T + t
+    w = np.array([f["n_obs"] for f in ell], dtype=float)
+    owner = np.full(len(ell), -1)
+    for k, o in enumerate(scene_objects):
+        inside = o.contains(c, margin_m) & (owner < 0)
+        owner[inside] = k
+    errs = []
+    for k in np.unique(owner[owner >= 0]):
+        sel = owner == k
+        mean = (w[sel, None] * c[sel]).sum(axis=0) / w[sel].sum()
+        errs.append(float(np.linalg.norm(mean - scene_objects[k].centre_m)))
+    mapped = len(errs)
+    return {
+        "objects_mapped": int(mapped),
+        "features_per_object": round(float((owner >= 0).sum() / max(mapped, 1)), 3),
+        "centroid_error_m": round(float(np.median(errs)), 4) if errs else None,
+        "unassigned": int((owner < 0).sum()),
+    }

@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from cans.config.errors import InputError
+from cans.config.metrics import AXES, CENTROID, QUAT_XYZW
 
 __all__ = ["merge_duplicates"]
 
@@ -55,8 +56,8 @@ def merge_duplicates(
         )
     metrics = list(store.metrics)
     try:
-        xyz = [metrics.index(c) for c in ("x", "y", "z")]
-        abc = [metrics.index(c) for c in ("a", "b", "c")]
+        xyz = [metrics.index(c) for c in CENTROID]
+        abc = [metrics.index(c) for c in AXES]
     except ValueError:
         raise InputError(f"store: expected metrics x y z a b c, got {metrics}") from None
     col = [metrics.index(c) for c in _COLOUR if c in metrics]
@@ -96,7 +97,7 @@ def merge_duplicates(
     maybe_any = np.zeros(len(sel), bool)
     maybe_any[pk[maybe]] = True
     cand_off = np.searchsorted(pk, np.arange(len(sel) + 1))
-    q = [metrics.index(c) for c in ("qx", "qy", "qz", "qw") if c in metrics]
+    q = [metrics.index(c) for c in QUAT_XYZW if c in metrics]
     rest = [c for c in range(m) if c not in abc]
     gone: set[int] = set()  # local positions removed
     changed: set[int] = set()  # local positions whose values changed (absorbers)

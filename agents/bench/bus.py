@@ -254,12 +254,10 @@ def _peer_zenoh_query(endpoint: str, n: int, agent: bool = False, max_qps: float
             from cans.config import CansConfig
 
             cfg = CansConfig()
-            extras = {}
+            spec = None
             if max_qps > 0:
-                extras["agent_spec"] = cfg.launch.agents["query"].model_copy(
-                    update={"max_queries_per_s": max_qps}
-                )
-            qa = QueryAgent(bus, RunContext(config=cfg, store=store, extras=extras))
+                spec = cfg.launch.agents["query"].model_copy(update={"max_queries_per_s": max_qps})
+            qa = QueryAgent(bus, RunContext(config=cfg, store=store, agent_spec=spec))
             qa.setup()
         else:
             bus.declare_queryable(Topic.QUERY, handler)
@@ -901,7 +899,7 @@ def _e2e_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
             f"the e2e run did not complete (exit {r.get('rc')}, agents {r.get('states')}, "
             f"frame to state {state}, frame to features {feats})"
         )
-    stages = r.get("stage_ms_median") or {}
+    stages = r.get("stage_median_ms") or {}
     res["e2e"] = {
         "source": args.e2e_source,
         "frames": args.e2e_frames,

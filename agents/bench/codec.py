@@ -18,6 +18,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from cans.config.metrics import GEOMETRY
+
 __all__ = ["add_arguments", "main", "run"]
 
 
@@ -54,7 +56,7 @@ def _samples() -> dict[str, Any]:
         quat_xyzw=[0.0, 0.0, 0.0, 1.0],
         means={c: 100.0 for c in chans},
         spreads={c: 5.0 for c in chans},
-        sigmas={c: 0.1 for c in "x y z a b c qx qy qz qw".split() + chans},
+        sigmas={c: 0.1 for c in list(GEOMETRY) + chans},
         n_pixels=400,
     )
     n = 1000

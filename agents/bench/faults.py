@@ -47,9 +47,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+from cans.agents.runtime.registry import AGENTS as REGISTERED
+
 __all__ = ["fault_run", "main"]
 
-AGENTS = ("sensor", "imaging", "match", "slam", "dbutil", "planner", "query")
+#: Every registered agent, in the registry's order (the default victims).
+AGENTS = tuple(REGISTERED)
 
 
 def _free_port() -> int:
@@ -80,16 +83,13 @@ def _merges(path: Path) -> dict[int, int]:
 
 def _confirmed_ids(path: Path) -> tuple[set[int], set[int]]:
     """(ids with n_obs >= 2, ids with n_obs == 1) committed in ``map.sqlite`` now."""
-    import sqlite3
+    from cans.kvdb.persist import load_sqlite_store
 
     if not path.exists():
         return set(), set()
-    con = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=10)
-    try:
-        rows = con.execute("SELECT id, n_obs FROM features").fetchall()
-    finally:
-        con.close()
-    return {i for i, n in rows if n >= 2}, {i for i, n in rows if n < 2}
+    rows = load_sqlite_store(path).rows()
+    pairs = list(zip(rows.ids.tolist(), rows.n_obs.tolist(), strict=True))
+    return {i for i, n in pairs if n >= 2}, {i for i, n in pairs if n < 2}
 
 
 class _Watch:
@@ -359,7 +359,7 @@ def fault_run(
     )
     agents = json.loads((out / "agents.json").read_text()) if (out / "agents.json").exists() else {}
     report["fps_while_running"] = summary.get("fps_while_running")
-    report["stage_ms_median"] = summary.get("stage_ms_median", {})
+    report["stage_median_ms"] = summary.get("stage_median_ms", {})
     report["frames_seen"] = summary.get("frames")
     imaging = summary.get("agents", {}).get("imaging", {}).get("health", {}).get("counters", {})
     report["imaging_frames"] = imaging.get("frames")

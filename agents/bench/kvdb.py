@@ -31,7 +31,9 @@ from __future__ import annotations
 
 import argparse
 
-METRICS = ("x", "y", "z", "L", "u", "v")
+from cans.config.metrics import CENTROID, LUV
+
+METRICS = CENTROID + LUV
 HALF = (0.1, 0.1, 0.1, 20.0, 20.0, 20.0)
 
 

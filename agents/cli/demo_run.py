@@ -26,53 +26,13 @@ from cans.slam.evaluation import (
     Trajectory,
     associate,
     evaluate_trajectories,
+    map_evaluation,
     read_tum_trajectory,
     umeyama_alignment,
     write_tum_trajectory,
 )
 
-__all__ = ["map_evaluation", "run_demo"]
-
-
-def map_evaluation(
-    map_doc: dict, scene_objects: list, R: np.ndarray, t: np.ndarray, margin_m: float = 0.03
-) -> dict[str, Any]:
-    """Compare a map's ellipsoids with the true objects of a synthetic scene.
-
-    Each ellipsoid (moved from the run's world into the truth's by ``x ↦ R x + t``) is assigned
-    to the true object whose geometry, grown by ``margin_m``, contains its centroid
-    (:meth:`cans.imaging.sources.synthetic.SceneObject.contains`); ellipsoids on no object (table,
-    walls, floor) stay unassigned.
-
-    Returns
-    -------
-    dict
-        ``objects_mapped``; ``features_per_object`` (assigned ellipsoids / objects mapped);
-        ``centroid_error_m``: median over mapped objects of the distance from the object's
-        centre to the n_obs-weighted mean centroid of its ellipsoids; ``unassigned``.
-    """
-    ell = [f for f in map_doc["features"] if f["kind"] == "ellipsoid"]
-    if not ell or not scene_objects:
-        return {"objects_mapped": 0, "features_per_object": 0.0, "centroid_error_m": None,
-                "unassigned": len(ell)}  # fmt: skip
-    c = np.array([f["centroid"] for f in ell]) @ R.T + t
-    w = np.array([f["n_obs"] for f in ell], dtype=float)
-    owner = np.full(len(ell), -1)
-    for k, o in enumerate(scene_objects):
-        inside = o.contains(c, margin_m) & (owner < 0)
-        owner[inside] = k
-    errs = []
-    for k in np.unique(owner[owner >= 0]):
-        sel = owner == k
-        mean = (w[sel, None] * c[sel]).sum(axis=0) / w[sel].sum()
-        errs.append(float(np.linalg.norm(mean - scene_objects[k].centre_m)))
-    mapped = len(errs)
-    return {
-        "objects_mapped": int(mapped),
-        "features_per_object": round(float((owner >= 0).sum() / max(mapped, 1)), 3),
-        "centroid_error_m": round(float(np.median(errs)), 4) if errs else None,
-        "unassigned": int((owner < 0).sum()),
-    }
+__all__ = ["run_demo"]
 
 
 def _plots(out: Path, gt: Trajectory, est: Trajectory, R, t, map_doc, objects) -> None:

@@ -52,7 +52,7 @@ def main(args: argparse.Namespace) -> int:
         return 2
     from pathlib import Path
 
-    from cans.agents.runtime.lockstep import prepare_run_dir
+    from cans.agents.runtime.run_folder import prepare_run_dir
     from cans.agents.runtime.supervisor import check_agent_endpoints, new_run_id, run_realtime
 
     run_id = args.run_id or new_run_id()

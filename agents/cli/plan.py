@@ -25,27 +25,11 @@ def _point(text: str) -> list[float]:
 
 def _open_store(path: str):
     """The kvdb store of a ``map.sqlite`` written by CANS, or None (JSON, foreign SQLite)."""
-    import sqlite3
-
     from cans.config.errors import CansError
+    from cans.kvdb import Store
+    from cans.kvdb.persist import is_store_file
 
-    with open(path, "rb") as fh:
-        if not fh.read(16).startswith(b"SQLite format 3"):
-            return None
-    con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
-    try:
-        has_meta = con.execute(
-            "SELECT 1 FROM sqlite_master WHERE type='table' AND name='cans_meta'"
-        ).fetchone()
-    except sqlite3.DatabaseError:
-        has_meta = None
-    finally:
-        con.close()
-    if not has_meta:
-        return None
-    try:
-        from cans.kvdb import Store
-    except ImportError:
+    if not is_store_file(path):
         return None
     try:
         store = Store.open(path)

@@ -43,7 +43,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.mode == "realtime":
         from pathlib import Path
 
-        from cans.agents.runtime.lockstep import prepare_run_dir
+        from cans.agents.runtime.run_folder import prepare_run_dir
         from cans.agents.runtime.supervisor import check_agent_endpoints, run_realtime
         from cans.config import DataError
         from cans.imaging.sources import parse_src

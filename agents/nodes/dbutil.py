@@ -10,7 +10,6 @@ pruning in one step. At the end of a run it flushes the buffer, commits and writ
 
 from __future__ import annotations
 
-import json
 import threading
 from pathlib import Path
 
@@ -18,20 +17,11 @@ import numpy as np
 
 from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
-from cans.kvdb.export import map_json
+from cans.agents.runtime.run_folder import append_merges, write_map_json
 from cans.kvdb.ops import Buffer, dbutil_cycle
 from cans.slam.mapping import merge_duplicates
 
-__all__ = ["DbUtilAgent", "write_map_json"]
-
-
-def write_map_json(store, path: str | Path) -> None:
-    """Write :func:`cans.kvdb.export.map_json` of ``store`` to ``path`` (atomically: a
-    temporary file, then a rename)."""
-    path = Path(path)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(map_json(store), indent=1, sort_keys=True) + "\n", encoding="utf-8")
-    tmp.replace(path)
+__all__ = ["DbUtilAgent"]
 
 
 class DbUtilAgent(Agent):
@@ -93,7 +83,7 @@ class DbUtilAgent(Agent):
         """Step a twin on a private bus with an in-memory store (no ``map.sqlite``): a cycle
         that adds features, one that updates them and merges, and one that prunes, so the
         kvdb kernels are loaded before the first real buffer."""
-        from cans.agents.nodes.slam import buffer_message
+        from cans.agents.runtime.convert import buffer_message
         from cans.kvdb.store import Store
 
         kv = self.config.kvdb
@@ -153,12 +143,10 @@ class DbUtilAgent(Agent):
         lives on in the one it was merged into."""
         if self.context.out_dir is None or not pairs:
             return
-        with open(Path(self.context.out_dir) / "merges.jsonl", "a", encoding="utf-8") as fh:
-            for removed, into in pairs:
-                fh.write(
-                    json.dumps({"stamp_s": round(now_s, 6), "removed": removed, "into": into})
-                    + "\n"
-                )
+        append_merges(
+            self.context.out_dir,
+            ({"stamp_s": round(now_s, 6), "removed": r, "into": i} for r, i in pairs),
+        )
 
     def _prune(self, now_s: float) -> int:
         """Remove the tentative features gone stale (uncommitted); returns how many."""
@@ -179,4 +167,4 @@ class DbUtilAgent(Agent):
         if self.store is not None:
             self.store.commit()
             if self.context.out_dir is not None:
-                write_map_json(self.store, Path(self.context.out_dir) / "map.json")
+                write_map_json(self.store, self.context.out_dir)

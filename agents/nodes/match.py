@@ -13,93 +13,18 @@ into metric rows; :func:`cans.slam.association.globalise_values` and
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy.stats import chi2
 
 from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
+from cans.agents.runtime.convert import feature_arrays, pose_of
 from cans.agents.runtime.messages import FeaturesMsg, MatchesMsg, SlamStateMsg
-from cans.config.errors import InputError
+from cans.config.metrics import GEOMETRY
 from cans.slam.association import associate_arrays, centroid_gate, globalise_values
+from cans.slam.frontend import inflate_centroid_sigmas, pose_sigma_m
 
-__all__ = ["FeatureArrays", "MatchAgent", "feature_arrays", "pose_of"]
-
-_FIXED = {"x": 0, "y": 1, "z": 2, "a": 3, "b": 4, "c": 5, "qx": 6, "qy": 7, "qz": 8, "qw": 9}
-
-
-@dataclass(frozen=True)
-class FeatureArrays:
-    """The features of one :class:`FeaturesMsg` as arrays, in the message's frame.
-
-    Attributes
-    ----------
-    kinds : tuple of str
-        ``"ellipsoid"`` or ``"prism"`` per feature.
-    values : numpy.ndarray
-        (n, m) metric values in the order of the ``metrics`` asked for (what
-        :meth:`Feature.metric_values` gives; NaN for a channel the feature lacks), the quaternion
-        normalised as :class:`Feature` does.
-    sigmas : numpy.ndarray
-        (n, m) their uncertainties (``Feature.sigmas``, 0 where missing).
-    centroid_m : numpy.ndarray
-        (n, 3) the centroids (metres).
-    """
-
-    kinds: tuple[str, ...]
-    values: np.ndarray
-    sigmas: np.ndarray
-    centroid_m: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.kinds)
-
-
-def feature_arrays(msg: FeaturesMsg, metrics) -> FeatureArrays:
-    """Metric rows of every feature of ``msg`` (validated records) for the store ``metrics``."""
-    if not isinstance(msg, FeaturesMsg):
-        raise InputError(f"msg: expected a FeaturesMsg, got {type(msg).__name__}")
-    names = list(metrics)
-    recs = msg.features
-    n, m = len(recs), len(names)
-    fixed = np.empty((n, 10))
-    if n:
-        fixed[:, :3] = [r.centroid_m for r in recs]
-        fixed[:, 3:6] = [r.axes_m for r in recs]
-        fixed[:, 6:] = [r.quat_xyzw for r in recs]
-        fixed[:, 6:] /= np.linalg.norm(fixed[:, 6:], axis=1, keepdims=True)
-    other = [name for name in names if name not in _FIXED]
-    # dict lookups through map() (in C): the per-frame cost is mostly these lookups
-    nan = [np.nan] * len(other)
-    means = np.array([list(map(r.means.get, other, nan)) for r in recs]).reshape(n, len(other))
-    values = np.empty((n, m))
-    j_other = 0
-    for j, name in enumerate(names):
-        if name in _FIXED:
-            values[:, j] = fixed[:, _FIXED[name]]
-        else:
-            values[:, j] = means[:, j_other]
-            j_other += 1
-    zero = [0.0] * m
-    sigmas = np.array([list(map(r.sigmas.get, names, zero)) for r in recs], dtype=float)
-    return FeatureArrays(
-        kinds=tuple(r.kind for r in recs),
-        values=values,
-        sigmas=sigmas.reshape(n, m),
-        centroid_m=fixed[:, :3].copy(),
-    )
-
-
-def pose_of(state: SlamStateMsg | None) -> np.ndarray:
-    """(4, 4) ``T_world_camera`` of a state message (identity when there is none yet)."""
-    from scipy.spatial.transform import Rotation
-
-    T = np.eye(4)
-    if state is not None:
-        T[:3, :3] = Rotation.from_quat(state.quat_xyzw).as_matrix()
-        T[:3, 3] = state.position_m
-    return T
+__all__ = ["MatchAgent"]
 
 
 class MatchAgent(Agent):
@@ -128,7 +53,7 @@ class MatchAgent(Agent):
         from cans.slam.ukf import PoseUKF
 
         kv = self.config.kvdb
-        extra = [n for n in kv.metrics if n not in _FIXED]
+        extra = [n for n in kv.metrics if n not in GEOMETRY]
         feats = [
             Feature(
                 kind=kind,
@@ -176,13 +101,7 @@ class MatchAgent(Agent):
         sig = cam.sigmas
         if self.state is not None and n:
             P = self.state.covariance
-            pos_sigma = float(np.sqrt(max(np.trace(P[:3, :3]) / 3, 0.0)))
-            att_sigma = float(np.sqrt(max(np.trace(P[6:9, 6:9]) / 3, 0.0)))
-            pose_sigma = pos_sigma + att_sigma * np.linalg.norm(cam.centroid_m, axis=1)
-            sig = sig.copy()
-            for j, name in enumerate(metrics):
-                if name in ("x", "y", "z"):
-                    sig[:, j] = np.hypot(sig[:, j], pose_sigma)
+            sig = inflate_centroid_sigmas(sig, metrics, pose_sigma_m(P, cam.centroid_m))
             r_var = self.config.slam.r_position
 
             def gate(obs, maps, _T=T, _P=P, _r=r_var):

@@ -13,7 +13,7 @@ equations 4.1-4.4 and the multi-metric search of section IV), never from a scan.
 2. in realtime, the shared-memory store published by dbutil
    (:class:`cans.kvdb.shm.SharedStoreReader` on segments ``cans_<run>_dbutil_*``), never a torn
    generation: a thread of the agent's own builds the index of each new generation
-   (:meth:`StoreSource.start_background`, checked every 10 ms), and every query reads the
+   (:meth:`cans.kvdb.live.LiveStore.start_background`, checked every 10 ms), and every query reads the
    newest one built, so no query waits for an index build. Until the segments exist they are
    looked for (one ``stat``), and after a dbutil restart the reader re-attaches to the new
    segments (checked at most every ``refresh_s``);
@@ -33,7 +33,6 @@ from __future__ import annotations
 import functools
 import logging
 import math
-import os
 import threading
 import time
 from pathlib import Path
@@ -45,56 +44,22 @@ from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
 from cans.agents.runtime.messages import RangeQueryMsg, RangeReplyMsg
 from cans.config.errors import CansError, InputError
+from cans.config.metrics import AXES, CENTROID, QUAT_XYZW
+from cans.kvdb.live import LiveStore
+from cans.kvdb.query import range_rows
 from cans.kvdb.store import KINDS
 
 __all__ = [
     "QueryAgent",
-    "StoreSource",
     "TokenBucket",
     "answer_query",
     "features_from_store",
-    "load_sqlite_store",
     "reply_from_store",
 ]
 
 _log = logging.getLogger(__name__)
 
-_CENTROID = ("x", "y", "z")
-_AXES = ("a", "b", "c")
-_QUAT = ("qx", "qy", "qz", "qw")
 _KIND_CODE = {k: i for i, k in enumerate(KINDS)}  # the store's kind codes
-
-
-def load_sqlite_store(path: str | os.PathLike[str], config: Any = None) -> Any:
-    """A :class:`~cans.kvdb.store.Store` holding the rows of the SQLite map ``path``.
-
-    The file is only read (no commit on close), so a running dbutil keeps sole write access.
-
-    Raises
-    ------
-    StoreError
-        The file is missing, empty or still without its tables (a writer creating it), corrupt,
-        or not a CANS store.
-    """
-    from cans.config.kvdb import KvdbConfig
-    from cans.kvdb.errors import StoreError
-    from cans.kvdb.persist import SqliteBackend
-    from cans.kvdb.store import Store
-
-    p = Path(path)
-    if not p.is_file():
-        raise StoreError(f"{p}: no map file")
-    cfg = config or KvdbConfig()
-    try:
-        backend = SqliteBackend.open(p, None, cfg)
-    except InputError:  # empty, or no tables yet: the writer is creating it right now
-        raise StoreError(f"{p}: holds no map yet (being created?)") from None
-    try:
-        arrays = backend.load()
-        metrics = backend.metrics
-    finally:
-        backend.close()
-    return Store.from_arrays(metrics, arrays, cfg)
 
 
 @functools.lru_cache(maxsize=64)
@@ -109,7 +74,7 @@ def _layout(metrics: tuple[str, ...]) -> tuple[dict[str, int], Any, np.ndarray, 
     open_lo.flags.writeable = False
     open_hi.flags.writeable = False
     try:
-        groups = [[col[n] for n in names] for names in (_CENTROID, _AXES, _QUAT)]
+        groups = [[col[n] for n in names] for names in (CENTROID, AXES, QUAT_XYZW)]
     except KeyError:
         return col, None, open_lo, open_hi
     take = tuple(
@@ -133,9 +98,9 @@ def _geometry(store: Any, take: Any, vals: np.ndarray) -> tuple[np.ndarray, ...]
         return tuple(np.ascontiguousarray(vals[:, t]) for t in take)
     nan = math.nan
     return (
-        _columns(store, _CENTROID, vals, [nan] * 3),
-        _columns(store, _AXES, vals, [nan] * 3),
-        _columns(store, _QUAT, vals, [0.0, 0.0, 0.0, 1.0]),
+        _columns(store, CENTROID, vals, [nan] * 3),
+        _columns(store, AXES, vals, [nan] * 3),
+        _columns(store, QUAT_XYZW, vals, [0.0, 0.0, 0.0, 1.0]),
     )
 
 
@@ -203,10 +168,10 @@ def answer_query(store: Any, request: Any) -> RangeReplyMsg:
     Notes
     -----
     A :class:`RangeQueryMsg` has been validated when it was built or decoded (names, pairs,
-    ``lo <= hi``, kind, limit), so the bounds go to the store's unchecked search
-    (``Store._query_rows``), which returns the rows' columns straight from the table positions
-    of the search: one call instead of :meth:`~cans.kvdb.store.Store.search` followed by
-    :meth:`~cans.kvdb.store.Store.get`, with the same answer.
+    ``lo <= hi``, kind, limit), so the bounds go to :func:`cans.kvdb.query.range_rows`, which
+    returns the rows' columns straight from the table positions of the search: one call instead
+    of :meth:`~cans.kvdb.store.Store.search` followed by :meth:`~cans.kvdb.store.Store.get`, with
+    the same answer.
     """
     if not isinstance(request, RangeQueryMsg):
         got = "no payload" if request is None else type(request).__name__
@@ -237,199 +202,14 @@ def answer_query(store: Any, request: Any) -> RangeReplyMsg:
     kind = request.feature_kind
     code = -1 if kind is None else _KIND_CODE[kind]
     limit = request.limit
-    _sel, ids, kinds, vals, n_obs, n_match = store._query_rows(
-        los, his, np.array(bounded, dtype=np.int64), code, limit
+    ids, kinds, vals, n_obs, n_match = range_rows(
+        store, los, his, np.array(bounded, dtype=np.int64), code, limit
     )
     cen, axe, qua = _geometry(store, take, vals)
     # the arrays are new (gathered from the table), handed over to the reply
     return RangeReplyMsg.from_columns(
         ids, kinds, cen, axe, qua, n_obs, list(metrics), vals, truncated=n_match > limit
     )
-
-
-class StoreSource:
-    """Where a reading agent's store comes from (the module notes, cases 2 and 3).
-
-    Thread-safe: the query agent asks it on Zenoh's threads while its runner refreshes the
-    agent's step-time view on the main thread.
-
-    Parameters
-    ----------
-    run_id : str
-        The run (names the shared segments).
-    map_path : Path or None
-        ``DIR/map.sqlite``.
-    config : KvdbConfig
-    writer : str
-        The agent whose shared store is read (``dbutil``).
-    refresh_s : float
-        Least time between two checks for a new shared store or a changed file, seconds.
-    """
-
-    def __init__(
-        self,
-        run_id: str,
-        map_path: Path | None,
-        config: Any,
-        *,
-        writer: str = "dbutil",
-        refresh_s: float = 0.2,
-    ) -> None:
-        self.run_id = run_id
-        self.map_path = map_path
-        self.config = config
-        self.writer = writer
-        self.refresh_s = refresh_s
-        self.kind = "none"
-        self._reader: Any = None
-        self._reader_inode: int | None = None
-        self._file_store: Any = None
-        self._file_sig: tuple[int, ...] | None = None
-        self._next_check = 0.0
-        self._lock = threading.Lock()
-        self._latest: Any = None  # the newest store the background thread built
-        self._bg: threading.Thread | None = None
-        self._bg_stop = threading.Event()
-
-    def _ctl_path(self) -> Path | None:
-        from cans.kvdb.shm import segment_prefix
-
-        try:
-            return Path("/dev/shm") / (segment_prefix(self.run_id, self.writer) + "_ctl")
-        except InputError:
-            return None
-
-    def _inode(self) -> int | None:
-        p = self._ctl_path()
-        try:
-            return None if p is None else os.stat(p).st_ino
-        except FileNotFoundError:
-            return None
-
-    def _check_reader(self) -> None:
-        from cans.kvdb.errors import StoreError
-        from cans.kvdb.shm import SharedStoreReader
-
-        inode = self._inode()
-        if self._reader is not None and inode == self._reader_inode:
-            return
-        if self._reader is not None:  # the writer restarted (new segments) or went away
-            self._reader.close()
-            self._reader = None
-        if inode is None:
-            return
-        try:
-            self._reader = SharedStoreReader(self.run_id, self.writer)
-            self._reader_inode = inode
-        except (StoreError, InputError) as exc:
-            _log.debug("no shared store yet: %s", exc)
-
-    def _file_signature(self) -> tuple[int, ...] | None:
-        if self.map_path is None:
-            return None
-        sig: list[int] = []
-        for p in (self.map_path, Path(str(self.map_path) + "-wal")):
-            try:
-                st = os.stat(p)
-                sig += [st.st_mtime_ns, st.st_size]
-            except FileNotFoundError:
-                if p == self.map_path:
-                    return None
-        return tuple(sig)
-
-    def store(self) -> Any:
-        """The current store, or None when there is no map at all yet.
-
-        After :meth:`start_background`, the newest store its thread has built (never built
-        here), or, until it built one, the current store as without it.
-        """
-        latest = self._latest
-        if latest is not None:
-            return latest
-        with self._lock:
-            return self._store()
-
-    def start_background(self, period_s: float = 0.01) -> None:
-        """Build the index of every new generation (or changed map file) on a thread of its
-        own, checked every ``period_s`` seconds, so that :meth:`store` never builds one on the
-        caller's thread.
-
-        Why: a new generation needs a new index (:meth:`cans.kvdb.store.Store.from_arrays`,
-        1.4-2.1 ms for 500-2000 features idle, up to 58 ms while a realtime run keeps both
-        cores busy), and dbutil publishes one every cycle (10 Hz). Built on the query's thread,
-        one query in twenty paid for it at 200 queries/s. The price: a store at most
-        ``period_s`` plus one build older than the latest publication. Idempotent; :meth:`close`
-        stops the thread.
-        """
-        ok = isinstance(period_s, (int, float)) and not isinstance(period_s, bool)
-        if not (ok and math.isfinite(period_s) and period_s > 0):
-            raise InputError(f"period_s: expected a finite number > 0, got {period_s!r}")
-        with self._lock:
-            if self._bg is not None:
-                return
-            self._bg_stop.clear()
-            self._bg = threading.Thread(
-                target=self._refresh_loop, args=(float(period_s),), name="cans-store-refresh",
-                daemon=True,
-            )  # fmt: skip
-            self._bg.start()
-
-    def _refresh_loop(self, period_s: float) -> None:
-        logged = False
-        while True:
-            try:
-                with self._lock:
-                    s = self._store()
-                if s is not None:
-                    self._latest = s
-            except Exception as exc:  # a corrupt snapshot or file: keep the last good store
-                if not logged:
-                    logged = True
-                    _log.warning("store refresh failed (further failures not logged): %s", exc)
-            if self._bg_stop.wait(period_s):
-                return
-
-    def _store(self) -> Any:
-        from cans.kvdb.errors import StoreError
-
-        now = time.monotonic()
-        due = now >= self._next_check
-        if due or self._reader is None:  # until a writer is found, look for it every time
-            self._check_reader()
-        if due:
-            self._next_check = now + self.refresh_s
-            if self._reader is None:
-                sig = self._file_signature()
-                if sig is not None and sig != self._file_sig:
-                    try:
-                        self._file_store = load_sqlite_store(self.map_path, self.config)
-                        self._file_sig = sig
-                    except StoreError as exc:
-                        _log.warning("cannot read %s: %s", self.map_path, exc)
-        if self._reader is not None:
-            try:
-                s = self._reader.store(self.config)
-                self.kind = "shared-memory"
-                return s
-            except StoreError:  # nothing published yet
-                pass
-        if self._file_store is not None:
-            self.kind = "sqlite-snapshot"
-            return self._file_store
-        self.kind = "none"
-        return None
-
-    def close(self) -> None:
-        """Stop the background thread (if started) and detach from the shared store."""
-        bg = self._bg
-        if bg is not None:
-            self._bg_stop.set()
-            bg.join(5.0)
-            self._bg = None
-        with self._lock:
-            if self._reader is not None:
-                self._reader.close()
-                self._reader = None
 
 
 class TokenBucket:
@@ -482,11 +262,11 @@ class QueryAgent(Agent):
     def __init__(self, bus: Bus, context: RunContext) -> None:
         super().__init__(bus, context)
         self._lock = threading.Lock()
-        self._source: StoreSource | None = None
+        self._source: LiveStore | None = None
         self._own_source = False
         self._queryable: Any = None
         self._direct: Any = None  # the own-endpoint session (realtime)
-        spec = context.extras.get("agent_spec") or context.config.launch.agents.get(self.name)
+        spec = context.agent_spec or context.config.launch.agents.get(self.name)
         self._listen = [] if spec is None else list(spec.listen)
         rate = 500.0 if spec is None else float(spec.max_queries_per_s)
         self._bucket = TokenBucket(rate, max(10.0, rate / 10))
@@ -496,21 +276,21 @@ class QueryAgent(Agent):
 
     def setup(self) -> None:
         if self.context.store is None:
-            # the process runner's reader when there is one (``extras["store_source"]``), else
+            # the process runner's reader when there is one (``context.store_source``), else
             # an own one; asked at every query, never a view frozen at the last step
-            shared = self.context.extras.get("store_source")
-            if isinstance(shared, StoreSource):
+            shared = self.context.store_source
+            if isinstance(shared, LiveStore):
                 self._source = shared
             else:
                 self._own_source = True
                 out = self.context.out_dir
-                self._source = StoreSource(
+                self._source = LiveStore(
                     self.context.run_id,
                     None if out is None else Path(out) / "map.sqlite",
                     self.config.kvdb,
                     writer=self.config.launch.store_writer() or "dbutil",
                 )
-        realtime = self.context.extras.get("runtime") == "realtime"
+        realtime = self.context.runtime == "realtime"
         if realtime and self._source is not None:
             self._source.start_background()  # new generations indexed off the query's thread
         self._queryable = self.bus.declare_queryable(Topic.QUERY, self._handle, admit=self._admit)

@@ -185,7 +185,7 @@ class FlowGate:
 class SensorAgent(Agent):
     """Publishes the frames of a :class:`~cans.imaging.frames.Source`.
 
-    The source is ``context.extras["source"]`` when given (lockstep), otherwise opened from
+    The source is ``context.frame_source`` when given (lockstep), otherwise opened from
     ``context.source`` with :func:`cans.imaging.sources.open_source`.
     """
 
@@ -224,17 +224,17 @@ class SensorAgent(Agent):
         self._ahead: FrameHandle | None = None  # the next handle, read ahead (not due yet)
 
     def setup(self) -> None:
-        src = self.context.extras.get("source")
+        src = self.context.frame_source
         if src is None:
             from cans.imaging.sources import open_source
 
-            frames = self.context.extras.get("frames")
+            frames = self.context.frames
             src = open_source(self.context.source or "synthetic", self.config, frames=frames)
         elif not isinstance(src, Source):
-            raise InputError(f"extras['source']: expected a Source, got {type(src).__name__}")
+            raise InputError(f"frame_source: expected a Source, got {type(src).__name__}")
         self._source = src
         self._it = src.handles()
-        resume = self.context.extras.get("resume_stamp_s")
+        resume = self.context.resume_stamp_s
         if resume is not None:  # a restarted sensor continues after the last frame it sent
             self.last_stamp_s = float(resume)
         self._await_consumers()
@@ -244,7 +244,7 @@ class SensorAgent(Agent):
         """The :class:`FlowGate` of a realtime replay (module notes)."""
         launch = self.config.launch
         topic = launch.sensor_flow_topic
-        if self.context.extras.get("runtime") != "realtime" or self._live_source() or not topic:
+        if self.context.runtime != "realtime" or self._live_source() or not topic:
             return
         producers = sorted(
             n for n, spec in launch.enabled().items() if n != self.name and topic in spec.outputs
@@ -263,11 +263,11 @@ class SensorAgent(Agent):
     # -- waiting for warm consumers (module notes) --------------------------------------------
     def _await_consumers(self) -> None:
         """In a realtime replay, subscribe to the consumers' liveliness before the first frame."""
-        if self.context.extras.get("runtime") != "realtime" or self._live_source():
+        if self.context.runtime != "realtime" or self._live_source():
             return
         launch = self.config.launch
         timeout = launch.sensor_ready_timeout_s
-        spec = self.context.extras.get("agent_spec")
+        spec = self.context.agent_spec
         outputs = spec.outputs if spec is not None and spec.outputs else self.outputs
         wanted = downstream_agents(launch, self.name, outputs)
         if timeout <= 0 or not wanted:
@@ -381,7 +381,7 @@ class SensorAgent(Agent):
                 h = next(self._it, None)
             if h is None or h.stamp_s > self.last_stamp_s:
                 return h
-            resuming = not self.frames_published and "resume_stamp_s" in self.context.extras
+            resuming = not self.frames_published and self.context.resume_stamp_s is not None
             self.counters["resume_skipped" if resuming else "non_monotonic"] += 1
             self._publish_imu(h.imu)  # new samples of a skipped frame still count
 

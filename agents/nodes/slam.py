@@ -15,132 +15,25 @@ globalised with the pose recorded for their frame. A restarted agent resumes fro
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from cans.agents.nodes.match import feature_arrays
 from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
-from cans.agents.runtime.messages import BufferEntry, BufferEntryMsg, FeaturesMsg, SlamStateMsg
-from cans.config.errors import InputError
+from cans.agents.runtime.convert import buffer_message, feature_arrays
+from cans.agents.runtime.messages import FeaturesMsg, SlamStateMsg
+from cans.agents.runtime.run_folder import TrajectoryWriter
+from cans.config.metrics import CENTROID
 from cans.slam.association import centroid_gate, globalise_values
+from cans.slam.frontend import (
+    inflate_centroid_sigmas,
+    initial_pose,
+    pose_sigma_m,
+    select_update,
+)
 from cans.slam.odometry import VisualOdometry, frame_gap
-from cans.slam.ukf import PoseUKF, SlamState, quat_from_matrix
+from cans.slam.ukf import PoseUKF, SlamState
 
-__all__ = ["SlamAgent", "buffer_message", "initial_pose"]
-
-#: Camera optical axes (x right, y down, z forward) expressed in a z-up world looking along +x.
-_R_WORLD_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-
-
-def initial_pose(mode: str, imu: np.ndarray | None) -> np.ndarray:
-    """(4, 4) pose of the first camera in the run's world (see ``slam.initial_attitude``)."""
-    T = np.eye(4)
-    T[:3, :3] = _R_WORLD_OPTICAL
-    acc_rows = None if imu is None else imu[:, 4:7][np.all(np.isfinite(imu[:, 4:7]), axis=1)]
-    if mode == "gravity" and acc_rows is not None and len(acc_rows):
-        # a gyro-only IMU (accelerometer NaN) leaves the camera-derived attitude
-        acc = acc_rows.mean(axis=0)
-        n = float(np.linalg.norm(acc))
-        if 8.0 < n < 11.6:
-            up_cam = acc / n  # specific force at rest points up
-            fwd = np.array([0.0, 0.0, 1.0]) - up_cam[2] * up_cam
-            if np.linalg.norm(fwd) > 1e-3:
-                fwd /= np.linalg.norm(fwd)
-                left = np.cross(up_cam, fwd)
-                # rows: world axes expressed in the camera frame
-                T[:3, :3] = np.vstack([fwd, left, up_cam])
-    return T
-
-
-def buffer_message(
-    stamp_s: float,
-    metrics: list[str],
-    feature_ids: np.ndarray,
-    kinds: list[str],
-    values: np.ndarray,
-    sigmas: np.ndarray,
-) -> BufferEntryMsg:
-    """The ``kvdb/buffer`` message of one frame's observations (one entry per row).
-
-    The rows come from validated features and the store's metric list: ``feature_ids`` int64
-    >= -1, ``kinds`` of :data:`cans.kvdb.store.KINDS`, ``values`` and ``sigmas`` finite (n, m)
-    float64 with ``sigmas`` >= 0, ``metrics`` distinct names. Those are what the message schema
-    checks, so the message is built without validating every entry again (a test checks that it
-    equals the validated message); receivers validate it when they decode it.
-    """
-    ids = np.asarray(feature_ids, dtype=np.int64)
-    vals = np.ascontiguousarray(values, dtype=np.float64)
-    sigs = np.ascontiguousarray(sigmas, dtype=np.float64)
-    n, m = vals.shape
-    if (
-        ids.shape != (n,)
-        or sigs.shape != (n, m)
-        or len(kinds) != n
-        or len(metrics) != m
-        or len(set(metrics)) != m
-        or (n and ids.min() < -1)
-        or not np.isfinite(vals).all()
-        or not (np.isfinite(sigs).all() and (sigs >= 0).all())
-        or any(k not in ("ellipsoid", "prism") for k in kinds)
-    ):
-        raise InputError("buffer_message: inconsistent or non-finite buffer rows")
-    vals.flags.writeable = False
-    sigs.flags.writeable = False
-    names = list(metrics)
-    entries = [
-        BufferEntry.model_construct(
-            feature_id=int(ids[i]),
-            kind=kinds[i],
-            metric_names=names,
-            values=vals[i],
-            sigmas=sigs[i],
-            n_obs=1,
-        )
-        for i in range(n)
-    ]
-    return BufferEntryMsg.model_construct(stamp_s=float(stamp_s), entries=entries)
-
-
-def _tum_line(stamp_s: float, T: np.ndarray) -> str:
-    q = quat_from_matrix(T[:3, :3])  # scalar part >= 0
-    p = T[:3, 3]
-    return (
-        f"{stamp_s:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} "
-        f"{q[0]:.6f} {q[1]:.6f} {q[2]:.6f} {q[3]:.6f}\n"
-    )
-
-
-def _last_pose(path: Path) -> tuple[float, np.ndarray] | None:
-    """The newest well-formed pose of a trajectory file, or None.
-
-    A last line cut short (the agent was killed while writing it) is removed from the file, so
-    that the lines appended next do not run on from it; malformed lines are passed over.
-    """
-    try:
-        data = path.read_bytes()
-        cut = data.rfind(b"\n") + 1
-        if cut < len(data):
-            with open(path, "r+b") as fh:
-                fh.truncate(cut)
-    except OSError:
-        return None
-    for ln in reversed(data[:cut].decode("utf-8", errors="replace").splitlines()):
-        if not ln.strip() or ln.startswith("#"):
-            continue
-        try:
-            v = np.array([float(x) for x in ln.split()])
-        except ValueError:
-            continue
-        if len(v) != 8 or not np.all(np.isfinite(v)) or not 0.5 < np.linalg.norm(v[4:8]) < 2:
-            continue
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_quat(v[4:8]).as_matrix()
-        T[:3, 3] = v[1:4]
-        return float(v[0]), T
-    return None
+__all__ = ["SlamAgent"]
 
 
 class SlamAgent(Agent):
@@ -170,18 +63,16 @@ class SlamAgent(Agent):
         self.feature_msgs = self.queue(Topic.FEATURES, maxlen=64)
         out = self.context.out_dir
         if out is not None:
-            path = Path(out) / "trajectory.tum"
-            if self.context.extras.get("resume_trajectory", True):
-                self._resume = _last_pose(path)
-            self._traj = open(path, "a", encoding="utf-8")
+            self._traj = TrajectoryWriter(out, resume=self.context.resume_trajectory)
+            self._resume = self._traj.last_pose
 
     def warm_up(self) -> None:
         """Step a twin on a private bus through two synthetic frames
-        (:func:`~cans.agents.nodes.imaging.warm_up_frame`, the second shifted): the filter's
+        (:func:`~cans.imaging.sources.synthetic.warmup.warm_up_frame`, the second shifted): the filter's
         set-up and one visual-odometry step, whose kernels are otherwise loaded on the second
         real frame. Nothing reaches the run's bus or ``trajectory.tum``."""
-        from cans.agents.nodes.imaging import warm_up_frame
         from cans.agents.runtime.messages import RGBDFrameMsg
+        from cans.imaging.sources.synthetic.warmup import warm_up_frame
 
         with self._shadow() as twin:
             for i in range(2):
@@ -253,7 +144,7 @@ class SlamAgent(Agent):
         accepted = np.zeros(len(pairs), bool)
         if len(pairs) and store is not None and self.config.slam.update_map_features:
             rows = store.get(pairs[:, 1])
-            cols = [metrics.index(c) for c in ("x", "y", "z")]
+            cols = [metrics.index(c) for c in CENTROID]
             maps = rows.values[:, cols]
             obs = cam.centroid_m[pairs[:, 0]]
             sig = cam.sigmas[pairs[:, 0]][:, cols]
@@ -263,12 +154,12 @@ class SlamAgent(Agent):
             )
             accepted = d2 <= self.ukf.gate_threshold()
             self.counters["gated_in_update"] += int((~accepted).sum())
-            # only ellipsoids (labels of interest) localise; patches are not unique (thesis III.A.4)
-            use = accepted & np.array([cam.kinds[i] == "ellipsoid" for i in pairs[:, 0]])
-            if use.sum() > self.config.slam.max_update_features:
-                best = np.argsort(np.where(use, sig.max(axis=1), np.inf), kind="stable")
-                use = np.zeros_like(use)
-                use[best[: self.config.slam.max_update_features]] = True
+            use = select_update(
+                accepted,
+                [cam.kinds[i] for i in pairs[:, 0]],
+                sig.max(axis=1),
+                self.config.slam.max_update_features,
+            )
             if use.any():
                 # all matched centroids in one joint update (PoseUKF.update_centroids)
                 self.ukf.update_centroids(obs[use], maps[use], sig[use])
@@ -297,7 +188,6 @@ class SlamAgent(Agent):
         self._send_buffer(fm, cam, metrics, m.pairs, accepted, m.unmatched, st)
 
     def _send_buffer(self, fm, cam, metrics, pairs, accepted, unmatched, st: SlamState) -> None:
-        pos_sigma = float(np.sqrt(max(np.trace(st.covariance[:3, :3]) / 3, 0.0)))
         obs = np.concatenate([np.asarray(pairs[:, 0])[accepted], unmatched]).astype(np.int64)
         fids = np.concatenate(
             [np.asarray(pairs[:, 1])[accepted], np.full(len(unmatched), -1)]
@@ -305,10 +195,7 @@ class SlamAgent(Agent):
         if len(obs) == 0:
             return
         values = globalise_values(cam.values[obs], metrics, st.T_world_camera)
-        sig = cam.sigmas[obs]
-        for j, n in enumerate(metrics):
-            if n in ("x", "y", "z"):
-                sig[:, j] = np.hypot(sig[:, j], pos_sigma)
+        sig = inflate_centroid_sigmas(cam.sigmas[obs], metrics, pose_sigma_m(st.covariance))
         finite = np.all(np.isfinite(values), axis=1)
         keep = np.flatnonzero(finite & np.all(np.isfinite(sig) & (sig >= 0), axis=1))
         if not finite.all():
@@ -344,8 +231,7 @@ class SlamAgent(Agent):
             for k in sorted(self._poses)[:-64]:
                 del self._poses[k]
         if self._traj is not None:
-            self._traj.write(_tum_line(st.stamp_s, st.T_world_camera))
-            self._traj.flush()
+            self._traj.write(st.stamp_s, st.T_world_camera)
         self._pending = None
 
     def step(self, now_s: float) -> bool:

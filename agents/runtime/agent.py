@@ -22,11 +22,11 @@ import logging
 import threading
 from abc import ABC, abstractmethod
 from collections import Counter, deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 from cans.agents.runtime.bus import Bus, InProcessBus, LatestValue
 from cans.config import CansConfig, CansError
@@ -53,8 +53,30 @@ class RunContext:
         in realtime a read-only view or None (each agent attaches its own).
     source : str or None
         The ``SRC`` string of the sensor.
-    extras : dict
-        Runtime-specific objects (e.g. the timing recorder of a lockstep run).
+    runtime : {"lockstep", "realtime"}
+        Which runtime drives the agents.
+    rate : str
+        Replay rate of a recorded source, ``"1"`` or ``"max"`` (realtime).
+    agent_spec : AgentSpec or None
+        The agent's manifest entry (realtime).
+    timing : callable or None
+        ``timing(stage, ms)`` receives the time of each stage an agent times.
+    frames : int or None
+        The sensor reads at most this many frames (realtime; lockstep limits its source).
+    resume_stamp_s : float or None
+        A restarted sensor skips the frames up to this stamp (s).
+    frame_source : Source or None
+        An open source for the sensor (lockstep: the runner's, possibly a read-ahead wrapper);
+        None: the sensor opens ``source``.
+    imaging_prefetch : ImagingPrefetcher or None
+        The lockstep read-ahead whose results the imaging agent takes.
+    features_sink : callable or None
+        ``features_sink(stamp_s, features)`` receives every frame's features
+        (``cans run --dump-features``).
+    resume_trajectory : bool
+        The slam agent continues an existing ``trajectory.tum`` from its last pose.
+    store_source : LiveStore or None
+        A realtime reader's view of the shared store, made by the agent process.
     """
 
     config: CansConfig
@@ -62,7 +84,17 @@ class RunContext:
     run_id: str = "run"
     store: Any = None
     source: str | None = None
-    extras: dict[str, Any] = field(default_factory=dict)
+    runtime: Literal["lockstep", "realtime"] = "lockstep"
+    rate: str = "1"
+    agent_spec: Any = None
+    timing: Callable[[str, float], None] | None = None
+    frames: int | None = None
+    resume_stamp_s: float | None = None
+    frame_source: Any = None
+    imaging_prefetch: Any = None
+    features_sink: Callable[[float, list], None] | None = None
+    resume_trajectory: bool = True
+    store_source: Any = None
 
 
 class MessageQueue:
@@ -180,7 +212,7 @@ class Agent(ABC):
         nothing it publishes leaves it), with ``store`` and no run folder, for a
         :meth:`warm_up` that steps the real code path on synthetic messages."""
         bus = InProcessBus(self.config.bus)
-        ctx = RunContext(config=self.config, store=store, extras={"resume_trajectory": False})
+        ctx = RunContext(config=self.config, store=store, resume_trajectory=False)
         twin = type(self)(bus, ctx)
         try:
             twin.setup()

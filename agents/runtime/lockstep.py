@@ -23,8 +23,6 @@ the frame in the stepping thread.
 
 from __future__ import annotations
 
-import csv
-import json
 import sys
 import time
 from collections import defaultdict
@@ -34,64 +32,21 @@ from typing import Any
 
 import numpy as np
 
-from cans.agents.nodes.dbutil import DbUtilAgent
-from cans.agents.nodes.imaging import ImagingAgent
-from cans.agents.nodes.match import MatchAgent
-from cans.agents.nodes.planner import PlannerAgent
-from cans.agents.nodes.sensor import SensorAgent
-from cans.agents.nodes.slam import SlamAgent
 from cans.agents.runtime.agent import RunContext
 from cans.agents.runtime.bus import InProcessBus
-from cans.config import CansConfig, CansError
+from cans.agents.runtime.registry import agent_class
+from cans.agents.runtime.run_folder import (
+    RunError,
+    open_features_file,
+    prepare_run_dir,
+    write_summary,
+    write_timing_csv,
+)
+from cans.config import CansConfig
 from cans.imaging.frames import Source
 from cans.imaging.io import features_line
 
-__all__ = ["OUTPUT_FILES", "RunError", "prepare_run_dir", "run_lockstep"]
-
-#: Files a run writes (and ``--force`` removes first).
-OUTPUT_FILES = (
-    "trajectory.tum",
-    "map.sqlite",
-    "map.sqlite-wal",
-    "map.sqlite-shm",
-    "map.json",
-    "timing.csv",
-    "summary.json",
-    "features.jsonl",
-    "merges.jsonl",
-    "agents.json",
-)
-
-
-class RunError(CansError):
-    """A run cannot start (an existing run folder, a missing map to resume, ...)."""
-
-
-def prepare_run_dir(out_dir: str | Path, *, resume: bool = False, force: bool = False) -> Path:
-    """Create the run folder, or check an existing one may be used.
-
-    An existing non-empty folder is refused unless ``resume`` (keep ``map.sqlite``, start the
-    other outputs anew) or ``force`` (remove every run output first).
-    """
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise RunError(f"--out {str(out)!r} exists and is not a folder")
-    existing = out.is_dir() and any(out.iterdir())
-    if existing and not (resume or force):
-        raise RunError(
-            f"--out {str(out)!r} already holds files; use --resume to continue from its map "
-            "or --force to replace it"
-        )
-    if resume and force:
-        raise RunError("--resume and --force exclude each other (keep the map, or replace it)")
-    if resume and not (out / "map.sqlite").is_file():
-        raise RunError(f"--resume: {str(out / 'map.sqlite')!r} does not exist")
-    out.mkdir(parents=True, exist_ok=True)
-    keep = {"map.sqlite", "map.sqlite-wal", "map.sqlite-shm"} if resume else set()
-    for name in OUTPUT_FILES:
-        if name not in keep:
-            (out / name).unlink(missing_ok=True)
-    return out
+__all__ = ["run_lockstep"]
 
 
 @dataclass
@@ -167,29 +122,36 @@ def run_lockstep(
         raise
     store = Store.open(out / "map.sqlite", cfg.kvdb.metrics, cfg.kvdb)
     timing = _Timing()
-    feat_file = open(out / "features.jsonl", "w", encoding="utf-8") if dump_features else None
+    feat_file = open_features_file(out) if dump_features else None
 
     def sink(stamp_s: float, feats: list) -> None:
         if feat_file is not None:
             feat_file.write(features_line(stamp_s, feats))
 
-    extras = {"source": src, "timing": timing, "features_sink": sink, "resume_trajectory": False}
     ctx = RunContext(
-        config=cfg, out_dir=out, run_id="lockstep", store=store, source=src_name, extras=extras
+        config=cfg,
+        out_dir=out,
+        run_id="lockstep",
+        store=store,
+        source=src_name,
+        timing=timing,
+        frame_source=src,
+        features_sink=sink,
+        resume_trajectory=False,
     )
     bus = InProcessBus(cfg.bus)
-    sensor = SensorAgent(bus, ctx)
-    slam = SlamAgent(bus, ctx)
-    imaging = ImagingAgent(bus, ctx)
-    if read_ahead:  # before any setup(): the sensor opens extras["source"] there
+    sensor = agent_class("sensor")(bus, ctx)
+    slam = agent_class("slam")(bus, ctx)
+    imaging = agent_class("imaging")(bus, ctx)
+    if read_ahead:  # before any setup(): the sensor opens its frame source there
         from cans.agents.runtime.prefetch import ImagingPrefetcher
 
         # the imaging agent's own (stateless) pipeline, so the results are the ones it computes
         pre = ImagingPrefetcher(src, imaging.pipeline, depth=read_ahead)
-        extras["source"] = extras["imaging_prefetch"] = pre
-    match = MatchAgent(bus, ctx)
-    dbutil = DbUtilAgent(bus, ctx)
-    planner = PlannerAgent(bus, ctx)
+        ctx.frame_source = ctx.imaging_prefetch = pre
+    match = agent_class("match")(bus, ctx)
+    dbutil = agent_class("dbutil")(bus, ctx)
+    planner = agent_class("planner")(bus, ctx)
     agents = [sensor, slam, imaging, match, dbutil, planner]
     for a in agents:
         a.setup()
@@ -238,11 +200,7 @@ def run_lockstep(
         if feat_file is not None:
             feat_file.close()
     wall_s = time.perf_counter() - wall0
-    with open(out / "timing.csv", "w", newline="", encoding="utf-8") as fh:
-        w = csv.writer(fh)
-        w.writerow(["frame", "stage", "ms"])
-        for fr, stage, ms in timing.rows:
-            w.writerow([fr, stage, f"{ms:.3f}"])
+    write_timing_csv(out, timing.rows)
     per_stage: dict[str, list[float]] = defaultdict(list)
     for _, stage, ms in timing.rows:
         per_stage[stage].append(ms)
@@ -276,7 +234,7 @@ def run_lockstep(
     }
     if error is not None:
         summary["error"] = f"{type(error).__name__}: {error}"
-    (out / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    write_summary(out, summary)
     store.close()
     bus.close()
     if error is not None:

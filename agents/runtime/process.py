@@ -227,7 +227,7 @@ def _expected_class(key: str) -> type | None:
 
 
 class StepTimer:
-    """``extras["timing"]`` of a realtime agent: ``timer(stage, ms)`` appends a row
+    """``context.timing`` of a realtime agent: ``timer(stage, ms)`` appends a row
     ``<work step>,<stage>,<ms>`` to ``DIR/logs/timing-<agent>.csv``; the runner adds one row
     ``<agent>`` per step that did work. The supervisor merges the files into ``timing.csv``."""
 
@@ -353,20 +353,20 @@ class AgentRunner:
 
     # -- the shared store ----------------------------------------------------------------------
     def _setup_store_reader(self) -> None:
-        """A reading agent's :class:`~cans.agents.nodes.query.StoreSource` (before the agent's own
-        setup, which finds it in ``context.extras["store_source"]``)."""
+        """A reading agent's :class:`~cans.kvdb.live.LiveStore` (before the agent's own
+        setup, which finds it in ``context.store_source``)."""
         ctx = self.agent.context
         if self.spec.store == "read" and ctx.store is None and self.store_writer:
-            from cans.agents.nodes.query import StoreSource
+            from cans.kvdb.live import LiveStore
 
             out = ctx.out_dir
-            self._reader = StoreSource(
+            self._reader = LiveStore(
                 ctx.run_id,
                 None if out is None else Path(out) / "map.sqlite",
                 ctx.config.kvdb,
                 writer=self.store_writer,
             )
-            ctx.extras["store_source"] = self._reader
+            ctx.store_source = self._reader
 
     def _setup_store(self) -> None:
         """Share a writing agent's store (after the agent's own setup, which makes it)."""
@@ -401,7 +401,7 @@ class AgentRunner:
     def _step(self) -> bool:
         self.steps += 1
         self._refresh_store()
-        timer = self.agent.context.extras.get("timing")
+        timer = self.agent.context.timing
         if isinstance(timer, StepTimer):
             timer.step = self.work + 1
         t0 = time.perf_counter()
@@ -651,7 +651,7 @@ def run_agent(
     then ``standby()`` blocks until the agent is needed and returns extra settings
     (``resume_stamp_s``), or None to exit at once (return 0): a warm spare.
 
-    ``context.extras`` carries ``runtime = "realtime"``, ``rate``, ``agent_spec``, and when
+    The context carries ``runtime = "realtime"``, ``rate``, ``agent_spec``, and when
     given ``frames`` (the sensor's frame limit) and ``resume_stamp_s`` (a restarted sensor:
     the newest frame time the run has already processed). ``parent_pid``: see
     :class:`AgentRunner`.
@@ -678,20 +678,20 @@ def run_agent(
     if agent_class is not None:
         spec = spec.model_copy(update={"agent_class": agent_class})
     cls = resolve_agent_class(name, spec)
+    timer = StepTimer(Path(run_dir) / "logs" / f"timing-{name}.csv")
     context = RunContext(
         config=config,
         out_dir=Path(run_dir),
         run_id=run_id,
         store=None,
         source=source,
-        extras={"runtime": "realtime", "rate": rate, "agent_spec": spec},
+        runtime="realtime",
+        rate=rate,
+        agent_spec=spec,
+        timing=timer,
+        frames=frames,
+        resume_stamp_s=resume_stamp_s,
     )
-    timer = StepTimer(Path(run_dir) / "logs" / f"timing-{name}.csv")
-    context.extras["timing"] = timer
-    if frames is not None:
-        context.extras["frames"] = frames
-    if resume_stamp_s is not None:
-        context.extras["resume_stamp_s"] = resume_stamp_s
     kwargs: dict[str, Any] = {}
     try:
         if "pace" in inspect.signature(cls).parameters:  # the sensor's replay rate
@@ -709,7 +709,7 @@ def run_agent(
                 return 0
             stamp = extra.get("resume_stamp_s")
             if isinstance(stamp, (int, float)):
-                context.extras["resume_stamp_s"] = float(stamp)
+                context.resume_stamp_s = float(stamp)
         agent = cls(bus, context, **kwargs)
         if getattr(agent, "name", None) != name:
             try:
@@ -763,7 +763,7 @@ def _warm_spare(cls: type, bus: Any, context: Any, kwargs: dict[str, Any]) -> No
     if getattr(cls, "warm_up", Agent.warm_up) is Agent.warm_up:
         return
     t0 = time.perf_counter()
-    shadow = cls(bus, dataclasses.replace(context, extras=dict(context.extras)), **kwargs)
+    shadow = cls(bus, dataclasses.replace(context), **kwargs)
     try:
         shadow.warm_up()
     finally:

@@ -38,6 +38,9 @@ __all__ = [
     "SUMMARY_KEYS",
     "RunError",
     "TrajectoryWriter",
+    "append_merges",
+    "merge_timing_logs",
+    "open_features_file",
     "prepare_run_dir",
     "write_json_atomic",
     "write_map_json",
@@ -146,6 +149,54 @@ def write_timing_csv(out_dir: str | Path, rows: Iterable[tuple[int, str, float]]
         for fr, stage, ms in rows:
             w.writerow([fr, stage, f"{ms:.3f}"])
     return path
+
+
+def merge_timing_logs(out_dir: str | Path) -> dict[str, float]:
+    """Merge the agents' ``logs/timing-<agent>.csv`` of a realtime run into ``DIR/timing.csv``.
+
+    In realtime ``frame`` is the agent's own count of steps that did work; malformed lines (a
+    line cut by a kill) are passed over. No file is written when no agent timed anything.
+
+    Returns
+    -------
+    dict
+        Stage -> median ms (three decimals), for ``summary.json``'s ``stage_median_ms``.
+    """
+    import statistics
+
+    out = Path(out_dir)
+    rows: list[str] = []
+    per: dict[str, list[float]] = {}
+    for path in sorted((out / "logs").glob("timing-*.csv")):
+        for line in path.read_text(encoding="utf-8").splitlines():
+            parts = line.split(",")
+            if len(parts) != 3:
+                continue
+            try:
+                ms = float(parts[2])
+            except ValueError:
+                continue
+            rows.append(line)
+            per.setdefault(parts[1], []).append(ms)
+    if rows:
+        (out / "timing.csv").write_text("frame,stage,ms\n" + "\n".join(rows) + "\n")
+    return {k: round(statistics.median(v), 3) for k, v in sorted(per.items())}
+
+
+def open_features_file(out_dir: str | Path) -> IO[str]:
+    """``DIR/features.jsonl`` opened for writing (one line per frame,
+    :func:`cans.imaging.io.features_line`)."""
+    return open(Path(out_dir) / "features.jsonl", "w", encoding="utf-8")
+
+
+def append_merges(out_dir: str | Path, merges: Iterable[dict[str, Any]]) -> None:
+    """Append records to ``DIR/merges.jsonl`` (one JSON object per line, keys in the records'
+    order)."""
+    lines = [json.dumps(m) for m in merges]
+    if not lines:
+        return
+    with open(Path(out_dir) / "merges.jsonl", "a", encoding="utf-8") as fh:
+        fh.write("\n".join(lines) + "\n")
 
 
 def write_summary(out_dir: str | Path, summary: dict[str, Any]) -> Path:

@@ -61,6 +61,12 @@ from pathlib import Path
 from typing import Any
 
 from cans.agents.runtime.process import STACK_DUMP_SIGNAL, SignalRelay, enable_stack_dumps
+from cans.agents.runtime.run_folder import (
+    merge_timing_logs,
+    write_json_atomic,
+    write_map_json,
+    write_summary,
+)
 from cans.config import CansConfig, config_to_toml
 from cans.config.errors import ConfigError, InputError
 from cans.config.launch import AgentSpec
@@ -71,7 +77,6 @@ __all__ = [
     "check_agent_endpoints",
     "new_run_id",
     "run_realtime",
-    "write_json_atomic",
 ]
 
 _log = logging.getLogger(__name__)
@@ -83,14 +88,6 @@ STACK_DUMP_WAIT_S = 0.25
 def new_run_id() -> str:
     """A fresh run id: letters, digits and ``-`` (valid in shared-memory segment names)."""
     return time.strftime("%Y%m%d-%H%M%S") + "-" + uuid.uuid4().hex[:6]
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write ``obj`` as JSON to ``path`` through a temporary file and ``os.replace``."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
 
 
 @dataclass
@@ -712,7 +709,7 @@ class Supervisor:
             frames, fps_running = self._states.count, self._states.rate()
             imaged, imaged_fps = self._imaged.count, self._imaged.rate()
         n_features = _write_map_json(self.out_dir, self.config)
-        stage_medians = _merge_timing(self.out_dir)
+        stage_medians = merge_timing_logs(self.out_dir)
         dropped = {}
         skipped: dict[str, int] = {}
         for n, a in self.agents.items():
@@ -736,7 +733,7 @@ class Supervisor:
             "imaging_frames": imaged,
             "imaging_fps_while_running": imaged_fps,
             "features": n_features,
-            "stage_ms_median": stage_medians,
+            "stage_median_ms": stage_medians,
             "dropped_messages": dropped,
             "frames_skipped_by_sensor": skipped,
             "supervisor_bus_dropped": self.bus.drop_summary() if self.bus is not None else {},
@@ -745,30 +742,7 @@ class Supervisor:
                 for n, a in self.agents.items()
             },
         }
-        write_json_atomic(self.out_dir / "summary.json", summary)
-
-
-def _merge_timing(out_dir: Path) -> dict[str, float]:
-    """Merge ``logs/timing-<agent>.csv`` into ``timing.csv`` (``frame,stage,ms``: in realtime
-    ``frame`` is the agent's own count of steps that did work); per-stage medians, ms."""
-    import statistics
-
-    rows: list[str] = []
-    per: dict[str, list[float]] = {}
-    for path in sorted((out_dir / "logs").glob("timing-*.csv")):
-        for line in path.read_text(encoding="utf-8").splitlines():
-            parts = line.split(",")
-            if len(parts) != 3:
-                continue
-            try:
-                ms = float(parts[2])
-            except ValueError:
-                continue
-            rows.append(line)
-            per.setdefault(parts[1], []).append(ms)
-    if rows:
-        (out_dir / "timing.csv").write_text("frame,stage,ms\n" + "\n".join(rows) + "\n")
-    return {k: round(statistics.median(v), 3) for k, v in sorted(per.items())}
+        write_summary(self.out_dir, summary)
 
 
 def _write_map_json(out_dir: Path, config: CansConfig) -> int | None:
@@ -777,14 +751,12 @@ def _write_map_json(out_dir: Path, config: CansConfig) -> int | None:
     path = out_dir / "map.sqlite"
     if not path.exists():
         return None
-    from cans.agents.nodes.query import load_sqlite_store
+    from cans.kvdb.persist import load_sqlite_store
 
     try:
         store = load_sqlite_store(path, config.kvdb)
         if not (out_dir / "map.json").exists():
-            from cans.agents.nodes.dbutil import write_map_json
-
-            write_map_json(store, out_dir / "map.json")
+            write_map_json(store, out_dir)
     except Exception as exc:  # a broken map must not hide the rest of the run's outputs
         _log.error("map.json not written: %s", exc)
         return None

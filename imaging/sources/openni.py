@@ -453,8 +453,8 @@ class OpenNISource(Source):
 
     def close(self) -> None:
         # Order matters: stopping and destroying one stream while the player still feeds the
-        # other crashes libOpenNI2 now and then (measured: 4 of 30 runs segfaulted in
-        # oniDeviceClose); stopping every stream first, then closing them, never did (0 of 60).
+        # other crashes libOpenNI2 now and then (in oniDeviceClose); stopping every stream
+        # first, then closing them, does not (docs/decisions.md)
         streams = [s for s in (self._depth, self._color) if s is not None]
         for s in streams:
             try:

@@ -182,7 +182,8 @@ def test_cans_plan_errors(tmp_path, capsys):
 
 
 def test_cans_plan_over_a_kvdb_store(tmp_path):
-    kvdb = pytest.importorskip("cans.kvdb")
+    import cans.kvdb as kvdb
+
     path = tmp_path / "map.sqlite"
     names = ["x", "y", "z", "a", "b", "c", "qx", "qy", "qz", "qw", "L"]
     store = kvdb.Store.open(path, names)

@@ -182,7 +182,8 @@ def test_store_source_agrees_with_brute_force():
 
 
 def test_store_source_with_the_kvdb_store():
-    store_mod = pytest.importorskip("cans.kvdb.store")
+    from cans.kvdb import store as store_mod
+
     obs = _field(4, 60)
     names = list(StoreSource.NAMES)
     store = store_mod.Store(names)

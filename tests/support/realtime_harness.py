@@ -20,11 +20,12 @@ from typing import Any
 import tomli_w
 
 from cans.agents.runtime.bus import ZenohBus
+from cans.agents.runtime.registry import AGENTS
 from cans.config.bus import BusConfig
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
-DEFAULT_AGENTS = ("sensor", "imaging", "match", "slam", "dbutil", "planner", "query")
+DEFAULT_AGENTS = tuple(AGENTS)
 WAIT_S = 20.0
 
 

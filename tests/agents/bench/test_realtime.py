@@ -51,9 +51,7 @@ def test_the_probe_times_answered_queries_and_counts_refusals() -> None:
     store = _store(200, seed=3)
     spec = AgentSpec(queryables=["kvdb/query"], max_queries_per_s=20.0)  # burst 10
     with ZenohBus(BusConfig(mode="router", listen=[ep], connect=[])) as bus:
-        agent = QueryAgent(
-            bus, RunContext(config=CansConfig(), store=store, extras={"agent_spec": spec})
-        )
+        agent = QueryAgent(bus, RunContext(config=CansConfig(), store=store, agent_spec=spec))
         agent.setup()
         probe = _Peer("zenoh-probe", ep, 200.0, 0.5)
         try:

@@ -53,7 +53,6 @@ def test_inspect_oni(capsys, shared_data: Path) -> None:
 
 
 def test_inspect_synthetic_is_identical_on_every_run(capsys) -> None:
-    pytest.importorskip("cans.imaging.sources.synthetic")
     argv = ("sources", "inspect", "synthetic:5", "--frames", "2", "--json")
     a, b = _run(capsys, *argv), _run(capsys, *argv)
     assert a == b and a[0] == 0

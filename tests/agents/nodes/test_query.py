@@ -14,12 +14,14 @@ import pytest
 from realtime_harness import ROOT, Watcher, env, free_port, write_config
 
 from cans.agents.cli.query import parse_range
-from cans.agents.nodes.query import QueryAgent, StoreSource, answer_query, load_sqlite_store
+from cans.agents.nodes.query import QueryAgent, answer_query
 from cans.agents.runtime.agent import RunContext
 from cans.agents.runtime.bus import InProcessBus, Topic
 from cans.agents.runtime.messages import MAX_QUERY_LIMIT, RangeQueryMsg, RangeReplyMsg
 from cans.config import CansConfig, InputError
 from cans.config.kvdb import KvdbConfig
+from cans.kvdb.live import LiveStore
+from cans.kvdb.persist import load_sqlite_store
 from cans.kvdb.store import Store
 
 METRICS = KvdbConfig().metrics
@@ -127,7 +129,7 @@ def test_store_source_reads_sqlite_and_follows_commits(tmp_path):
     with Store.open(path, METRICS) as s:
         s.add(rng.uniform(-1, 1, (10, len(METRICS))), None, "ellipsoid")
         s.commit()
-        src = StoreSource("r1", path, KvdbConfig(), refresh_s=0.0)
+        src = LiveStore("r1", path, KvdbConfig(), refresh_s=0.0)
         assert len(src.store()) == 10 and src.kind == "sqlite-snapshot"
         s.add(rng.uniform(-1, 1, (5, len(METRICS))), None, "prism")
         s.commit()
@@ -144,7 +146,7 @@ def test_a_map_file_being_created_is_no_map_yet_not_an_error(tmp_path):
 
     path = tmp_path / "map.sqlite"
     path.touch()
-    src = StoreSource("r1", path, KvdbConfig(), refresh_s=0.0)
+    src = LiveStore("r1", path, KvdbConfig(), refresh_s=0.0)
     assert src.store() is None and src.kind == "none"
     with pytest.raises(StoreError, match="no map yet"):
         load_sqlite_store(path)
@@ -162,7 +164,7 @@ def test_store_source_prefers_shared_memory_and_reattaches_after_a_restart():
     run = "q" + os.urandom(3).hex()
     rng = np.random.default_rng(4)
     store = random_store(rng, 30)
-    src = StoreSource(run, None, KvdbConfig(), refresh_s=0.0)
+    src = LiveStore(run, None, KvdbConfig(), refresh_s=0.0)
     assert src.store() is None and src.kind == "none"
     w = SharedStoreWriter(run, "dbutil", store.metrics)
     try:
@@ -215,7 +217,7 @@ def test_a_background_refresh_indexes_new_generations_off_the_callers_thread(mon
     run = "b" + os.urandom(3).hex()
     rng = np.random.default_rng(5)
     store = random_store(rng, 30)
-    src = StoreSource(run, None, KvdbConfig(), refresh_s=0.0)
+    src = LiveStore(run, None, KvdbConfig(), refresh_s=0.0)
     w = SharedStoreWriter(run, "dbutil", store.metrics)
     try:
         with pytest.raises(InputError, match="period_s"):
@@ -379,9 +381,7 @@ def test_queries_beyond_the_rate_limit_get_an_overloaded_reply():
 
     store = random_store(np.random.default_rng(5), 30)
     bus = InProcessBus()
-    ctx = RunContext(
-        config=CansConfig(), store=store, extras={"agent_spec": AgentSpec(max_queries_per_s=1.0)}
-    )
+    ctx = RunContext(config=CansConfig(), store=store, agent_spec=AgentSpec(max_queries_per_s=1.0))
     agent = QueryAgent(bus, ctx)
     agent.setup()
     q = RangeQueryMsg(bounds={"x": [-1, 1]})
@@ -492,8 +492,8 @@ def test_the_agent_answers_on_its_own_endpoint_and_cans_query_goes_there_first(c
     spec = AgentSpec(queryables=["kvdb/query"], listen=[own])
 
     def agent_on(bus):
-        extras = {"agent_spec": spec, "runtime": "realtime"}
-        agent = QueryAgent(bus, RunContext(config=CansConfig(), store=store, extras=extras))
+        ctx = RunContext(config=CansConfig(), store=store, agent_spec=spec, runtime="realtime")
+        agent = QueryAgent(bus, ctx)
         agent.setup()
         return agent
 

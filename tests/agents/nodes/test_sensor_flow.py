@@ -16,7 +16,6 @@ import time
 import numpy as np
 import pytest
 
-from cans.agents.nodes.imaging import warm_up_frame
 from cans.agents.nodes.sensor import FlowGate, SensorAgent
 from cans.agents.runtime.agent import RunContext
 from cans.agents.runtime.bus import InProcessBus, Topic
@@ -24,6 +23,7 @@ from cans.agents.runtime.messages import FeaturesMsg
 from cans.config import ConfigError, InputError, load_config
 from cans.imaging.frames import FrameHandle, Source
 from cans.imaging.sources import open_source
+from cans.imaging.sources.synthetic.warmup import warm_up_frame
 
 # -- the gate ----------------------------------------------------------------------------------
 
@@ -167,8 +167,7 @@ def _run_sensor(pace: str, n: int, rate_hz: float, delay_s: float, overrides=())
     imu: list[int] = []
     bus.subscribe(Topic.IMU, lambda _k, m: imu.append(len(m.samples)))
     token = bus.declare_token("imaging")  # the producer of the answers is alive
-    extras = {"source": rec, "runtime": "realtime"}
-    ctx = RunContext(config=cfg, extras=extras)
+    ctx = RunContext(config=cfg, frame_source=rec, runtime="realtime")
     s = SensorAgent(bus, ctx, pace=pace)
     consumer = _Consumer(bus, lambda: s.flow, delay_s)
     # the downstream agents' tokens (the wait for warm consumers is not under test here)

@@ -59,7 +59,7 @@ def test_a_resumed_sensor_continues_after_its_last_frame():
     bus = InProcessBus(cfg.bus)
     stamps = []
     bus.subscribe(Topic.RGBD, lambda key, msg: stamps.append(msg.stamp_s))
-    ctx = RunContext(config=cfg, extras={"source": src, "resume_stamp_s": float(src.stamps_s[1])})
+    ctx = RunContext(config=cfg, frame_source=src, resume_stamp_s=float(src.stamps_s[1]))
     sensor = SensorAgent(bus, ctx)
     sensor.setup()
     while sensor.step(0.0):
@@ -69,7 +69,7 @@ def test_a_resumed_sensor_continues_after_its_last_frame():
 
 
 def test_feature_arrays_are_the_metric_values_of_the_features():
-    from cans.agents.nodes.match import feature_arrays
+    from cans.agents.runtime.convert import feature_arrays
 
     rng = np.random.default_rng(5)
     metrics = load_config(env={}).kvdb.metrics + ["gis_a"]
@@ -98,7 +98,7 @@ def test_feature_arrays_are_the_metric_values_of_the_features():
 
 
 def test_buffer_message_equals_the_validated_message():
-    from cans.agents.nodes.slam import buffer_message
+    from cans.agents.runtime.convert import buffer_message
     from cans.agents.runtime.messages import BufferEntry, BufferEntryMsg, decode, encode
     from cans.config import InputError
 

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from cans.agents.runtime.lockstep import RunError, run_lockstep
+from cans.agents.runtime.lockstep import run_lockstep
+from cans.agents.runtime.run_folder import RunError
 from cans.config import load_config
 from cans.imaging.sources.synthetic import SyntheticSource
 from cans.slam.evaluation import Trajectory, evaluate_trajectories, read_tum_trajectory

@@ -197,7 +197,7 @@ def test_a_runner_stops_when_its_recorded_parent_is_gone():
     steps = []
     agent = SimpleNamespace(
         name="orphan",
-        context=SimpleNamespace(extras={}, store=None),
+        context=SimpleNamespace(timing=None, store=None),
         setup=lambda: None,
         warm_up=lambda: None,
         finish=lambda: steps.append("finish"),

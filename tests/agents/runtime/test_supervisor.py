@@ -145,7 +145,7 @@ def test_sigterm_stops_in_order_and_every_agent_finishes(tmp_path, endpoint, wat
     assert [int(t[0]) for t in ticks] == list(range(1, len(ticks) + 1)) and len(ticks) >= 1
     import json
 
-    assert "a" in json.loads((out / "summary.json").read_text())["stage_ms_median"]
+    assert "a" in json.loads((out / "summary.json").read_text())["stage_median_ms"]
     for v in info.values():
         with pytest.raises(ProcessLookupError):
             os.kill(v["pid"], 0)

@@ -28,7 +28,7 @@ from realtime_harness import (
 )
 
 from cans.agents.nodes.dbutil import DbUtilAgent
-from cans.agents.nodes.imaging import ImagingAgent, warm_up_frame
+from cans.agents.nodes.imaging import ImagingAgent
 from cans.agents.nodes.match import MatchAgent
 from cans.agents.nodes.sensor import SensorAgent, downstream_agents
 from cans.agents.nodes.slam import SlamAgent
@@ -36,6 +36,7 @@ from cans.agents.runtime.agent import RunContext
 from cans.agents.runtime.bus import InProcessBus, Topic
 from cans.config import CansConfig, load_config
 from cans.imaging.frames import Source
+from cans.imaging.sources.synthetic.warmup import warm_up_frame
 from cans.kvdb.store import Store
 
 # -- in one process ----------------------------------------------------------------------------
@@ -106,10 +107,10 @@ def _sensor(overrides=(), *, runtime="realtime", source=None, n=3, tokens=()):
     frames: list[int] = []
     bus.subscribe(Topic.RGBD, lambda _k, m: frames.append(m.frame_index))
     alive = [bus.declare_token(t) for t in tokens]  # before setup: reported as history
-    extras = {"source": _Frames(n)}
+    ctx = RunContext(config=cfg, source=source, frame_source=_Frames(n))
     if runtime is not None:
-        extras["runtime"] = runtime
-    s = SensorAgent(bus, RunContext(config=cfg, source=source, extras=extras), pace="max")
+        ctx.runtime = runtime
+    s = SensorAgent(bus, ctx, pace="max")
     s.setup()
     return s, bus, frames, alive
 

@@ -66,7 +66,6 @@ def test_open_source_limits_and_errors(shared_data: Path, tmp_path: Path) -> Non
 
 
 def test_open_synthetic_is_deterministic() -> None:
-    pytest.importorskip("cans.imaging.sources.synthetic")
     a = list(open_source("synthetic:5", frames=2))
     b = list(open_source("synthetic:5", frames=2))
     assert len(a) == 2

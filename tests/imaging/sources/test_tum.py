@@ -415,7 +415,6 @@ def test_writer_rejects_bad_input(tmp_path: Path) -> None:
 
 
 def test_synthetic_export_reads_back(tmp_path: Path) -> None:
-    pytest.importorskip("cans.imaging.sources.synthetic")
     src = open_source("synthetic:3", frames=2)
     frames = list(src)
     write_tum_folder(frames, tmp_path / "syn", objects=src.objects)
