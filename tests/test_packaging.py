@@ -39,6 +39,10 @@ def test_wheel_layout(tmp_path):
     assert tops == {"cans", next(t for t in tops if t.endswith(".dist-info"))}, tops
     for pkg in PACKAGES:
         assert f"cans/{pkg}/__init__.py" in names
+        # every sub-package of the tree is listed in pyproject.toml and so lands in the wheel
+        for init in (ROOT / pkg).rglob("__init__.py"):
+            rel = init.relative_to(ROOT).as_posix()
+            assert f"cans/{rel}" in names, f"{rel} is missing from the wheel (pyproject packages)"
     assert "cans/__init__.py" not in names  # cans is a namespace package
     assert not any(n.startswith("cans/tests") for n in names)
     entry = next(n for n in names if n.endswith("entry_points.txt"))
