@@ -7,6 +7,7 @@
 ``oni:FILE``           an OpenNI ``.oni`` recording (:class:`cans.imaging.sources.openni.OpenNISource`)
 ``openni[:URI]``       a live OpenNI2 device, the first one or the one at ``URI``
 ``mat:FILE``           MATLAB ``.mat`` frames (:class:`cans.imaging.sources.matfile.MatSource`)
+``bag:FILE[?rgb=T...]``  a ROS 1 ``.bag`` or ROS 2 bag (:class:`cans.imaging.sources.bag.BagSource`)
 ``synthetic[:SEED]``   the project's scene generator (``cans.imaging.sources.synthetic.SyntheticSource``)
 =====================  ===============================================================
 
@@ -35,7 +36,7 @@ __all__ = [
 ]
 
 #: The source kinds an ``SRC`` string may name.
-SCHEMES = ("tum", "oni", "openni", "mat", "synthetic")
+SCHEMES = ("tum", "oni", "openni", "mat", "bag", "synthetic")
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,8 @@ def parse_src(src: str) -> SourceSpec:
     Parameters
     ----------
     src : str
-        ``tum:PATH``, ``oni:FILE``, ``openni``, ``openni:URI``, ``mat:FILE``, ``synthetic`` or
+        ``tum:PATH``, ``oni:FILE``, ``openni``, ``openni:URI``, ``mat:FILE``, ``bag:FILE``
+        (``bag:FILE?rgb=TOPIC&depth=TOPIC&info=TOPIC&imu=TOPIC``), ``synthetic`` or
         ``synthetic:SEED``. Only the first ``:`` separates, so paths and URIs may contain more.
 
     Returns
@@ -71,9 +73,9 @@ def parse_src(src: str) -> SourceSpec:
     if scheme not in SCHEMES:
         raise InputError(
             f"SRC {src!r}: unknown source kind {scheme!r}; expected one of "
-            "tum:PATH, oni:FILE, openni[:URI], mat:FILE, synthetic[:SEED]"
+            "tum:PATH, oni:FILE, openni[:URI], mat:FILE, bag:FILE, synthetic[:SEED]"
         )
-    if scheme in ("tum", "oni", "mat"):
+    if scheme in ("tum", "oni", "mat", "bag"):
         if not sep or not arg:
             raise InputError(f"SRC {src!r}: {scheme}: needs a path, e.g. '{scheme}:/data/x'")
         return SourceSpec(scheme, arg)
@@ -182,6 +184,10 @@ def open_source(src: str, config: CansConfig | None = None, *, frames: int | Non
         from cans.imaging.sources.matfile import MatSource
 
         source = MatSource(spec.arg, cfg)
+    elif spec.scheme == "bag":
+        from cans.imaging.sources.bag import BagSource
+
+        source = BagSource(spec.arg, cfg)
     else:
         try:
             from cans.imaging.sources.synthetic import SyntheticSource
