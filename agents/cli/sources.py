@@ -1,4 +1,5 @@
-"""``cans sources inspect|export``: summarise an RGB-D source, or write it as a TUM folder."""
+"""``cans sources inspect|export``: summarise an RGB-D source (and time its reading against
+the imaging pipeline with ``--bench``), or write it as a TUM folder or a ROS bag."""
 
 from __future__ import annotations
 
@@ -22,7 +23,10 @@ INSPECT_KEYS = (
     "has_ground_truth",
 )
 
-_SRC_HELP = "tum:PATH | oni:FILE | openni[:URI] | mat:FILE | synthetic[:SEED]"
+_SRC_HELP = (
+    "tum:PATH | oni:FILE | openni[:URI] | mat:FILE | bag:FILE[?rgb=T&depth=T&info=T&imu=T] | "
+    "synthetic[:SEED]"
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -40,13 +44,44 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--contact-sheet", metavar="FILE.png", help="write colour and depth of a few frames"
     )
     ins.add_argument("--skip-bad", action="store_true", help="skip and count unreadable frames")
+    ins.add_argument(
+        "--bench",
+        action="store_true",
+        help="also time the reading (frames/s, decoding included) against the imaging "
+        "pipeline on a few of the same frames",
+    )
     add_config_options(ins)
     ins.set_defaults(func=_inspect)
 
-    exp = ssub.add_parser("export", help="write a source as a TUM RGB-D folder")
+    exp = ssub.add_parser("export", help="write a source as a TUM RGB-D folder or a ROS bag")
     exp.add_argument("src", metavar="SRC", help=_SRC_HELP)
     exp.add_argument("--frames", type=int, metavar="N", help="write at most N frames")
-    exp.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    exp.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR|FILE.bag",
+        help="output folder (tum; bag: ROS 2 bag folder) or FILE.bag (bag: ROS 1)",
+    )
+    exp.add_argument("--format", choices=("tum", "bag"), default="tum", help="default: tum")
+    exp.add_argument(
+        "--storage",
+        choices=("mcap", "sqlite3"),
+        default="mcap",
+        help="bag: storage of a ROS 2 bag (default mcap)",
+    )
+    exp.add_argument(
+        "--compression",
+        choices=("none", "png", "jpeg"),
+        default="none",
+        help="bag: colour as raw Image (none) or CompressedImage; compressed colour comes "
+        "with compressedDepth depth",
+    )
+    exp.add_argument(
+        "--depth-encoding",
+        choices=("32FC1", "16UC1"),
+        default="32FC1",
+        help="bag: depth in metres (32FC1, TUM's bags) or millimetres (16UC1)",
+    )
     exp.add_argument("--skip-bad", action="store_true", help="skip and count unreadable frames")
     add_config_options(exp)
     exp.set_defaults(func=_export)
@@ -202,14 +237,110 @@ def inspect_source(source: Any, *, sheet_frames: int = 0) -> tuple[dict[str, Any
     return summary, thumbs
 
 
+def _bag_topics(src: str) -> list[dict[str, Any]] | None:
+    """The topics of a ``bag:`` source (None for other kinds), read before the source is opened
+    so that they are shown even when the bag's topics need choosing."""
+    from cans.imaging.sources import parse_src
+
+    spec = parse_src(src)
+    if spec.scheme != "bag":
+        return None
+    from cans.imaging.sources.bag import bag_topics, parse_bag_arg
+
+    return bag_topics(parse_bag_arg(spec.arg or "")[0])
+
+
+def _print_topics(topics: list[dict[str, Any]]) -> None:
+    width = max([len(r["topic"]) for r in topics] + [5])
+    tw = max([len(r["type"]) for r in topics] + [4])
+    print(f"{'topic':<{width}}  {'type':<{tw}}  count")
+    for r in topics:
+        print(f"{r['topic']:<{width}}  {r['type']:<{tw}}  {r['count']}")
+
+
+def bench_source(source: Any, config: Any, *, imaging_frames: int = 5) -> dict[str, Any]:
+    """Time reading ``source`` (every frame decoded) and the imaging pipeline on a few of its
+    frames, in the same run.
+
+    The imaging pipeline is the slowest stage of a frame's path (``docs/architecture.md``), so
+    ``ratio`` (read frames/s over imaging frames/s) bounds from below how many times faster than
+    the whole pipeline the source delivers frames.
+
+    Returns
+    -------
+    dict
+        ``frames``, ``read_s``, ``read_fps``, ``imaging_frames``, ``imaging_ms_median``,
+        ``imaging_fps``, ``ratio``.
+    """
+    import time
+
+    import numpy as np
+
+    from cans.imaging.pipeline import ImagingPipeline
+
+    kept = []
+    n = 0
+    t0 = time.perf_counter()
+    for frame in source:
+        n += 1
+        if len(kept) < imaging_frames + 1:
+            kept.append(frame)
+    read_s = time.perf_counter() - t0
+    out: dict[str, Any] = {
+        "frames": n,
+        "read_s": round(read_s, 4),
+        "read_fps": round(n / read_s, 2) if read_s > 0 else None,
+    }
+    ms = []
+    if kept:
+        pipe = ImagingPipeline(config)
+        pipe.process(kept[0])  # numba compilation and caches, not timed
+        for frame in kept[1:] or kept:
+            t = time.perf_counter()
+            pipe.process(frame)
+            ms.append((time.perf_counter() - t) * 1e3)
+    med = float(np.median(ms)) if ms else None
+    out["imaging_frames"] = len(ms)
+    out["imaging_ms_median"] = round(med, 2) if med else None
+    out["imaging_fps"] = round(1e3 / med, 2) if med else None
+    out["ratio"] = (
+        round(out["read_fps"] / out["imaging_fps"], 2)
+        if out["read_fps"] and out["imaging_fps"]
+        else None
+    )
+    return out
+
+
 def _inspect(args: argparse.Namespace) -> int:
     from cans.imaging.sources import open_source
 
     _check_frames(args.frames)
     cfg = _config(args)
+    topics = _bag_topics(args.src)
+    if topics is not None and not args.json:
+        _print_topics(topics)
+        print()
+    if args.bench:
+        with open_source(args.src, cfg, frames=args.frames) as source:
+            bench = bench_source(source, cfg)
+        if args.json:
+            print(json.dumps(bench))
+            return 0
+        print(f"source            {args.src}")
+        print(
+            f"read              {bench['frames']} frames in {bench['read_s']:.3f} s: "
+            f"{bench['read_fps']} frames/s (decoded)"
+        )
+        print(
+            f"imaging           {bench['imaging_ms_median']} ms per frame (median of "
+            f"{bench['imaging_frames']}): {bench['imaging_fps']} frames/s"
+        )
+        print(f"read / imaging    {bench['ratio']}x")
+        return 0
     with open_source(args.src, cfg, frames=args.frames) as source:
         summary, thumbs = inspect_source(source, sheet_frames=4 if args.contact_sheet else 0)
         skipped = source.skipped
+        damage = getattr(source, "damage", None)
     if args.contact_sheet:
         if not thumbs:
             from cans.config import DataError
@@ -217,6 +348,8 @@ def _inspect(args: argparse.Namespace) -> int:
             raise DataError(f"{args.src}: no frames to put on a contact sheet")
         write_contact_sheet(args.contact_sheet, thumbs)
     if args.json:
+        if topics is not None:  # bag sources only: what the bag holds
+            summary = {**summary, "topics": topics, "damage": damage}
         print(json.dumps(summary, sort_keys=False))
         return 0
     print(f"source            {args.src}")
@@ -233,14 +366,28 @@ def _inspect(args: argparse.Namespace) -> int:
         )
     print(f"valid depth       {summary['valid_depth_pct']:.1f} %")
     print(f"ground truth      {'yes' if summary['has_ground_truth'] else 'no'}")
+    if damage:
+        print(f"stopped early     {damage}")
     if args.contact_sheet:
         print(f"contact sheet     {args.contact_sheet}")
     return 0
 
 
 def _export(args: argparse.Namespace) -> int:
+    import functools
+
     from cans.imaging.sources import open_source
     from cans.imaging.sources.tum import write_tum_folder
+
+    if args.format == "bag":
+        from cans.imaging.sources.bag import write_bag
+
+        comp = None if args.compression == "none" else args.compression
+        writer = functools.partial(
+            write_bag, storage=args.storage, compression=comp, depth_encoding=args.depth_encoding
+        )
+    else:
+        writer = None
 
     _check_frames(args.frames)
     cfg = _config(args)
@@ -260,9 +407,12 @@ def _export(args: argparse.Namespace) -> int:
                 yield f
 
         try:
-            n = write_tum_folder(
-                frames(), args.out, objects=getattr(source, "objects", None) or None
-            )
+            if writer is not None:
+                n = writer(frames(), args.out)
+            else:
+                n = write_tum_folder(
+                    frames(), args.out, objects=getattr(source, "objects", None) or None
+                )
         finally:
             bar.close()
         skipped = source.skipped
