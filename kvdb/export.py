@@ -16,7 +16,7 @@ from cans.config.metrics import AXES, CENTROID, QUAT_XYZW
 from cans.imaging.features import Feature
 from cans.kvdb.store import Rows, Store
 
-__all__ = ["features_from_rows", "map_json"]
+__all__ = ["features_from_map_json", "features_from_rows", "map_json"]
 
 _GEOM = {
     "centroid": CENTROID,
@@ -90,3 +90,38 @@ def features_from_rows(rows: Rows, metrics) -> list[Feature]:
             )
         )
     return feats
+
+
+def features_from_map_json(data: dict) -> tuple[list[int], list[Feature]]:
+    """The ids and :class:`~cans.imaging.features.Feature` records (world frame) of a
+    ``map.json`` document (the layout :func:`map_json` writes).
+
+    Raises
+    ------
+    InputError
+        Not ``{"features": [...]}``, or a record without ``id``, ``kind`` or ``centroid`` or
+        with values :class:`Feature` rejects (naming the record).
+    """
+    if not isinstance(data, dict) or not isinstance(data.get("features"), list):
+        raise InputError('map.json: expected {"features": [...]}')
+    ids, feats = [], []
+    for k, rec in enumerate(data["features"]):
+        try:
+            fid = int(rec["id"])
+            q = np.asarray(rec.get("quat_xyzw", [0.0, 0.0, 0.0, 1.0]), dtype=float)
+            norm = float(np.linalg.norm(q))
+            q = q / norm if norm > 0 and math.isfinite(norm) else np.array([0.0, 0.0, 0.0, 1.0])
+            feats.append(
+                Feature(
+                    kind=rec["kind"],
+                    centroid_m=np.asarray(rec["centroid"], dtype=float),
+                    axes_m=np.abs(np.asarray(rec.get("axes", [0.0, 0.0, 0.0]), dtype=float)),
+                    quat_xyzw=q,
+                    means={str(n): float(v) for n, v in (rec.get("means") or {}).items()},
+                    sigmas={str(n): float(v) for n, v in (rec.get("sigmas") or {}).items()},
+                )
+            )
+        except (KeyError, TypeError, ValueError, InputError) as exc:
+            raise InputError(f"map.json: feature record {k}: {exc}") from None
+        ids.append(fid)
+    return ids, feats

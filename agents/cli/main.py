@@ -31,6 +31,7 @@ COMMAND_MODULES = [
     "subscribe",
     "run",
     "eval",
+    "export_map",
     "demo",
 ]
 
