@@ -253,7 +253,32 @@ def default_agents() -> dict[str, AgentSpec]:
             idle_s=1.0,
             store="read",
         ),
+        # the rerun viewer (optional extra 'viz'): off unless asked for (cans run --viz ...)
+        "viz": _spec(
+            enabled=False,
+            inputs=["sensor/rgbd", "slam/state", "imaging/features", "planning/trajectory"],
+            trigger="rate",
+            rate_hz=5.0,
+            store="read",
+            nice=10,
+        ),
     }
+
+
+class VizSettings(Section):
+    """The viz agent's recording (``launch.agents.viz``; extra ``viz``)."""
+
+    target: str = Field(
+        "save:viz.rrd",
+        description="spawn (a local viewer), save:FILE.rrd (relative: in the run folder) or "
+        "connect[:HOST:PORT] (a running viewer's gRPC port, default 127.0.0.1:9876)",
+    )
+    image_every: int = Field(
+        2, ge=1, le=1000, description="Log the images of every n-th step of the agent"
+    )
+    image_scale: float = Field(
+        0.5, gt=0, le=1, description="Scale of the logged images (decimation), 0..1"
+    )
 
 
 class LaunchConfig(Section):
@@ -263,6 +288,7 @@ class LaunchConfig(Section):
         default_factory=default_agents, description="Agents by name (registry names)"
     )
     zenoh: ZenohEndpoints = Field(default_factory=ZenohEndpoints)
+    viz: VizSettings = Field(default_factory=VizSettings)
     external_inputs: list[str] = Field(
         default_factory=lambda: ["planning/goal"],
         description="Topics produced outside the run (clients), exempt from the producer check",

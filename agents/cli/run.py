@@ -15,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--source",
         required=True,
         metavar="SRC",
-        help="tum:PATH | oni:FILE | openni[:URI] | mat:FILE | synthetic[:SEED]",
+        help="tum:PATH | oni:FILE | openni[:URI] | mat:FILE | bag:FILE | synthetic[:SEED]",
     )
     p.add_argument("--out", required=True, metavar="DIR", help="run folder")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
@@ -32,6 +32,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="lockstep: frames the imaging thread may run ahead of the agents (0: none; the "
         "outputs do not depend on it)",
     )
+    p.add_argument(
+        "--viz",
+        metavar="TARGET",
+        help="rerun viewer (extra: viz): spawn, save:FILE.rrd or connect[:HOST:PORT]; realtime: "
+        "the viz agent logs the live run at its own rate; lockstep: the finished run is logged",
+    )
     add_config_options(p)
     p.set_defaults(func=_run)
 
@@ -39,6 +45,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     from cans.agents.cli import config_from_args
 
+    if args.viz:
+        from cans.agents.nodes.viz import import_rerun, parse_viz_target
+
+        parse_viz_target(args.viz)
+        import_rerun()  # says how to install the extra before anything runs
+        if args.mode == "realtime":
+            args.overrides = [
+                *args.overrides,
+                "launch.agents.viz.enabled=true",
+                f"launch.viz.target={args.viz}",
+            ]
     cfg = config_from_args(args)
     if args.mode == "realtime":
         from pathlib import Path
@@ -69,4 +86,10 @@ def _run(args: argparse.Namespace) -> int:
     )
     brief = {k: s[k] for k in ("frames", "wall_s", "fps", "features")}
     print(json.dumps(brief, indent=1, sort_keys=True))
+    if args.viz:
+        from cans.agents.nodes.viz import log_run_folder, open_recording
+
+        rec = open_recording(args.viz)
+        log_run_folder(rec, args.out)
+        rec.flush()
     return 0

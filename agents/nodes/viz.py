@@ -1,0 +1,441 @@
+"""The viz agent and the rerun logging of CANS's outputs (optional extra ``cans[viz]``).
+
+:class:`RunLogger` turns CANS records into rerun entities (world frame z up, metres):
+
+==============================  ===============================================================
+``world/camera``                the camera pose (``Transform3D``) and its pinhole
+``world/camera/image/rgb``      colour, ``…/depth`` depth (metres), ``…/labels`` segment labels
+                                (decimated: every ``image_every``-th frame, scaled by
+                                ``image_scale``)
+``world/trajectory/estimated``  the estimated camera path (``LineStrips3D``)
+``world/trajectory/ground_truth``  the ground truth, aligned to the estimate, when known
+``world/map/ellipsoids``        ellipsoids (``Ellipsoids3D``) labelled with their ids
+``world/map/prisms``            prisms as boxes (``Boxes3D``) labelled with their ids
+``world/loop_closures``         a segment from each merged feature to the one it merged into
+``world/plan``                  the latest planned trajectory (``LineStrips3D``)
+``world/areas``                 areas of interest (boxes), when a mission gives them
+``timing/<stage>``              stage times per frame, milliseconds (``Scalars``)
+==============================  ===============================================================
+
+Timelines: ``frame`` (frame index) and ``stamp`` (the source's seconds).
+
+:func:`log_run_folder` logs a finished run folder (``cans view``); :class:`VizAgent` logs the
+bus of a realtime run at its own rate (``trigger = "rate"``), taking the newest message of each
+topic, so it never slows the pipeline: rerun sends from its own thread, and the agent is a
+process of its own.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cans.agents.runtime.agent import Agent
+from cans.agents.runtime.bus import Topic
+from cans.config.errors import ConfigError, DataError, InputError
+
+__all__ = [
+    "INSTALL_HINT",
+    "RunLogger",
+    "VizAgent",
+    "import_rerun",
+    "log_run_folder",
+    "open_recording",
+    "parse_viz_target",
+]
+
+_log = logging.getLogger(__name__)
+
+#: What to do when rerun is not installed.
+INSTALL_HINT = (
+    "the viewer needs the optional extra 'viz' (rerun-sdk): pip install 'cans[viz]' "
+    "(or pip install 'rerun-sdk>=0.24')"
+)
+
+
+def import_rerun():
+    """The ``rerun`` module, or :class:`ConfigError` saying how to install it."""
+    try:
+        import rerun
+    except ImportError:
+        raise ConfigError(INSTALL_HINT) from None
+    return rerun
+
+
+def parse_viz_target(target: str) -> tuple[str, str | None]:
+    """``spawn`` | ``save:FILE.rrd`` | ``connect[:ADDR]`` as (mode, argument).
+
+    ``ADDR`` is ``HOST:PORT`` (a viewer's gRPC port, default ``127.0.0.1:9876``) or a full
+    ``rerun+http://…/proxy`` URL.
+
+    Raises
+    ------
+    InputError
+        Another form, or ``save:`` without a file.
+    """
+    mode, sep, arg = str(target).partition(":")
+    if mode == "spawn" and not sep:
+        return "spawn", None
+    if mode == "save":
+        if not arg:
+            raise InputError("--viz save:FILE.rrd needs a file name")
+        return "save", arg
+    if mode == "connect":
+        addr = arg or "127.0.0.1:9876"
+        return "connect", addr if "://" in addr else f"rerun+http://{addr}/proxy"
+    raise InputError(f"--viz {target!r}: expected spawn, save:FILE.rrd or connect[:HOST:PORT]")
+
+
+def open_recording(target: str, name: str = "cans", *, recording_id: str | None = None):
+    """A rerun ``RecordingStream`` sending to ``target`` (:func:`parse_viz_target`)."""
+    rr = import_rerun()
+    mode, arg = parse_viz_target(target)
+    rec = rr.RecordingStream(name, recording_id=recording_id)
+    try:
+        if mode == "save":
+            Path(arg).parent.mkdir(parents=True, exist_ok=True)
+            rec.save(arg)
+        elif mode == "connect":
+            rec.connect_grpc(arg)
+        else:
+            rec.spawn()
+    except Exception as exc:  # rerun raises its own kinds (no viewer binary, no display...)
+        raise DataError(f"--viz {target}: cannot open the recording: {exc}") from exc
+    return rec
+
+
+def _rot_quat(T: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(np.asarray(T, dtype=np.float64)[:3, :3]).as_quat()
+
+
+class RunLogger:
+    """Logs CANS records to one rerun recording (module docstring for the entities).
+
+    Parameters
+    ----------
+    recording : rerun.RecordingStream
+        Where to log.
+    image_every : int
+        Log images of every n-th frame given to :meth:`log_frame` (1 = all).
+    image_scale : float
+        Images are resized by this factor (0 < s <= 1) before logging.
+    """
+
+    def __init__(self, recording: Any, *, image_every: int = 1, image_scale: float = 0.5) -> None:
+        if image_every < 1 or not 0 < image_scale <= 1:
+            raise InputError(
+                f"image_every >= 1 and 0 < image_scale <= 1 expected, got {image_every}, "
+                f"{image_scale}"
+            )
+        self.rr = import_rerun()
+        self.rec = recording
+        self.image_every = int(image_every)
+        self.image_scale = float(image_scale)
+        self._frames = 0
+        self._path: list[np.ndarray] = []
+        self.rec.log("world", self.rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+
+    def _time(self, frame: int | None, stamp_s: float | None) -> None:
+        if frame is not None:
+            self.rec.set_time("frame", sequence=int(frame))
+        if stamp_s is not None:
+            self.rec.set_time("stamp", duration=float(stamp_s))
+
+    def log_frame(
+        self,
+        frame: int,
+        stamp_s: float,
+        rgb: np.ndarray | None = None,
+        depth_m: np.ndarray | None = None,
+        labels: np.ndarray | None = None,
+        intrinsics: Any = None,
+    ) -> bool:
+        """Log a frame's images (when it is one of every ``image_every``); True if logged."""
+        self._frames += 1
+        if (self._frames - 1) % self.image_every:
+            return False
+        import cv2
+
+        rr = self.rr
+        self._time(frame, stamp_s)
+        s = self.image_scale
+
+        def small(img: np.ndarray, nearest: bool) -> np.ndarray:
+            if s == 1:
+                return img
+            h, w = img.shape[:2]
+            size = (max(1, round(w * s)), max(1, round(h * s)))
+            return cv2.resize(
+                img, size, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA
+            )
+
+        ref = rgb if rgb is not None else depth_m
+        if intrinsics is not None and ref is not None:
+            h, w = small(ref, True).shape[:2]
+            self.rec.log(
+                "world/camera/image",
+                rr.Pinhole(
+                    focal_length=[intrinsics.fx * s, intrinsics.fy * s],
+                    principal_point=[intrinsics.cx * s, intrinsics.cy * s],
+                    width=w,
+                    height=h,
+                    camera_xyz=rr.ViewCoordinates.RDF,
+                ),
+            )
+        if rgb is not None:
+            self.rec.log("world/camera/image/rgb", rr.Image(small(rgb, False)))
+        if depth_m is not None:
+            self.rec.log("world/camera/image/depth", rr.DepthImage(small(depth_m, True), meter=1.0))
+        if labels is not None:
+            lab = small(np.asarray(labels, dtype=np.int32), True)
+            self.rec.log(
+                "world/camera/image/labels", rr.SegmentationImage((lab + 1).astype(np.uint16))
+            )
+        return True
+
+    def log_pose(
+        self,
+        frame: int | None,
+        stamp_s: float | None,
+        position_m: Any,
+        quat_xyzw: Any,
+        *,
+        path: bool = True,
+    ) -> None:
+        """Log the camera pose; with ``path``, also the estimated trajectory up to it (the
+        strip grows with the run: callers logging a whole file log it once instead)."""
+        rr = self.rr
+        self._time(frame, stamp_s)
+        p = np.asarray(position_m, dtype=np.float64).reshape(3)
+        q = np.asarray(quat_xyzw, dtype=np.float64).reshape(4)
+        self.rec.log(
+            "world/camera", rr.Transform3D(translation=p, quaternion=rr.Quaternion(xyzw=q))
+        )
+        if path:
+            self._path.append(p)
+            self.rec.log("world/trajectory/estimated", rr.LineStrips3D([np.array(self._path)]))
+
+    def log_trajectory(self, name: str, positions_m: np.ndarray, *, static: bool = True) -> None:
+        """A whole path at once (``world/trajectory/<name>``), e.g. the ground truth."""
+        self.rec.log(
+            f"world/trajectory/{name}",
+            self.rr.LineStrips3D([np.asarray(positions_m, dtype=np.float64).reshape(-1, 3)]),
+            static=static,
+        )
+
+    def log_map(self, ids: Sequence[int], features: Sequence[Any], *, static: bool = False) -> None:
+        """Ellipsoids and prisms (world frame) labelled with their ids."""
+        rr = self.rr
+        for kind, path in (("ellipsoid", "world/map/ellipsoids"), ("prism", "world/map/prisms")):
+            sel = [(i, f) for i, f in zip(ids, features, strict=True) if f.kind == kind]
+            if not sel:
+                self.rec.log(path, rr.Clear(recursive=False), static=static)
+                continue
+            centers = np.array([f.centroid_m for _, f in sel])
+            half = np.maximum(np.array([f.axes_m for _, f in sel]), 1e-4)
+            quats = [rr.Quaternion(xyzw=f.quat_xyzw) for _, f in sel]
+            labels = [str(int(i)) for i, _ in sel]
+            colours = [[int(np.clip(f.means.get(c, 160.0), 0, 255)) for c in "RGB"] for _, f in sel]
+            arch = rr.Ellipsoids3D if kind == "ellipsoid" else rr.Boxes3D
+            self.rec.log(
+                path,
+                arch(
+                    centers=centers,
+                    half_sizes=half,
+                    quaternions=quats,
+                    labels=labels,
+                    colors=colours,
+                    show_labels=False,
+                ),  # fmt: skip
+                static=static,
+            )
+
+    def log_plan(self, positions_m: np.ndarray, success: bool = True) -> None:
+        """The latest planned trajectory (green if collision-free, red otherwise)."""
+        colour = [40, 200, 60] if success else [220, 40, 40]
+        self.rec.log(
+            "world/plan",
+            self.rr.LineStrips3D([np.asarray(positions_m, dtype=np.float64)], colors=[colour]),
+        )
+
+    def log_loop_closures(
+        self, segments: Iterable[tuple[Any, Any]], *, static: bool = True
+    ) -> None:
+        """Segments between features merged by map upkeep or a loop closure."""
+        strips = [np.array([a, b], dtype=np.float64) for a, b in segments]
+        if strips:
+            self.rec.log(
+                "world/loop_closures",
+                self.rr.LineStrips3D(strips, colors=[[250, 180, 0]]),
+                static=static,
+            )
+
+    def log_areas(
+        self, centers_m: np.ndarray, half_sizes_m: np.ndarray, labels: Sequence[str]
+    ) -> None:
+        """Areas of interest as axis-aligned boxes."""
+        self.rec.log(
+            "world/areas",
+            self.rr.Boxes3D(centers=centers_m, half_sizes=half_sizes_m, labels=list(labels)),
+            static=True,
+        )
+
+    def log_timing(self, frame: int, ms_by_stage: dict[str, float]) -> None:
+        """Stage times of one frame, milliseconds."""
+        self._time(frame, None)
+        for stage, ms in ms_by_stage.items():
+            self.rec.log(f"timing/{stage}", self.rr.Scalars(float(ms)))
+
+
+def log_run_folder(recording: Any, run_dir: str | Path, gt: Any = None) -> dict[str, int]:
+    """Log a finished run folder: trajectory, map, merges, timing (and the ground truth).
+
+    Parameters
+    ----------
+    recording : rerun.RecordingStream
+    run_dir : str or Path
+        A ``cans run`` folder (``trajectory.tum`` required; ``map.sqlite``/``map.json``,
+        ``timing.csv``, ``merges.jsonl``, ``groundtruth.txt`` used when present).
+    gt : cans.slam.evaluation.Trajectory, optional
+        Ground truth; aligned to the estimate (Umeyama, as ``cans eval``) before logging.
+
+    Returns
+    -------
+    dict
+        What was logged: ``poses``, ``ellipsoids``, ``prisms``, ``timing_frames``,
+        ``merges``, ``ground_truth`` (poses).
+    """
+    from cans.slam.evaluation import associate, read_tum_trajectory, umeyama_alignment
+
+    run = Path(run_dir)
+    traj_file = run / "trajectory.tum"
+    if not traj_file.is_file():
+        raise DataError(f"{run}: no trajectory.tum; expected a cans run folder")
+    log = RunLogger(recording)
+    est = read_tum_trajectory(traj_file)
+    for k in range(len(est)):
+        log.log_pose(k, est.stamps_s[k], est.positions_m[k], est.quat_xyzw[k], path=False)
+    log.log_trajectory("estimated", est.positions_m)
+    out = {"poses": len(est), "ellipsoids": 0, "prisms": 0, "timing_frames": 0, "merges": 0}
+    out["ground_truth"] = 0
+    if gt is None and (run / "groundtruth.txt").is_file():
+        gt = read_tum_trajectory(run / "groundtruth.txt")
+    if gt is not None:
+        pairs = associate(est.stamps_s, gt.stamps_s)
+        if len(pairs) >= 3:
+            R, t = umeyama_alignment(gt.positions_m[pairs[:, 1]], est.positions_m[pairs[:, 0]])[:2]
+            log.log_trajectory("ground_truth", gt.positions_m @ np.asarray(R).T + np.asarray(t))
+            out["ground_truth"] = len(gt)
+    centroid: dict[int, np.ndarray] = {}
+    if (run / "map.sqlite").is_file() or (run / "map.json").is_file():
+        from cans.kvdb.ply import load_map_features
+
+        ids, feats = load_map_features(run)
+        log.log_map(ids, feats, static=True)
+        out["ellipsoids"] = sum(f.kind == "ellipsoid" for f in feats)
+        out["prisms"] = len(feats) - out["ellipsoids"]
+        centroid = {i: f.centroid_m for i, f in zip(ids, feats, strict=True)}
+    merges = run / "merges.jsonl"
+    if merges.is_file() and centroid:
+        segs = []
+        for line in merges.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+                a, b = int(rec["removed"]), int(rec["into"])
+            except (ValueError, KeyError, TypeError):
+                continue
+            pos = rec.get("removed_centroid")
+            if b in centroid and (pos is not None or a in centroid):
+                segs.append((pos if pos is not None else centroid[a], centroid[b]))
+        log.log_loop_closures(segs)
+        out["merges"] = len(segs)
+    timing = run / "timing.csv"
+    if timing.is_file():
+        by_frame: dict[int, dict[str, float]] = {}
+        with timing.open(newline="") as fh:
+            for row in csv.DictReader(fh):
+                try:
+                    by_frame.setdefault(int(row["frame"]), {})[row["stage"]] = float(row["ms"])
+                except (KeyError, ValueError):
+                    continue
+        for k in sorted(by_frame):
+            log.log_timing(k, by_frame[k])
+        out["timing_frames"] = len(by_frame)
+    return out
+
+
+class VizAgent(Agent):
+    """Logs a realtime run to rerun at its own rate (module docstring).
+
+    Each step takes the newest frame, state, features and planned trajectory (one-slot
+    mailboxes: whatever arrived in between is dropped, counted by the bus, never waited for),
+    logs images of every ``image_every``-th step, and the map from the shared store once a
+    second. Settings: ``launch.viz`` (``target``, ``image_every``, ``image_scale``).
+    """
+
+    name = "viz"
+    inputs = (Topic.RGBD, Topic.STATE, Topic.FEATURES, Topic.TRAJECTORY)
+    outputs = ()
+
+    def setup(self) -> None:
+        viz = self.config.launch.viz
+        target = viz.target
+        mode, arg = parse_viz_target(target)
+        if mode == "save" and self.context.out_dir is not None and not Path(arg).is_absolute():
+            target = f"save:{Path(self.context.out_dir) / arg}"
+        self.rec = open_recording(target, recording_id=self.context.run_id or None)
+        self.logger = RunLogger(self.rec, image_every=viz.image_every, image_scale=viz.image_scale)
+        self._boxes = {t: self.mailbox(t) for t in self.inputs}
+        self._last_map_s = -1e9
+        self._frame = 0
+
+    def step(self, now_s: float) -> bool:
+        did = False
+        frame = self._boxes[Topic.RGBD].take()
+        if frame is not None:
+            self._frame = int(frame.frame_index)
+            self.logger.log_frame(
+                self._frame, frame.stamp_s, frame.rgb, frame.depth_m, None, frame.intrinsics
+            )
+            self.counters["frames"] += 1
+            did = True
+        state = self._boxes[Topic.STATE].take()
+        if state is not None:
+            self.logger.log_pose(self._frame, state.stamp_s, state.position_m, state.quat_xyzw)
+            self.counters["states"] += 1
+            did = True
+        plan = self._boxes[Topic.TRAJECTORY].take()
+        if plan is not None:
+            self.logger.log_plan(plan.position_m, plan.success)
+            did = True
+        self._boxes[Topic.FEATURES].take()  # counted as taken; the map shows them once stored
+        store = self.context.store
+        if store is not None and now_s - self._last_map_s >= 1.0:
+            from cans.kvdb.export import features_from_rows
+
+            rows = store.rows()
+            if len(rows):
+                self.logger.log_map(rows.ids.tolist(), features_from_rows(rows, store.metrics))
+            self._last_map_s = now_s
+            did = True
+        return did
+
+    def finish(self) -> None:
+        rec = getattr(self, "rec", None)
+        if rec is not None:
+            rec.flush()
+
+    def close(self) -> None:
+        self.finish()
+        rec = getattr(self, "rec", None)
+        if rec is not None and hasattr(rec, "disconnect"):
+            rec.disconnect()
+        super().close()

@@ -1,0 +1,166 @@
+"""The rerun viewer: ``cans view`` and the viz agent write recordings that rerun's own reader
+(``rerun.chunk.RrdReader``) reads back with the expected entities and counts; without the
+extra, ``--viz`` says how to install it."""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cans.agents.cli import main
+from cans.agents.nodes.viz import INSTALL_HINT, VizAgent, parse_viz_target
+from cans.agents.runtime.agent import RunContext
+from cans.agents.runtime.bus import InProcessBus, Topic
+from cans.agents.runtime.messages import RGBDFrameMsg, SlamStateMsg
+from cans.config import InputError, load_config
+from cans.imaging.sources.synthetic import SyntheticSource
+from cans.imaging.sources.tum import tum_pose_line
+from cans.kvdb.store import Store
+
+N = 12
+
+
+def _rrd(path: Path) -> tuple[Counter, dict]:
+    """Rows per entity, and per entity the last record batch (as Python values)."""
+    from rerun.chunk import RrdReader
+
+    rows: Counter = Counter()
+    last: dict = {}
+    for chunk in RrdReader(path).stream():
+        rows[chunk.entity_path] += chunk.num_rows
+        batch = chunk.to_record_batch()
+        # log_time and stamp (ns) do not convert to datetime without pandas
+        last[chunk.entity_path] = {
+            n: batch.column(n).to_pylist()
+            for n in batch.schema.names
+            if n not in ("log_time", "stamp")
+        }
+    return rows, last
+
+
+def _run_folder(tmp_path: Path) -> Path:
+    run = tmp_path / "run"
+    run.mkdir()
+    t = np.arange(N) / 30.0
+    pos = np.column_stack([np.cos(t), np.sin(t), np.full(N, 1.2)])
+    quat = Rotation.from_euler("z", t[:, None]).as_quat()
+    (run / "trajectory.tum").write_text(
+        "".join(tum_pose_line(t[k], pos[k], quat[k]) + "\n" for k in range(N))
+    )
+    (run / "groundtruth.txt").write_text(
+        "".join(tum_pose_line(t[k], pos[k] + 0.01, quat[k]) + "\n" for k in range(N))
+    )
+    feats = []
+    for i, kind in ((3, "ellipsoid"), (5, "ellipsoid"), (9, "prism")):
+        feats.append(
+            {"id": i, "kind": kind, "centroid": [i * 0.1, 0.0, 0.5], "axes": [0.2, 0.1, 0.05],
+             "quat_xyzw": [0.0, 0.0, 0.0, 1.0], "means": {"R": 10.0, "G": 200.0, "B": 30.0}}
+        )  # fmt: skip
+    (run / "map.json").write_text(json.dumps({"features": feats}))
+    lines = ["frame,stage,ms"] + [
+        f"{k},{s},{k + 1}.5" for k in range(N) for s in ("imaging", "total")
+    ]
+    (run / "timing.csv").write_text("\n".join(lines) + "\n")
+    return run
+
+
+def test_view_saves_a_recording_rerun_reads_back(tmp_path: Path, capsys) -> None:
+    run = _run_folder(tmp_path)
+    rrd = tmp_path / "run.rrd"
+    assert main(["view", str(run), "--viz", f"save:{rrd}"]) == 0
+    out = capsys.readouterr().out
+    assert "12 poses, 2 ellipsoids, 1 prisms" in out and "ground truth (12 poses)" in out
+    rows, last = _rrd(rrd)
+    assert rows["/world/camera"] == N  # one pose per frame on the frame timeline
+    assert rows["/timing/imaging"] == N and rows["/timing/total"] == N
+    assert rows["/world/map/ellipsoids"] == 1 and rows["/world/map/prisms"] == 1
+    ell = last["/world/map/ellipsoids"]
+    assert len(ell["Ellipsoids3D:centers"][0]) == 2
+    assert ell["Ellipsoids3D:labels"][0] == ["3", "5"]
+    assert last["/world/map/prisms"]["Boxes3D:labels"][0] == ["9"]
+    est = last["/world/trajectory/estimated"]["LineStrips3D:strips"][0]
+    assert len(est) == 1 and len(est[0]) == N
+    gt = np.array(last["/world/trajectory/ground_truth"]["LineStrips3D:strips"][0][0])
+    est_pts = np.array(est[0])
+    assert np.abs(gt - est_pts).max() < 1e-3  # aligned to the estimate (Umeyama)
+    assert last["/world/camera"]["frame"][-1] == N - 1
+
+
+def test_viz_agent_logs_the_bus(tmp_path: Path) -> None:
+    cfg = load_config(
+        None,
+        [
+            "launch.viz.target=save:viz.rrd",
+            "launch.viz.image_every=2",
+            "launch.viz.image_scale=0.25",
+        ],
+    )
+    store = Store(["x", "y", "z", "a", "b", "c", "qx", "qy", "qz", "qw"])
+    store.add(
+        [[0.0, 0.0, 1.0, 0.1, 0.1, 0.1, 0.0, 0.0, 0.0, 1.0]] * 2, None, ["ellipsoid", "prism"]
+    )
+    bus = InProcessBus(cfg.bus)
+    agent = VizAgent(bus, RunContext(config=cfg, out_dir=tmp_path, store=store, run_id="t"))
+    agent.setup()
+    frames = list(SyntheticSource(1, frames=4, width=160, height=120))
+    for k, fr in enumerate(frames):
+        bus.publish(Topic.RGBD, RGBDFrameMsg.from_frame(fr))
+        bus.publish(
+            Topic.STATE,
+            SlamStateMsg(
+                stamp_s=fr.stamp_s, position_m=np.array([k * 0.1, 0, 0]), velocity_mps=np.zeros(3),
+                quat_xyzw=np.array([0.0, 0, 0, 1]), angular_rate_rps=np.zeros(3),
+                covariance=np.eye(12),
+            ),
+        )  # fmt: skip
+        assert agent.step(float(k))
+    agent.close()
+    bus.close()
+    rows, last = _rrd(tmp_path / "viz.rrd")
+    assert rows["/world/camera/image/rgb"] == 2  # every second frame
+    assert rows["/world/camera/image/depth"] == 2
+    assert rows["/world/camera"] == 4
+    assert len(last["/world/trajectory/estimated"]["LineStrips3D:strips"][-1][0]) == 4
+    assert rows["/world/map/ellipsoids"] >= 1 and rows["/world/map/prisms"] >= 1
+    buf = last["/world/camera/image/rgb"]["Image:format"][-1][0]
+    assert (buf["width"], buf["height"]) == (40, 30)  # 0.25 of 160 x 120
+
+
+def test_viz_targets() -> None:
+    assert parse_viz_target("spawn") == ("spawn", None)
+    assert parse_viz_target("save:a/b.rrd") == ("save", "a/b.rrd")
+    assert parse_viz_target("connect") == ("connect", "rerun+http://127.0.0.1:9876/proxy")
+    assert parse_viz_target("connect:10.0.0.2:9000") == (
+        "connect",
+        "rerun+http://10.0.0.2:9000/proxy",
+    )
+    with pytest.raises(InputError, match="expected spawn, save:FILE.rrd or connect"):
+        parse_viz_target("show")
+
+
+def test_without_the_extra_viz_says_how_to_install(tmp_path: Path, capsys, monkeypatch) -> None:
+    monkeypatch.setitem(sys.modules, "rerun", None)  # import rerun -> ImportError
+    code = main(
+        [
+            "run",
+            "--source",
+            "synthetic",
+            "--frames",
+            "1",
+            "--out",
+            str(tmp_path / "r"),
+            "--viz",
+            "spawn",
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and INSTALL_HINT in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "r").exists()  # nothing ran
+    code = main(["view", str(_run_folder(tmp_path)), "--viz", "save:x.rrd"])
+    assert code == 2 and "pip install 'cans[viz]'" in capsys.readouterr().err
