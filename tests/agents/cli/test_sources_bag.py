@@ -141,3 +141,30 @@ def test_export_bag_refuses_an_existing_output(capsys, tmp_path: Path) -> None:
         str(bag),
     )
     assert code == 2 and "exists already" in err
+
+
+@pytest.mark.timeout(300)
+def test_run_over_a_bag_then_view_it(capsys, tmp_path: Path, shared_data: Path) -> None:
+    """The whole system over a bag made from a TUM folder (raw images, distortion in the
+    CameraInfo), then the run in a saved rerun recording."""
+    bag = tmp_path / "desk.bag"
+    folder = shared_data / "tum_fr1_desk"
+    code, _, err = _run(
+        capsys, "sources", "export", f"tum:{folder}", "--format", "bag", "--out", str(bag),
+        "--set", "imaging.sources.undistort=false",
+    )  # fmt: skip
+    assert code == 0, err
+    run = tmp_path / "run"
+    code, out, err = _run(
+        capsys, "run", "--source", f"bag:{bag}", "--out", str(run), "--frames", "3"
+    )
+    assert code == 0, err
+    assert json.loads(out)["frames"] == 3
+    lines = [ln for ln in (run / "trajectory.tum").read_text().splitlines() if ln.strip()]
+    assert len(lines) == 3
+    with open_source(f"tum:{folder}", frames=3) as src:
+        stamps = [f.stamp_s for f in src]
+    assert [round(float(ln.split()[0]), 6) for ln in lines] == [round(t, 6) for t in stamps]
+    code, out, err = _run(capsys, "view", str(run), "--viz", f"save:{tmp_path / 'r.rrd'}")
+    assert code == 0, err
+    assert "3 poses" in out and (tmp_path / "r.rrd").stat().st_size > 0
