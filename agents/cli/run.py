@@ -67,8 +67,13 @@ def _run(args: argparse.Namespace) -> int:
 
         # the sensor agent opens the source in its own process: check SRC before DIR is touched
         spec = parse_src(args.source)
-        if spec.scheme in ("tum", "oni", "mat") and not Path(spec.arg).exists():
-            raise DataError(f"--source {args.source!r}: {spec.arg!r} does not exist")
+        path = spec.arg
+        if spec.scheme == "bag":
+            from cans.imaging.sources.bag import parse_bag_arg
+
+            path = str(parse_bag_arg(spec.arg or "")[0])
+        if spec.scheme in ("tum", "oni", "mat", "bag") and not Path(path).exists():
+            raise DataError(f"--source {args.source!r}: {path!r} does not exist")
         check_agent_endpoints(cfg.launch)  # before --force removes anything
         prepare_run_dir(args.out, resume=args.resume, force=args.force)
         return run_realtime(cfg, args.source, args.out, args.rate, frames=args.frames)

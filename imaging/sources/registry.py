@@ -7,7 +7,7 @@
 ``oni:FILE``           an OpenNI ``.oni`` recording (:class:`cans.imaging.sources.openni.OpenNISource`)
 ``openni[:URI]``       a live OpenNI2 device, the first one or the one at ``URI``
 ``mat:FILE``           MATLAB ``.mat`` frames (:class:`cans.imaging.sources.matfile.MatSource`)
-``bag:FILE[?rgb=T...]``  a ROS 1 ``.bag`` or ROS 2 bag (:class:`cans.imaging.sources.bag.BagSource`)
+``bag:FILE[?...]``     a ROS 1 ``.bag`` or ROS 2 bag (:class:`cans.imaging.sources.bag.BagSource`)
 ``synthetic[:SEED]``   the project's scene generator (``cans.imaging.sources.synthetic.SyntheticSource``)
 =====================  ===============================================================
 
