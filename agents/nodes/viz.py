@@ -258,6 +258,48 @@ class RunLogger:
                 static=static,
             )
 
+    def log_map_rows(self, rows: Any, metrics: Sequence[str]) -> None:
+        """:meth:`log_map` straight from store rows (vectorised: no Feature objects; 200
+        features in about 2 ms instead of 45)."""
+        rr = self.rr
+        col = {n: j for j, n in enumerate(metrics)}
+        v = np.asarray(rows.values, dtype=np.float64)
+        kinds = np.asarray(rows.kinds)
+
+        def cols(names: str | Sequence[str], default: float) -> np.ndarray:
+            return np.column_stack(
+                [v[:, col[n]] if n in col else np.full(len(v), default) for n in names]
+            )
+
+        centers = cols(("x", "y", "z"), 0.0)
+        half = np.maximum(np.abs(cols(("a", "b", "c"), 0.0)), 1e-4)
+        q = cols(("qx", "qy", "qz", "qw"), 0.0)
+        if not {"qx", "qy", "qz", "qw"} <= col.keys():
+            q[:, 3] = 1.0
+        n = np.linalg.norm(q, axis=1, keepdims=True)
+        q = np.where(n > 1e-12, q / np.where(n > 1e-12, n, 1.0), [0.0, 0.0, 0.0, 1.0])
+        rgb = np.clip(cols("RGB", 160.0), 0, 255).astype(np.uint8)
+        ids = np.asarray(rows.ids)
+        for kind, path, arch in (
+            ("ellipsoid", "world/map/ellipsoids", rr.Ellipsoids3D),
+            ("prism", "world/map/prisms", rr.Boxes3D),
+        ):
+            m = kinds == kind
+            if not m.any():
+                self.rec.log(path, rr.Clear(recursive=False))
+                continue
+            self.rec.log(
+                path,
+                arch(
+                    centers=centers[m],
+                    half_sizes=half[m],
+                    quaternions=q[m],
+                    labels=[str(int(i)) for i in ids[m]],
+                    colors=rgb[m],
+                    show_labels=False,
+                ),  # fmt: skip
+            )
+
     def log_plan(self, positions_m: np.ndarray, success: bool = True) -> None:
         """The latest planned trajectory (green if collision-free, red otherwise)."""
         colour = [40, 200, 60] if success else [220, 40, 40]
@@ -419,11 +461,9 @@ class VizAgent(Agent):
         self._boxes[Topic.FEATURES].take()  # counted as taken; the map shows them once stored
         store = self.context.store
         if store is not None and now_s - self._last_map_s >= 1.0:
-            from cans.kvdb.export import features_from_rows
-
             rows = store.rows()
             if len(rows):
-                self.logger.log_map(rows.ids.tolist(), features_from_rows(rows, store.metrics))
+                self.logger.log_map_rows(rows, store.metrics)
             self._last_map_s = now_s
             did = True
         return did
