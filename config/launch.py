@@ -258,7 +258,7 @@ def default_agents() -> dict[str, AgentSpec]:
             enabled=False,
             inputs=["sensor/rgbd", "slam/state", "imaging/features", "planning/trajectory"],
             trigger="rate",
-            rate_hz=5.0,
+            rate_hz=2.0,
             store="read",
             nice=10,
         ),
@@ -274,7 +274,7 @@ class VizSettings(Section):
         "connect[:HOST:PORT] (a running viewer's gRPC port, default 127.0.0.1:9876)",
     )
     image_every: int = Field(
-        2, ge=1, le=1000, description="Log the images of every n-th step of the agent"
+        1, ge=1, le=1000, description="Log the images of every n-th step of the agent"
     )
     image_scale: float = Field(
         0.5, gt=0, le=1, description="Scale of the logged images (decimation), 0..1"
