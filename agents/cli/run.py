@@ -95,6 +95,6 @@ def _run(args: argparse.Namespace) -> int:
         from cans.agents.nodes.viz import log_run_folder, open_recording
 
         rec = open_recording(args.viz)
-        log_run_folder(rec, args.out)
+        log_run_folder(rec, args.out, image_every=10, config=cfg)
         rec.flush()
     return 0

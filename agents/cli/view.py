@@ -23,6 +23,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="ground truth as for cans eval (TUM file or folder, tum:PATH, synthetic[:SEED]); "
         "default: RUN_DIR/groundtruth.txt when present",
     )
+    p.add_argument(
+        "--images",
+        type=int,
+        default=10,
+        metavar="N",
+        help="colour and depth of every N-th frame, re-read from the run's source "
+        "(summary.json); 0: none (default 10)",
+    )
+    p.add_argument("--labels", action="store_true", help="with --images: also the segment labels")
     add_config_options(p)
     p.set_defaults(func=_view)
 
@@ -30,10 +39,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _view(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from cans.agents.cli import config_from_args
     from cans.agents.nodes.viz import import_rerun, log_run_folder, open_recording, parse_viz_target
-    from cans.config import DataError
+    from cans.config import DataError, InputError
 
     parse_viz_target(args.viz)  # a malformed target before anything is read
+    if args.images < 0:
+        raise InputError(f"--images: expected N >= 0, got {args.images}")
     import_rerun()
     run = Path(args.run_dir)
     if not (run / "trajectory.tum").is_file():
@@ -45,11 +57,14 @@ def _view(args: argparse.Namespace) -> int:
 
         gt = _ground_truth(args.gt, read_tum_trajectory(run / "trajectory.tum"), args)
     rec = open_recording(args.viz, recording_id=run.resolve().name)
-    got = log_run_folder(rec, run, gt)
+    got = log_run_folder(
+        rec, run, gt, image_every=args.images, labels=args.labels, config=config_from_args(args)
+    )
     rec.flush()
     print(
         f"{args.viz}: {got['poses']} poses, {got['ellipsoids']} ellipsoids, {got['prisms']} "
-        f"prisms, {got['merges']} merges, {got['timing_frames']} frames of timing"
+        f"prisms, {got['merges']} merges, {got['timing_frames']} frames of timing, "
+        f"{got['images']} frames of images"
         + (f", ground truth ({got['ground_truth']} poses)" if got["ground_truth"] else "")
     )
     return 0

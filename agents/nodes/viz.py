@@ -337,8 +337,17 @@ class RunLogger:
             self.rec.log(f"timing/{stage}", self.rr.Scalars(float(ms)))
 
 
-def log_run_folder(recording: Any, run_dir: str | Path, gt: Any = None) -> dict[str, int]:
-    """Log a finished run folder: trajectory, map, merges, timing (and the ground truth).
+def log_run_folder(
+    recording: Any,
+    run_dir: str | Path,
+    gt: Any = None,
+    *,
+    image_every: int = 0,
+    labels: bool = False,
+    config: Any = None,
+) -> dict[str, int]:
+    """Log a finished run folder: trajectory, map, merges, timing (and the ground truth), and
+    the images of every ``image_every``-th frame re-read from the run's source.
 
     Parameters
     ----------
@@ -348,12 +357,19 @@ def log_run_folder(recording: Any, run_dir: str | Path, gt: Any = None) -> dict[
         ``timing.csv``, ``merges.jsonl``, ``groundtruth.txt`` used when present).
     gt : cans.slam.evaluation.Trajectory, optional
         Ground truth; aligned to the estimate (Umeyama, as ``cans eval``) before logging.
+    image_every : int
+        0: no images; n: colour and depth of frames 0, n, 2n, ... of the source named in
+        ``summary.json`` (opened again, as many frames as the run has poses).
+    labels : bool
+        With images, also the segment labels (the imaging pipeline run again on those frames).
+    config : CansConfig, optional
+        For the source and the pipeline (defaults if omitted).
 
     Returns
     -------
     dict
         What was logged: ``poses``, ``ellipsoids``, ``prisms``, ``timing_frames``,
-        ``merges``, ``ground_truth`` (poses).
+        ``merges``, ``ground_truth`` (poses), ``images`` (frames).
     """
     from cans.slam.evaluation import associate, read_tum_trajectory, umeyama_alignment
 
@@ -411,7 +427,41 @@ def log_run_folder(recording: Any, run_dir: str | Path, gt: Any = None) -> dict[
         for k in sorted(by_frame):
             log.log_timing(k, by_frame[k])
         out["timing_frames"] = len(by_frame)
+    out["images"] = _log_source_images(log, run, len(est), image_every, labels, config)
     return out
+
+
+def _log_source_images(
+    log: RunLogger, run: Path, frames: int, every: int, labels: bool, config: Any
+) -> int:
+    if every <= 0:
+        return 0
+    summary = run / "summary.json"
+    if not summary.is_file():
+        _log.warning("%s: no summary.json, so no source to read images from", run)
+        return 0
+    try:
+        src = json.loads(summary.read_text())["source"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DataError(f"{summary}: names no source to read the images from ({exc})") from None
+    from cans.imaging.sources import open_source
+
+    pipeline = None
+    if labels:
+        from cans.imaging.pipeline import ImagingPipeline
+
+        pipeline = ImagingPipeline(config)
+    n = 0
+    with open_source(src, config, frames=frames) as source:
+        for frame in source:
+            if frame.index % every:
+                continue
+            lab = pipeline.process(frame).labels if pipeline is not None else None
+            log.log_frame(
+                frame.index, frame.stamp_s, frame.rgb, frame.depth_m, lab, frame.intrinsics
+            )
+            n += 1
+    return n
 
 
 class VizAgent(Agent):

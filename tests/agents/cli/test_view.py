@@ -164,3 +164,34 @@ def test_without_the_extra_viz_says_how_to_install(tmp_path: Path, capsys, monke
     assert not (tmp_path / "r").exists()  # nothing ran
     code = main(["view", str(_run_folder(tmp_path)), "--viz", "save:x.rrd"])
     assert code == 2 and "pip install 'cans[viz]'" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(300)
+def test_lockstep_run_with_viz_saves_images_and_labels(tmp_path: Path, capsys) -> None:
+    run = tmp_path / "r"
+    rrd = tmp_path / "r.rrd"
+    assert (
+        main(
+            [
+                "run",
+                "--source",
+                "synthetic:1",
+                "--frames",
+                "12",
+                "--out",
+                str(run),
+                "--viz",
+                f"save:{rrd}",
+            ]
+        )
+        == 0
+    )
+    rows, _ = _rrd(rrd)
+    assert rows["/world/camera"] == 12
+    assert rows["/world/camera/image/rgb"] == 2 and rows["/world/camera/image/depth"] == 2  # 0, 10
+    out = tmp_path / "v.rrd"
+    assert main(["view", str(run), "--viz", f"save:{out}", "--images", "4", "--labels"]) == 0
+    assert "3 frames of images" in capsys.readouterr().out
+    rows, last = _rrd(out)
+    assert rows["/world/camera/image/labels"] == 3  # frames 0, 4, 8
+    assert rows["/world/camera/image"] == 3  # the pinhole of each
