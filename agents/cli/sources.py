@@ -322,6 +322,12 @@ def _inspect(args: argparse.Namespace) -> int:
         print()
     if args.bench:
         with open_source(args.src, cfg, frames=args.frames) as source:
+            try:
+                len(source)
+            except TypeError:
+                from cans.config import InputError
+
+                raise InputError(f"{args.src}: --bench on a live source needs --frames N") from None
             bench = bench_source(source, cfg)
         if args.json:
             print(json.dumps(bench))
