@@ -304,6 +304,46 @@ class ExtractionConfig(Section):
         description="At most this many patches per frame become prisms: the largest by pixel "
         "count (the planner's obstacles; bounds the work per frame)",
     )
+    prism_fit: Literal["planes", "box"] = Field(
+        "planes",
+        description="How a patch becomes prisms: 'planes' = thin boxes on its planar parts "
+        "(RANSAC, then principal axes of the inliers; surfaces stay as thin as they are), 'box' "
+        "= one box on the principal axes of all its points spanning every point (fat for "
+        "non-planar patches and stray points)",
+    )
+    prism_max_planes: int = Field(
+        3, ge=1, le=8, description="At most this many planar parts (prisms) per patch"
+    )
+    prism_ransac_iterations: int = Field(
+        32, ge=1, le=1000, description="RANSAC plane hypotheses per planar part"
+    )
+    prism_plane_sigmas: float = Field(
+        3.0,
+        gt=0,
+        le=20,
+        description="A point belongs to a plane within this many axial noise sigmas (at its depth)",
+    )
+    prism_plane_floor_m: float = Field(
+        0.003,
+        ge=0,
+        le=0.5,
+        description="Added to the inlier tolerance of a plane, metres (surface roughness)",
+    )
+    prism_noise_m: tuple[float, float, float] = Field(
+        (0.0012, 0.0019, 0.4),
+        description="Axial depth noise a + b (max(z, z0) - z0)^2 metres assumed for plane "
+        "inliers and taken out of a prism's thickness: a, b (1/m), z0 (Nguyen et al. 2012)",
+    )
+    prism_quantile: float = Field(
+        0.01,
+        ge=0,
+        lt=0.25,
+        description="In-plane extents span the q .. 1-q quantiles of the inliers (robust to "
+        "stray points), scaled by 1 / (1 - 2q) (the span of uniform samples)",
+    )
+    prism_min_half_m: float = Field(
+        0.005, ge=0, le=0.5, description="Smallest half thickness of a prism, metres"
+    )
     invalid_radius_px: int = Field(
         1,
         ge=0,

@@ -21,6 +21,7 @@ __all__ = [
     "count_nearby_invalid",
     "ellipsoid_fit",
     "fit_ellipsoids",
+    "fit_plane_boxes",
     "label_stats",
     "projected_extents",
     "segment_deviations",
@@ -599,3 +600,247 @@ def fit_ellipsoids(packed, starts, max_fit_points, fraction, alpha, R2):
             for q in range(3):
                 frames[j, q, 2] = -frames[j, q, 2]
     return cen, axes, frames
+
+
+@njit(inline="always", **_JIT)
+def _noise_sigma(z, sig_a, sig_b, sig_z0):
+    """Axial depth noise (1 σ, metres) at depth ``z``: ``a + b (max(z, z0) - z0)^2``."""
+    dz = max(z, sig_z0) - sig_z0
+    return sig_a + sig_b * dz * dz
+
+
+@njit(**_JIT)
+def _percentile_span(buf, n, frac):
+    """``(lo, hi)``: the ``frac`` and ``1 - frac`` order statistics of ``buf[:n]`` (reordered)."""
+    k_lo = int(frac * (n - 1))
+    k_hi = n - 1 - k_lo
+    lo = _select(buf, n, k_lo)
+    hi = _select(buf, n, k_hi)
+    return lo, hi
+
+
+@njit(**_JIT)
+def _plane_pca(packed, a0, idx, na, tol, stride, n0, n1, n2, d):
+    """Mean (3,), principal axes (3, 3; columns by ascending eigenvalue) and count of the
+    points ``idx[::stride]`` within ``tol`` of the plane ``n . x = d``."""
+    m = np.zeros(3)
+    cov = np.zeros((3, 3))
+    ni = 0
+    for t in range(0, na, stride):
+        i = idx[t]
+        x0 = packed[a0 + i, 0]
+        x1 = packed[a0 + i, 1]
+        x2 = packed[a0 + i, 2]
+        if abs(n0 * x0 + n1 * x1 + n2 * x2 - d) < tol[i]:
+            ni += 1
+            m[0] += x0
+            m[1] += x1
+            m[2] += x2
+            cov[0, 0] += x0 * x0
+            cov[0, 1] += x0 * x1
+            cov[0, 2] += x0 * x2
+            cov[1, 1] += x1 * x1
+            cov[1, 2] += x1 * x2
+            cov[2, 2] += x2 * x2
+    if ni < 3:
+        return m, np.eye(3), ni
+    m /= ni
+    for u in range(3):
+        for v in range(u, 3):
+            cov[u, v] = cov[u, v] / ni - m[u] * m[v]
+            cov[v, u] = cov[u, v]
+    _, vecs = np.linalg.eigh(cov)
+    return m, vecs, ni
+
+
+@njit(**_JIT)
+def fit_plane_boxes(
+    packed, starts, max_planes, min_points, iterations, tol_sigmas, tol_floor, sig_a, sig_b,
+    sig_z0, frac, min_half,
+):  # fmt: skip
+    """Thin boxes on the planar parts of each segment (see ``extraction._fit_plane_boxes``).
+
+    For segment ``s`` (points ``packed[starts[s]:starts[s + 1]]``, camera frame) up to
+    ``max_planes`` planes are taken in turn from the points no earlier plane took:
+
+    1. RANSAC on a regular subsample of at most 256 of those points: ``iterations`` planes
+       through three of them (a fixed linear congruential sequence: deterministic), scored by
+       the samples within ``tol_sigmas`` x the axial noise at their depth (plus ``tol_floor``);
+    2. the best plane refined twice on a regular subsample of at most 4096 points: principal
+       axes of its inliers;
+    3. one pass over the remaining points takes the plane's inliers; the box: in-plane axes
+       the two largest principal axes, half extents half the ``frac`` .. ``1 - frac``
+       quantile span (of a regular subsample of at most about 4096 inliers) (divided by ``1 - 2 frac``: the span of uniform samples), centred between
+       them; half thickness ``sqrt(3 max(var_r - var_n, 0))`` (at least ``min_half``),
+       ``var_r`` the mean squared residual of the inliers and ``var_n`` the mean squared axial
+       noise projected on the normal (``sigma(z) |cos|``): the spread the sensor adds is taken
+       out, so a flat surface stays thin.
+
+    Returns ``centres (k*P, 3)``, ``half (k*P, 3)`` (unsorted: in-plane, in-plane, normal),
+    ``frames (k*P, 3, 3)`` (columns: the axes), ``owner (k*P,)`` (segment, -1 = unused) and
+    ``count (k*P,)`` (inlier points), ``P = max_planes``.
+    """
+    k = starts.shape[0] - 1
+    P = max_planes
+    centres = np.zeros((k * P, 3))
+    half = np.zeros((k * P, 3))
+    frames = np.zeros((k * P, 3, 3))
+    owner = np.full(k * P, -1, np.int64)
+    count = np.zeros(k * P, np.int64)
+    nmax = 0
+    for s in range(k):
+        nmax = max(nmax, starts[s + 1] - starts[s])
+    idx = np.zeros(nmax, np.int64)
+    tol = np.zeros(nmax)
+    b0 = np.zeros(nmax)
+    b1 = np.zeros(nmax)
+    samp = np.zeros(256, np.int64)
+    for s in range(k):
+        a0 = starts[s]
+        n = starts[s + 1] - a0
+        for i in range(n):
+            idx[i] = i
+            tol[i] = tol_sigmas * _noise_sigma(packed[a0 + i, 2], sig_a, sig_b, sig_z0) + tol_floor
+        na = n
+        seed = np.uint64(2654435761) * np.uint64(n + 1) + np.uint64(s)
+        for p in range(P):
+            if na < min_points:
+                break
+            stride = max(1, (na + 255) // 256)
+            ns = 0
+            for t in range(0, na, stride):
+                if ns < 256:
+                    samp[ns] = idx[t]
+                    ns += 1
+            best = -1
+            bn0 = 0.0
+            bn1 = 0.0
+            bn2 = 1.0
+            bd = 0.0
+            for _ in range(iterations):
+                i0 = 0
+                i1 = 0
+                i2 = 0
+                for t in range(3):
+                    seed = seed * np.uint64(6364136223846793005) + np.uint64(1442695040888963407)
+                    j = samp[int((seed >> np.uint64(33)) % np.uint64(ns))]
+                    if t == 0:
+                        i0 = j
+                    elif t == 1:
+                        i1 = j
+                    else:
+                        i2 = j
+                u0 = packed[a0 + i1, 0] - packed[a0 + i0, 0]
+                u1 = packed[a0 + i1, 1] - packed[a0 + i0, 1]
+                u2 = packed[a0 + i1, 2] - packed[a0 + i0, 2]
+                v0 = packed[a0 + i2, 0] - packed[a0 + i0, 0]
+                v1 = packed[a0 + i2, 1] - packed[a0 + i0, 1]
+                v2 = packed[a0 + i2, 2] - packed[a0 + i0, 2]
+                c0 = u1 * v2 - u2 * v1
+                c1 = u2 * v0 - u0 * v2
+                c2 = u0 * v1 - u1 * v0
+                nn = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+                if nn < 1e-12:
+                    continue
+                c0 /= nn
+                c1 /= nn
+                c2 /= nn
+                d = c0 * packed[a0 + i0, 0] + c1 * packed[a0 + i0, 1] + c2 * packed[a0 + i0, 2]
+                score = 0
+                for t in range(ns):
+                    q = samp[t]
+                    r = c0 * packed[a0 + q, 0] + c1 * packed[a0 + q, 1] + c2 * packed[a0 + q, 2]
+                    if abs(r - d) < tol[q]:
+                        score += 1
+                if score > best:
+                    best = score
+                    bn0 = c0
+                    bn1 = c1
+                    bn2 = c2
+                    bd = d
+            if best < 3:
+                break
+            sub = max(1, (na + 4095) // 4096)
+            m = np.zeros(3)
+            vecs = np.eye(3)
+            ok = True
+            for _ in range(2):
+                m, vecs, ni = _plane_pca(packed, a0, idx, na, tol, sub, bn0, bn1, bn2, bd)
+                if ni < 3:
+                    ok = False
+                    break
+                bn0 = vecs[0, 0]
+                bn1 = vecs[1, 0]
+                bn2 = vecs[2, 0]
+                bd = bn0 * m[0] + bn1 * m[1] + bn2 * m[2]
+            if not ok:
+                break
+            e00 = vecs[0, 2]
+            e01 = vecs[1, 2]
+            e02 = vecs[2, 2]
+            e10 = vecs[0, 1]
+            e11 = vecs[1, 1]
+            e12 = vecs[2, 1]
+            # one pass takes the plane's inliers (keeping the rest for the next plane); the
+            # quantiles and the noise are read on a regular subsample of them (at most about
+            # 4096 points, every ``sub``-th inlier), which costs a fraction of a full pass
+            ni = 0
+            nb = 0
+            keep = 0
+            var_r = 0.0
+            var_n = 0.0
+            sum_r = 0.0
+            for t in range(na):
+                i = idx[t]
+                x0 = packed[a0 + i, 0]
+                x1 = packed[a0 + i, 1]
+                x2 = packed[a0 + i, 2]
+                r = bn0 * x0 + bn1 * x1 + bn2 * x2 - bd
+                if abs(r) < tol[i]:
+                    if ni % sub == 0:
+                        d0 = x0 - m[0]
+                        d1 = x1 - m[1]
+                        d2 = x2 - m[2]
+                        b0[nb] = d0 * e00 + d1 * e01 + d2 * e02
+                        b1[nb] = d0 * e10 + d1 * e11 + d2 * e12
+                        nb += 1
+                        rr = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+                        cs = abs(r + bd) / max(rr, 1e-12)
+                        sn = _noise_sigma(x2, sig_a, sig_b, sig_z0) * cs
+                        var_n += sn * sn
+                    ni += 1
+                    sum_r += r
+                    var_r += r * r
+                else:
+                    idx[keep] = i
+                    keep += 1
+            na = keep
+            if ni < min_points:
+                continue  # these points are used up; try the rest
+            mr = sum_r / ni
+            var_r = var_r / ni - mr * mr
+            var_n /= nb
+            row = s * P + p
+            lo0, hi0 = _percentile_span(b0, nb, frac)
+            lo1, hi1 = _percentile_span(b1, nb, frac)
+            scale = 0.5 / (1.0 - 2.0 * frac)
+            half[row, 0] = scale * (hi0 - lo0)
+            half[row, 1] = scale * (hi1 - lo1)
+            half[row, 2] = max(math.sqrt(3.0 * max(var_r - var_n, 0.0)), min_half)
+            c0 = 0.5 * (hi0 + lo0)
+            c1 = 0.5 * (hi1 + lo1)
+            centres[row, 0] = m[0] + c0 * e00 + c1 * e10 + mr * bn0
+            centres[row, 1] = m[1] + c0 * e01 + c1 * e11 + mr * bn1
+            centres[row, 2] = m[2] + c0 * e02 + c1 * e12 + mr * bn2
+            frames[row, 0, 0] = e00
+            frames[row, 1, 0] = e01
+            frames[row, 2, 0] = e02
+            frames[row, 0, 1] = e10
+            frames[row, 1, 1] = e11
+            frames[row, 2, 1] = e12
+            frames[row, 0, 2] = bn0
+            frames[row, 1, 2] = bn1
+            frames[row, 2, 2] = bn2
+            owner[row] = s
+            count[row] = ni
+    return centres, half, frames, owner, count

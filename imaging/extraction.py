@@ -39,6 +39,7 @@ from cans.config.validation import check_array
 from cans.imaging._extraction_kernels import (
     ellipsoid_fit,
     fit_ellipsoids,
+    fit_plane_boxes,
     label_stats,
     projected_extents,
     segment_deviations,
@@ -290,6 +291,48 @@ def _fit_prisms_batched(
     return centre, half, frames
 
 
+def _fit_plane_boxes(
+    packed: np.ndarray, starts: np.ndarray, ecfg: ExtractionConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """Thin boxes on the planar parts of many segments (``prism_fit = "planes"``).
+
+    A patch is often not one flat surface: a wall and the floor meeting in a corner, a surface
+    with a few stray points off it. The box spanning all its points then holds free space
+    (the corner's inside) and is as thick as its farthest stray point. Here each patch gives up
+    to ``prism_max_planes`` boxes, one per planar part found by RANSAC and refined on its
+    inliers (:func:`cans.imaging._extraction_kernels.fit_plane_boxes`): in-plane extents are
+    robust quantile spans, the thickness is what the inliers spread beyond the sensor's
+    noise (at least ``prism_min_half_m``), so a flat surface stays a few millimetres thick.
+    Points on no plane are left out.
+
+    Returns centres (k, 3), half extents (k, 3) descending, right-handed frames (k, 3, 3) and
+    ``(owner, count)``: the segment (index into ``starts``) and inlier count of each box.
+    """
+    a, b, z0 = ecfg.prism_noise_m
+    c, h, f, owner, count = fit_plane_boxes(
+        packed,
+        np.ascontiguousarray(starts),
+        int(ecfg.prism_max_planes),
+        int(ecfg.min_points),
+        int(ecfg.prism_ransac_iterations),
+        float(ecfg.prism_plane_sigmas),
+        float(ecfg.prism_plane_floor_m),
+        float(a),
+        float(b),
+        float(z0),
+        float(ecfg.prism_quantile),
+        float(ecfg.prism_min_half_m),
+    )
+    used = np.flatnonzero((owner >= 0) & (count >= ecfg.min_patch_points))
+    c, h, f = c[used], h[used], f[used]
+    order = np.argsort(-h, axis=1, kind="stable")
+    h = np.take_along_axis(h, order, axis=1)
+    f = np.take_along_axis(f, order[:, None, :], axis=2)
+    flip = np.linalg.det(f) < 0
+    f[flip, :, 2] *= -1
+    return c, h, f, (owner[used], count[used])
+
+
 def _passes_post_predicates(axes: np.ndarray, config: PredicateConfig) -> np.ndarray:
     """:func:`passes_post_predicates` on many (k, 3) descending axis triples at once."""
     a, b, c = axes[:, 0], axes[:, 1], axes[:, 2]
@@ -476,11 +519,11 @@ def extract_features(
         raise InputError(f"points_m: expected finite points at valid pixels, segment {bad} has not")
     cov, cstd, packed = segment_deviations(lab, val, p_flat, c_flat, slot, mean, cmean, starts)
     ne = len(ell)
-    centres = np.empty((len(rows), 3))
-    axes = np.empty((len(rows), 3))
-    frames = np.empty((len(rows), 3, 3))
+    centres = np.empty((ne, 3))
+    axes = np.empty((ne, 3))
+    frames = np.empty((ne, 3, 3))
     if ne:
-        centres[:ne], axes[:ne], frames[:ne] = fit_ellipsoids(
+        centres, axes, frames = fit_ellipsoids(
             packed,
             starts[: ne + 1],
             int(ecfg.max_fit_points),
@@ -488,25 +531,39 @@ def extract_features(
             float(ecfg.alpha),
             _R_SECOND,
         )
+    keep_e = np.flatnonzero(_passes_post_predicates(axes, pcfg))
+    # every feature's row in ``rows`` (its segment) and the points it was fitted to
+    src = [keep_e]
+    npts = [count[keep_e]]
+    parts_c, parts_a, parts_f = [centres[keep_e]], [axes[keep_e]], [frames[keep_e]]
     if len(patch):
-        centres[ne:], axes[ne:], frames[ne:] = _fit_prisms_batched(
-            packed, starts[ne:], mean[ne:], cov[ne:]
-        )
-    keep = np.ones(len(rows), bool)
-    keep[:ne] = _passes_post_predicates(axes[:ne], pcfg)
-    sel = np.flatnonzero(keep)
+        if ecfg.prism_fit == "planes":
+            pc, pa, pf, owner = _fit_plane_boxes(packed, starts[ne:], ecfg)
+            src.append(ne + owner[0])
+            npts.append(owner[1])
+        else:
+            pc, pa, pf = _fit_prisms_batched(packed, starts[ne:], mean[ne:], cov[ne:])
+            src.append(ne + np.arange(len(patch)))
+            npts.append(count[ne:])
+        parts_c.append(pc)
+        parts_a.append(pa)
+        parts_f.append(pf)
+    sel = np.concatenate(src).astype(np.int64)
     if len(sel) == 0:
         return []
-    centres, axes = centres[sel], axes[sel]
-    quats = Rotation.from_matrix(frames[sel]).as_quat()
+    centres = np.concatenate(parts_c)
+    axes = np.concatenate(parts_a)
+    quats = Rotation.from_matrix(np.concatenate(parts_f)).as_quat()
     quats[quats[:, 3] < 0] *= -1
     quats /= np.linalg.norm(quats, axis=1, keepdims=True)
     sel_labels = rows[sel]
-    sigmas = _metric_sigmas(centres, axes, count[sel], cstd[sel], ecfg.centroid_view_sigma)
+    sigmas = _metric_sigmas(
+        centres, axes, np.concatenate(npts), cstd[sel], ecfg.centroid_view_sigma
+    )
     if not (np.isfinite(centres).all() and np.isfinite(axes).all() and np.isfinite(quats).all()):
         raise InputError("points_m: the fitted features are not finite (non-finite points?)")
     sigma_keys = (*_FIXED_SIGMA_KEYS, *names)
-    kinds = ["ellipsoid"] * int(keep[:ne].sum()) + ["prism"] * len(patch)
+    kinds = ["ellipsoid"] * len(keep_e) + ["prism"] * (len(sel) - len(keep_e))
     return [
         _feature_unchecked(
             kind,

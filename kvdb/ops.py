@@ -28,6 +28,14 @@ Collapse
     latest. New entries (id -1) stay separate unless they match each other: in buffer order,
     a new entry joins the first earlier new group of the same kind whose merged estimate lies
     inside the entry's search range on every bounded metric; otherwise it starts a group.
+
+Shapes
+    When the metrics hold ``a b c`` and ``qx qy qz qw``, those seven are not fused one by
+    one (quaternion elements of one rotation differ in sign and by the box's symmetries, and
+    axis ``a`` of one view may be axis ``b`` of the next): in the collapse and in the update
+    they come from :func:`cans.kvdb.geometry.fuse_shapes`, every estimate first turned into
+    its group's reference frame, rotations averaged on the manifold (chordal L2 mean, unit
+    quaternions), extents by inverse variance along the same axis, then sorted again.
 """
 
 from __future__ import annotations
@@ -40,6 +48,7 @@ import numpy as np
 from cans.config.errors import InputError
 from cans.config.kvdb import KvdbConfig
 from cans.config.validation import check_array
+from cans.kvdb.geometry import fuse_shapes
 from cans.kvdb.store import KINDS, Store
 
 __all__ = [
@@ -283,6 +292,44 @@ class Buffer:
         return tuple(np.concatenate([c[j] for c in self._chunks]) for j in range(5))
 
 
+_AXES = ("a", "b", "c")
+_QUAT = ("qx", "qy", "qz", "qw")
+
+
+def _shape_columns(metrics: Sequence[str]) -> tuple[list[int], list[int]] | None:
+    """Columns of ``a b c`` and ``qx qy qz qw`` when the metrics have all seven, else None."""
+    names = list(metrics)
+    if not all(n in names for n in (*_AXES, *_QUAT)):
+        return None
+    return [names.index(n) for n in _AXES], [names.index(n) for n in _QUAT]
+
+
+def _fuse_shape_columns(
+    metrics: Sequence[str],
+    values: np.ndarray,
+    sigmas: np.ndarray,
+    starts: np.ndarray,
+    out_values: np.ndarray,
+    out_sigmas: np.ndarray,
+) -> None:
+    """Overwrite the shape columns of the fused groups (``out_*``, one row per group) by
+    :func:`cans.kvdb.geometry.fuse_shapes` of the entries (``values``, sorted by group, group
+    ``g`` from ``starts[g]``): rotations averaged on the manifold, extents in a common frame.
+
+    The per-metric inverse-variance mean of the module notes is kept for every other metric
+    (and for the uncertainty of the quaternion elements); the orientation weight of an entry
+    is the inverse mean variance of its quaternion elements."""
+    cols = _shape_columns(metrics)
+    if cols is None or len(starts) == 0:
+        return
+    ac, qc = cols
+    wq = 1.0 / np.maximum((sigmas[:, qc] ** 2).mean(axis=1), _EPS_VAR)
+    h, sh, q = fuse_shapes(starts, values[:, ac], sigmas[:, ac], values[:, qc], wq)
+    out_values[:, ac] = h
+    out_sigmas[:, ac] = sh
+    out_values[:, qc] = q
+
+
 def _fuse(values: np.ndarray, sigmas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     inv = 1.0 / np.maximum(sigmas**2, _EPS_VAR)
     tot = inv.sum(axis=0)
@@ -307,6 +354,9 @@ def collapse_buffer(buffer: Buffer, config: KvdbConfig | None = None, weights=No
         k_n = np.diff(np.r_[starts, kid.size])
         k_t = np.maximum.reduceat(stamps[order], starts)
         k_kind = kinds[order][np.r_[starts[1:], kid.size] - 1]  # the latest entry's kind
+        _fuse_shape_columns(
+            buffer.metrics, values[order], sigmas[order], starts, k_values, k_sigmas
+        )
     else:
         k_values = k_sigmas = np.empty((0, m))
         k_n = np.empty(0, np.int64)
@@ -339,6 +389,13 @@ def collapse_buffer(buffer: Buffer, config: KvdbConfig | None = None, weights=No
             g_sig[ng] = sigmas[i]
             g_kind[ng] = kinds[i]
     ng = len(g_members)
+    if ng:
+        # the grouping above compares per-metric means; the groups' shapes are fused properly
+        members = np.concatenate([np.asarray(g, dtype=np.int64) for g in g_members])
+        g_starts = np.cumsum([0] + [len(g) for g in g_members[:-1]])
+        _fuse_shape_columns(
+            buffer.metrics, values[members], sigmas[members], g_starts, g_val[:ng], g_sig[:ng]
+        )
     return Collapsed(
         ids=np.concatenate([kid[starts] if kid.size else np.empty(0, np.int64),
                             np.full(ng, -1, np.int64)]).astype(np.int64),
@@ -372,8 +429,14 @@ def update_database(store: Store, collapsed: Collapsed, *, fuse: bool = True) ->
     if fuse:
         inv_o = 1.0 / np.maximum(old.sigmas**2, _EPS_VAR)
         inv_n = 1.0 / np.maximum(s**2, _EPS_VAR)
-        v = (old.values * inv_o + v * inv_n) / (inv_o + inv_n)
-        s = 1.0 / np.sqrt(inv_o + inv_n)
+        fused_v = (old.values * inv_o + v * inv_n) / (inv_o + inv_n)
+        fused_s = 1.0 / np.sqrt(inv_o + inv_n)
+        # shapes: the stored estimate and the buffer's as a group of two (stored first)
+        pair_v = np.stack([old.values, v], axis=1).reshape(-1, v.shape[1])
+        pair_s = np.stack([old.sigmas, s], axis=1).reshape(-1, s.shape[1])
+        starts = np.arange(0, len(pair_v), 2)
+        _fuse_shape_columns(store.metrics, pair_v, pair_s, starts, fused_v, fused_s)
+        v, s = fused_v, fused_s
     store.update(
         ids,
         v,

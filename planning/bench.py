@@ -1,9 +1,17 @@
-"""ASTRO against a sampling planner (OMPL RRT*) on seeded random ellipsoid fields.
+"""ASTRO against a sampling planner (OMPL RRT*) on seeded random ellipsoid fields, and ASTRO on
+maps CANS built.
 
 Fields: N ellipsoids (axes 0.08-0.45 m, random orientations, centres uniform) in a 4 m x 4 m x
 2 m room; start and goal 3.6 m apart on opposite walls; only fields where a 5 cm occupancy grid
 (obstacles inflated by the safety margin) has a path are kept, and that grid's 26-connected
 shortest path is the length reference. Both planners get the same fields in the same run.
+
+CANS-built maps (:func:`map_case`): the ``map.json`` and ``trajectory.tum`` of lockstep runs on
+synthetic scenes (built here with ``--map-seeds``, reused from ``--map-dir`` when present, or
+given as run folders with ``--maps``). The camera was at every pose of its trajectory, so that
+space is free: every trajectory position must lie outside every mapped obstacle, and ASTRO,
+through the query loop, must plan between seeded pairs of those poses with a collision-free
+path (exact clearance > 0 against every map obstacle on 1000 samples, the loop converged).
 """
 
 from __future__ import annotations
@@ -26,7 +34,11 @@ USES_CONFIG = True
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``cans bench planning``."""
     parser.add_argument(
-        "--sizes", type=int, nargs="+", default=list(DEFAULT_SIZES), help="ellipsoids per field"
+        "--sizes",
+        type=int,
+        nargs="*",
+        default=list(DEFAULT_SIZES),
+        help="ellipsoids per field (none: skip the random fields)",
     )
     parser.add_argument("--fields", type=int, default=50, help="fields per size (default 50)")
     parser.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
@@ -40,6 +52,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--plot", metavar="FILE.png", default="bench_planning.png", help="figure to save"
     )
     parser.add_argument("--no-plot", action="store_true", help="do not draw the figure")
+    parser.add_argument(
+        "--map-seeds",
+        type=int,
+        nargs="*",
+        default=[0, 1, 2],
+        help="synthetic seeds of the CANS-built maps (default 0 1 2; none: skip)",
+    )
+    parser.add_argument(
+        "--maps",
+        nargs="*",
+        default=[],
+        metavar="RUN_DIR",
+        help="run folders (map.json and trajectory.tum) to plan on, besides --map-seeds",
+    )
+    parser.add_argument(
+        "--map-dir",
+        default="bench_planning_maps",
+        help="where the --map-seeds runs are kept and reused (default bench_planning_maps)",
+    )
+    parser.add_argument(
+        "--map-frames", type=int, default=300, help="frames of each map run (default 300)"
+    )
+    parser.add_argument(
+        "--map-pairs", type=int, default=30, help="pose pairs planned per map (default 30)"
+    )
     parser.add_argument(
         "--no-query-loop",
         action="store_true",
@@ -325,6 +362,108 @@ def run(
     return out
 
 
+def build_maps(seeds, map_dir, frames: int, config: Any = None) -> list:
+    """Run CANS in lockstep on ``synthetic:SEED`` for each seed into ``map_dir/seed_SEED``
+    (kept: a folder that already has ``map.json`` and ``trajectory.tum`` is reused); returns
+    the run folders."""
+    from pathlib import Path
+
+    out = []
+    for seed in seeds:
+        run = Path(map_dir) / f"seed_{int(seed)}"
+        if not ((run / "map.json").is_file() and (run / "trajectory.tum").is_file()):
+            from cans.agents.lockstep import run_lockstep
+            from cans.config import CansConfig
+            from cans.imaging.synthetic import SyntheticSource
+
+            cfg = config if config is not None and hasattr(config, "imaging") else CansConfig()
+            src = SyntheticSource(int(seed), cfg, frames=int(frames))
+            run_lockstep(src, run, cfg, force=True, progress=False)
+        out.append(run)
+    return out
+
+
+def map_case(run_dir, pairs: int, seed: int, config: Any = None, min_separation_m: float = 0.5):
+    """Plan between seeded pairs of a run's own camera positions on the run's map.
+
+    Parameters
+    ----------
+    run_dir : path
+        A run folder with ``map.json`` and ``trajectory.tum``.
+    pairs : int
+        Pose pairs to plan (start and goal at least ``min_separation_m`` apart).
+    seed : int
+        Seed of the pair choice.
+
+    Returns
+    -------
+    dict
+        ``obstacles``, ``poses``, ``poses_inside`` (trajectory positions with clearance <= 0
+        against the map: space the camera was in, mapped as occupied), ``pose_clearance_m``
+        (the least), and per pair ``rows`` plus a summary: ``success_rate`` (collision-free,
+        clearance > 0 against every map obstacle, converged), ``solve_ms`` and
+        ``clearance_m`` statistics.
+    """
+    from pathlib import Path
+
+    import numpy as np
+
+    from cans.planning.astro import _path_clearance, planning_config
+    from cans.planning.mapfile import load_map
+    from cans.planning.obstacles import clearance, pack_obstacles
+    from cans.planning.query import brute_force_source, plan_with_queries
+    from cans.slam.evaluation import read_tum_trajectory
+
+    cfg = planning_config(config)
+    run = Path(run_dir)
+    obstacles = load_map(run / "map.json")
+    pos = read_tum_trajectory(run / "trajectory.tum").positions_m
+    packed = pack_obstacles(obstacles, cfg.safety_margin_m)
+    cl_pose = clearance(pos, packed) if obstacles else np.full(len(pos), np.inf)
+    rng = np.random.default_rng([seed, 16])
+    rows = []
+    tries = 0
+    while len(rows) < pairs and tries < 100 * pairs:
+        tries += 1
+        i, j = rng.integers(0, len(pos), 2)
+        start, goal = pos[i], pos[j]
+        if np.linalg.norm(goal - start) < min_separation_m:
+            continue
+        res = plan_with_queries(start, goal, brute_force_source(obstacles), cfg)
+        p, _ = _sampled(res.trajectory, 1000)
+        cl = _path_clearance(p, packed) if obstacles else math.inf
+        ok = bool(res.trajectory.success and cl > 0 and res.converged)
+        rows.append(
+            {
+                "start_index": int(i),
+                "goal_index": int(j),
+                "distance_m": float(np.linalg.norm(goal - start)),
+                "success": ok,
+                "reason": res.trajectory.reason,
+                "ms": res.solve_ms,
+                "clearance_m": float(cl),
+                "rounds": res.rounds,
+                "fetched": len(res.obstacles),
+                "length_vs_straight": _path_length(p) / float(np.linalg.norm(goal - start)),
+            }
+        )
+    m = len(rows)
+    return {
+        "run": str(run),
+        "obstacles": len(obstacles),
+        "prisms": sum(o.kind == "prism" for o in obstacles),
+        "poses": int(len(pos)),
+        "poses_inside": int((cl_pose <= 0).sum()),
+        "pose_clearance_m": float(cl_pose.min()) if len(pos) else None,
+        "pairs": m,
+        "success_rate": sum(r["success"] for r in rows) / m if m else None,
+        "solve_ms": _stats(r["ms"] for r in rows),
+        "clearance_m": _stats(r["clearance_m"] for r in rows),
+        "length_vs_straight": _stats(r["length_vs_straight"] for r in rows if r["success"]),
+        "rows": rows,
+    }
+
+
 def plot(results: dict, path: str) -> None:
     """Save success rate, solve time and length ratio per field size for both planners."""
     import matplotlib
@@ -392,6 +531,13 @@ def main(args: argparse.Namespace) -> int:
         progress=False,
         query_loop=not args.no_query_loop,
     )
+    runs = [*args.maps]
+    if args.map_seeds:
+        runs += build_maps(args.map_seeds, args.map_dir, args.map_frames, config)
+    if runs:
+        results["cans_maps"] = {
+            str(r): map_case(r, args.map_pairs, args.seed, config) for r in runs
+        }
     if not args.no_plot:
         plot(results, args.plot)
         results["plot"] = args.plot
@@ -403,6 +549,11 @@ def main(args: argparse.Namespace) -> int:
                 for k, v in results["sizes"].items()
             },
         }
+        if "cans_maps" in results:
+            slim["cans_maps"] = {
+                k: {kk: vv for kk, vv in v.items() if kk != "rows"}
+                for k, v in results["cans_maps"].items()
+            }
         print(json.dumps(slim, indent=1))
         return 0
     print(f"planning bench: {args.fields} fields per size, seed {args.seed}, room 4 x 4 x 2 m")
@@ -435,6 +586,16 @@ def main(args: argparse.Namespace) -> int:
         if "astro" in s and "rrt_star_first" in s and s["rrt_star_first"]["solve_ms"]["median"]:
             ratio = s["astro"]["solve_ms"]["median"] / s["rrt_star_first"]["solve_ms"]["median"]
             print(f"{'':>4} median solve time ASTRO / RRT* first solution: {ratio:.3f}")
+    for run_dir, r in results.get("cans_maps", {}).items():
+        print(
+            f"CANS map {run_dir}: {r['obstacles']} obstacles ({r['prisms']} prisms), "
+            f"{r['poses_inside']} of {r['poses']} camera poses inside an obstacle "
+            f"(least clearance {_fmt(r['pose_clearance_m'], '.3f')} m); {r['pairs']} pose "
+            f"pairs: success {_fmt(r['success_rate'], '.2f')}, median "
+            f"{_fmt(r['solve_ms']['median'], '.1f')} ms, p90 {_fmt(r['solve_ms']['p90'], '.1f')} "
+            f"ms, max {_fmt(r['solve_ms']['max'], '.1f')} ms, min clearance "
+            f"{_fmt(r['clearance_m']['min'], '.3f')} m"
+        )
     if not args.no_plot:
         print(f"plot: {args.plot}")
     return 0

@@ -8,8 +8,13 @@ finds, for every confirmed ellipsoid, the others whose centroid lies within ``re
 largest semi-axis (a box search on x y z through the store's index) and whose mean
 chromaticity (CIE u and v, which shading leaves nearly unchanged) is within ``colour_tol``
 levels, and merges each such pair into the feature
-seen more often: centroid and channel means averaged by observation counts, axes the larger of
-the two per axis, counts summed, the other feature removed.
+seen more often: centroid and channel means averaged by observation counts, counts summed, the
+other feature removed. The shape is merged in a common frame: the other feature's frame is
+turned into the equivalent frame (axes permuted and flipped, :func:`cans.kvdb.geometry.
+align_shapes`) closest to the kept one's, each axis becomes the larger of the two along the
+same direction, and the orientation is the observation-weighted rotation average (chordal
+L2 mean), so the merged quaternion is unit and the extents of different views are not mixed
+by rank.
 """
 
 from __future__ import annotations
@@ -17,6 +22,13 @@ from __future__ import annotations
 import numpy as np
 
 from cans.config.errors import InputError
+from cans.kvdb.geometry import (
+    align_shapes,
+    canonical_shapes,
+    matrices_from_quats,
+    project_to_rotations,
+    quats_from_matrices,
+)
 
 __all__ = ["merge_duplicates"]
 
@@ -120,10 +132,16 @@ def merge_duplicates(
             w = nobs[k] / (nobs[k] + nobs[j])
             merged = vals[k].copy()
             merged[rest] = w * vals[k, rest] + (1 - w) * vals[j, rest]
-            merged[abc] = np.maximum(vals[k, abc], vals[j, abc])
             if len(q) == 4:
-                merged[q] = vals[k, q] if nobs[k] >= nobs[j] else vals[j, q]
-                merged[q] /= np.linalg.norm(merged[q])
+                Rk, Rj = matrices_from_quats(np.stack([vals[k, q], vals[j, q]]))
+                Rj, hj, _ = align_shapes(Rk[None], Rj[None], vals[j, abc][None])
+                h = np.maximum(vals[k, abc], hj[0])[None]
+                Rm = project_to_rotations((w * Rk + (1 - w) * Rj[0])[None])
+                h, Rm, _ = canonical_shapes(h, Rm)
+                merged[abc] = h[0]
+                merged[q] = quats_from_matrices(Rm)[0]
+            else:
+                merged[abc] = np.maximum(vals[k, abc], vals[j, abc])
             vals[k] = merged
             nobs[k] += nobs[j]
             last[k] = max(last[k], last[j])

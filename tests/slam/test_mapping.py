@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from cans.config import InputError, KvdbConfig
 from cans.kvdb.store import Store
@@ -73,9 +76,33 @@ def _reference_merges(ids, vals, nobs, last, sigs, reach, colour_tol):
             w = nobs[k] / (nobs[k] + nobs[j])
             merged = vals[k].copy()
             merged[rest] = w * vals[k, rest] + (1 - w) * vals[j, rest]
-            merged[abc] = np.maximum(vals[k, abc], vals[j, abc])
-            merged[q] = vals[k, q] if nobs[k] >= nobs[j] else vals[j, q]
-            merged[q] /= np.linalg.norm(merged[q])
+            # shapes in a common frame: j's equivalent frame (24 axis permutations and
+            # flips) nearest in angle to k's, extents the larger along each axis, the
+            # rotation the weighted chordal mean (SVD of the weighted sum)
+            Rk = Rotation.from_quat(vals[k, q]).as_matrix()
+            Rj = Rotation.from_quat(vals[j, q]).as_matrix()
+            best = None
+            for perm in itertools.permutations(range(3)):
+                for sg in itertools.product((1, -1), repeat=3):
+                    P = np.zeros((3, 3))
+                    P[list(perm), [0, 1, 2]] = sg
+                    if np.linalg.det(P) < 0:
+                        continue
+                    ang = (
+                        Rotation.from_matrix(Rk).inv() * Rotation.from_matrix(Rj @ P)
+                    ).magnitude()
+                    if best is None or ang < best[0] - 1e-12:
+                        best = (ang, Rj @ P, np.abs(P).T @ vals[j, abc])
+            h = np.maximum(vals[k, abc], best[2])
+            U, _, Vt = np.linalg.svd(w * Rk + (1 - w) * best[1])
+            Rm = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+            order = np.argsort(-h, kind="stable")
+            h, Rm = h[order], Rm[:, order]
+            if np.linalg.det(Rm) < 0:
+                Rm[:, 2] *= -1
+            qm = Rotation.from_matrix(Rm).as_quat()
+            merged[abc] = h
+            merged[q] = qm if qm[3] >= 0 else -qm
             vals[k] = merged
             nobs[k] += nobs[j]
             last[k] = max(last[k], last[j])
