@@ -628,9 +628,9 @@ def _plane_pca(packed, a0, idx, na, tol, stride, n0, n1, n2, d):
     ni = 0
     for t in range(0, na, stride):
         i = idx[t]
-        x0 = packed[a0 + i, 0]
-        x1 = packed[a0 + i, 1]
-        x2 = packed[a0 + i, 2]
+        x0 = np.float64(packed[a0 + i, 0])
+        x1 = np.float64(packed[a0 + i, 1])
+        x2 = np.float64(packed[a0 + i, 2])
         if abs(n0 * x0 + n1 * x1 + n2 * x2 - d) < tol[i]:
             ni += 1
             m[0] += x0
@@ -676,6 +676,10 @@ def fit_plane_boxes(
        noise projected on the normal (``sigma(z) |cos|``): the spread the sensor adds is taken
        out, so a flat surface stays thin.
 
+    Points are read as float64 (``np.float64``: numba's ``float()`` leaves a float32 as it is,
+    and a product of two float32 values is rounded to float32), so float32 and float64 copies of
+    the same points give the same boxes.
+
     Returns ``centres (k*P, 3)``, ``half (k*P, 3)`` (unsorted: in-plane, in-plane, normal),
     ``frames (k*P, 3, 3)`` (columns: the axes), ``owner (k*P,)`` (segment, -1 = unused) and
     ``count (k*P,)`` (inlier points), ``P = max_planes``.
@@ -700,7 +704,10 @@ def fit_plane_boxes(
         n = starts[s + 1] - a0
         for i in range(n):
             idx[i] = i
-            tol[i] = tol_sigmas * _noise_sigma(packed[a0 + i, 2], sig_a, sig_b, sig_z0) + tol_floor
+            tol[i] = (
+                tol_sigmas * _noise_sigma(np.float64(packed[a0 + i, 2]), sig_a, sig_b, sig_z0)
+                + tol_floor
+            )
         na = n
         seed = np.uint64(2654435761) * np.uint64(n + 1) + np.uint64(s)
         for p in range(P):
@@ -730,12 +737,12 @@ def fit_plane_boxes(
                         i1 = j
                     else:
                         i2 = j
-                u0 = packed[a0 + i1, 0] - packed[a0 + i0, 0]
-                u1 = packed[a0 + i1, 1] - packed[a0 + i0, 1]
-                u2 = packed[a0 + i1, 2] - packed[a0 + i0, 2]
-                v0 = packed[a0 + i2, 0] - packed[a0 + i0, 0]
-                v1 = packed[a0 + i2, 1] - packed[a0 + i0, 1]
-                v2 = packed[a0 + i2, 2] - packed[a0 + i0, 2]
+                u0 = np.float64(packed[a0 + i1, 0]) - np.float64(packed[a0 + i0, 0])
+                u1 = np.float64(packed[a0 + i1, 1]) - np.float64(packed[a0 + i0, 1])
+                u2 = np.float64(packed[a0 + i1, 2]) - np.float64(packed[a0 + i0, 2])
+                v0 = np.float64(packed[a0 + i2, 0]) - np.float64(packed[a0 + i0, 0])
+                v1 = np.float64(packed[a0 + i2, 1]) - np.float64(packed[a0 + i0, 1])
+                v2 = np.float64(packed[a0 + i2, 2]) - np.float64(packed[a0 + i0, 2])
                 c0 = u1 * v2 - u2 * v1
                 c1 = u2 * v0 - u0 * v2
                 c2 = u0 * v1 - u1 * v0
@@ -745,11 +752,19 @@ def fit_plane_boxes(
                 c0 /= nn
                 c1 /= nn
                 c2 /= nn
-                d = c0 * packed[a0 + i0, 0] + c1 * packed[a0 + i0, 1] + c2 * packed[a0 + i0, 2]
+                d = (
+                    c0 * np.float64(packed[a0 + i0, 0])
+                    + c1 * np.float64(packed[a0 + i0, 1])
+                    + c2 * np.float64(packed[a0 + i0, 2])
+                )
                 score = 0
                 for t in range(ns):
                     q = samp[t]
-                    r = c0 * packed[a0 + q, 0] + c1 * packed[a0 + q, 1] + c2 * packed[a0 + q, 2]
+                    r = (
+                        c0 * np.float64(packed[a0 + q, 0])
+                        + c1 * np.float64(packed[a0 + q, 1])
+                        + c2 * np.float64(packed[a0 + q, 2])
+                    )
                     if abs(r - d) < tol[q]:
                         score += 1
                 if score > best:
@@ -792,9 +807,9 @@ def fit_plane_boxes(
             sum_r = 0.0
             for t in range(na):
                 i = idx[t]
-                x0 = packed[a0 + i, 0]
-                x1 = packed[a0 + i, 1]
-                x2 = packed[a0 + i, 2]
+                x0 = np.float64(packed[a0 + i, 0])
+                x1 = np.float64(packed[a0 + i, 1])
+                x2 = np.float64(packed[a0 + i, 2])
                 r = bn0 * x0 + bn1 * x1 + bn2 * x2 - bd
                 if abs(r) < tol[i]:
                     if ni % sub == 0:

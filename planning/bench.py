@@ -562,7 +562,8 @@ def main(args: argparse.Namespace) -> int:
         peer = "skipped (--rrt-time 0)" if args.rrt_time <= 0 else "none (OMPL not importable)"
     print(f"sampling peer: {peer}")
     hdr = f"{'N':>4} {'planner':<8} {'success':>8} {'med ms':>8} {'p90 ms':>8} {'len/line':>9} {'len/grid':>9} {'<=1.2g':>7} {'min clr':>8}"
-    print(hdr)
+    if results["sizes"]:
+        print(hdr)
     for n, s in results["sizes"].items():
         for key, name in (("astro", "ASTRO"), ("rrt_star", "RRT*"), ("rrt_star_first", "RRT*1st")):
             if key not in s:

@@ -266,7 +266,10 @@ def test_all_labels_extraction_equals_per_label_reference(seed):
     labels, valid, stack = _random_scene(seed)
     names = ["R", "G", "B"]
     # a small max_fit_points exercises the subsample; patches: labels failing P1–P5
-    ecfg = ExtractionConfig(max_fit_points=60, min_patch_points=10, max_patches=1000)
+    # prisms by the one-box fit, whose reference is simple (the plane fit: tests below)
+    ecfg = ExtractionConfig(
+        max_fit_points=60, min_patch_points=10, max_patches=1000, prism_fit="box"
+    )
     pcfg = LOOSE.model_copy(update={"max_distance_m": 1.2})  # about half the labels pass
     feats = extract_features(
         labels, valid, stack[:, :, :3], stack[:, :, 3:], names, predicates=pcfg, extraction=ecfg
@@ -371,3 +374,95 @@ def test_count_nearby_invalid_equals_brute_force_window_maximum(radius):
             _count_nearby_invalid(labels.astype(np.int64), valid, radius), want
         )
     assert _count_nearby_invalid(labels, valid, 0) is labels
+
+
+def _render_planes(T_world_camera, planes, rng, h=60, w=80, f=70.0):
+    """Points (camera frame) of the nearest of ``planes`` ((n, d, in_patch) world planes
+    ``n . x = d``, ``in_patch(world points) -> bool``) along each pixel ray, with Kinect-like
+    axial noise; label 0 where a patch is hit, -1 elsewhere."""
+    rows, cols = np.mgrid[0:h, 0:w]
+    rays = np.dstack([(cols - w / 2) / f, (rows - h / 2) / f, np.ones((h, w))])  # z = 1
+    R, t = T_world_camera[:3, :3], T_world_camera[:3, 3]
+    rw = rays @ R.T
+    best = np.full((h, w), np.inf)
+    for n, d, inside in planes:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (d - t @ n) / (rw @ n)  # ray parameter = depth (rays have z = 1)
+        ok = (s > 0.3) & inside(t + rw * s[..., None]) & (s < best)
+        best = np.where(ok, s, best)
+    hit = np.isfinite(best)
+    z = np.where(hit, best, 1.0)
+    z = z + (0.0012 + 0.0019 * (np.maximum(z, 0.4) - 0.4) ** 2) * rng.normal(size=z.shape)
+    pts = rays * z[..., None]
+    labels = np.where(hit, 0, -1)
+    return labels, hit, pts
+
+
+def _look_at(eye, target):
+    fwd = np.asarray(target, float) - eye
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([right, np.cross(fwd, right), fwd], axis=1)
+    T[:3, 3] = eye
+    return T
+
+
+_PATCH_ONLY = PredicateConfig(min_pixels=1, max_pixels=10)  # every segment is a patch
+
+
+def test_a_plane_seen_from_several_poses_stays_thin_through_extraction_and_fusion():
+    from cans.kvdb.ops import Buffer, collapse_buffer
+    from cans.slam.association import globalise_values
+
+    rng = np.random.default_rng(11)
+    # a wall x = 2 (world), 1.2 m wide (y in [-0.6, 0.6]) and 1 m tall (z in [0.5, 1.5])
+    wall = (
+        np.array([1.0, 0.0, 0.0]),
+        2.0,
+        lambda p: (np.abs(p[..., 1]) < 0.6) & (np.abs(p[..., 2] - 1.0) < 0.5),
+    )
+    metrics = ["x", "y", "z", "a", "b", "c", "qx", "qy", "qz", "qw"]
+    buf = Buffer(metrics)
+    for eye in ([0.0, 0.0, 1.0], [0.3, -0.5, 1.2], [0.2, 0.6, 0.8], [-0.5, 0.2, 1.1]):
+        T = _look_at(np.array(eye), [2.0, 0.0, 1.0])
+        labels, valid, pts = _render_planes(T, [wall], rng)
+        feats = extract_features(labels, valid, pts, predicates=_PATCH_ONLY)
+        assert len(feats) == 1 and feats[0].kind == "prism"
+        f = feats[0]
+        assert f.axes_m[2] < 0.01  # thin already in each view (the box fit gave the noise)
+        v = np.array([[*f.centroid_m, *f.axes_m, *f.quat_xyzw]])
+        s = np.array([[f.sigmas[k] for k in metrics]])
+        buf.add(globalise_values(v, metrics, T), s, "prism")
+    col = collapse_buffer(buf)
+    assert len(col) == 1
+    v = col.values[0]
+    normal = Rotation.from_quat(v[6:10]).as_matrix()[:, 2]
+    assert abs(normal[0]) > 0.999  # the wall's normal is world x
+    assert v[5] < 0.01 and abs(v[0] - 2.0) < 0.01
+    assert np.linalg.norm(v[6:10]) == pytest.approx(1.0)
+    # the views see the whole wall: extents within 5 cm of 0.6 x 0.5
+    assert np.allclose(v[3:5], [0.6, 0.5], atol=0.05)
+
+
+def test_a_corner_becomes_two_thin_boxes_that_leave_its_inside_free():
+    from cans.planning.obstacles import Obstacle, clearance
+
+    rng = np.random.default_rng(12)
+    # a floor z = 0 and a wall x = 2 meeting in a corner, seen from (0, 0, 1.2)
+    floor = (np.array([0.0, 0.0, 1.0]), 0.0, lambda p: (p[..., 0] < 2.0) & (np.abs(p[..., 1]) < 1))
+    wall = (np.array([1.0, 0.0, 0.0]), 2.0, lambda p: (p[..., 2] > 0) & (np.abs(p[..., 1]) < 1))
+    T = _look_at(np.array([0.0, 0.0, 1.2]), [2.0, 0.0, 0.3])
+    labels, valid, pts = _render_planes(T, [floor, wall], rng)
+    boxes = extract_features(labels, valid, pts, predicates=_PATCH_ONLY)
+    fat = extract_features(
+        labels, valid, pts, predicates=_PATCH_ONLY, extraction=ExtractionConfig(prism_fit="box")
+    )
+    assert len(fat) == 1 and len(boxes) == 2
+    assert all(f.axes_m[2] < 0.015 for f in boxes) and fat[0].axes_m[2] > 0.2
+    # a point 15 cm off both surfaces, inside the corner, is free with the planes only
+    probe = np.linalg.inv(T)[:3, :3] @ np.array([1.85, 0.0, 0.15]) + np.linalg.inv(T)[:3, 3]
+    obs = [Obstacle.from_feature(f) for f in boxes]
+    assert clearance(probe[None], obs)[0] > 0.1
+    assert clearance(probe[None], [Obstacle.from_feature(fat[0])])[0] < 0
