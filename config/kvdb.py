@@ -42,9 +42,17 @@ class KvdbConfig(Section):
             "L",
             "u",
             "v",
+            # the GIS metrics of Table III.4 (imaging.gis_metrics' defaults): stored, fused
+            # and searchable like the others; their database uncertainty (gis_uncertainty,
+            # Table V.1: 130) leaves association as without them (measured, docs/slam.md)
+            "slope_azimuth_divergence",
+            "slope_azimuth_convergence",
+            "slope_azimuth_homogeneity",
+            "surface_roughness",
         ],
         min_length=1,
-        description="Metric columns of the Object Set table, in order",
+        description="Metric columns of the Object Set table, in order (a GIS metric here must "
+        "be one of imaging.gis_metrics, or every feature lacks it)",
     )
     uncertainty: dict[str, float] = Field(
         default_factory=_default_uncertainty,

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import tomli_w
-from pydantic import Field, ValidationError
+from pydantic import Field, ValidationError, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from cans.config.bus import BusConfig
@@ -46,6 +46,22 @@ class CansConfig(BaseSettings):
     planning: PlanningConfig = Field(default_factory=PlanningConfig)
     bus: BusConfig = Field(default_factory=BusConfig)
     launch: LaunchConfig = Field(default_factory=LaunchConfig)
+
+    @model_validator(mode="after")
+    def _gis_metrics_in_store_are_computed(self) -> CansConfig:
+        # a GIS metric the store keeps but imaging does not compute would be NaN in every
+        # feature, and the buffer drops rows with a NaN: the map would stay empty
+        from cans.config.imaging import CHANNEL_NAMES
+
+        gis = set(CHANNEL_NAMES[9:])
+        missing = [m for m in self.kvdb.metrics if m in gis and m not in self.imaging.gis_metrics]
+        if missing:
+            raise ValueError(
+                f"kvdb.metrics holds GIS metrics {missing} that imaging.gis_metrics "
+                f"{list(self.imaging.gis_metrics)} does not compute; add them there or remove "
+                "them from kvdb.metrics"
+            )
+        return self
 
     @classmethod
     def settings_customise_sources(cls, settings_cls, init_settings, *args, **kwargs):

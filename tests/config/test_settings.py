@@ -118,3 +118,15 @@ def test_cli_config_show_and_rejection():
     assert bad.stderr.count("\n") == 1 and "imaging.segmentation.k" in bad.stderr
     schema = _cans("config", "schema")
     assert schema.returncode == 0 and json.loads(schema.stdout)["title"] == "CansConfig"
+
+
+def test_gis_metrics_of_the_store_must_be_computed_by_imaging():
+    cfg = CansConfig()
+    gis = list(cfg.imaging.gis_metrics)
+    assert gis and all(g in cfg.kvdb.metrics for g in gis)  # the store keeps Table III.4's
+    with pytest.raises(ConfigError, match="does not compute"):
+        load_config(None, ["imaging.gis_metrics=[]"], env={})
+    # both changed together is fine
+    base = [m for m in cfg.kvdb.metrics if m not in gis]
+    ok = load_config(None, ["imaging.gis_metrics=[]", f"kvdb.metrics={json.dumps(base)}"], env={})
+    assert ok.kvdb.metrics == base

@@ -141,3 +141,38 @@ def test_collapse_buffer_random_ids_match_the_closed_form():
         assert np.allclose(c.sigmas[k], w.sum(0) ** -0.5)
         assert c.n_obs[k] == sel.sum() and c.last_seen[k] == t[sel].max()
     assert (~known).sum() == 10 and np.allclose(c.values[~known], far)
+
+
+def test_gis_metrics_go_through_buffer_collapse_and_update_like_the_others():
+    from cans.kvdb.export import map_json
+
+    cfg = KvdbConfig()  # the default metrics hold the four GIS metrics of Table III.4
+    gis = ["slope_azimuth_divergence", "slope_azimuth_convergence"]
+    gis += ["slope_azimuth_homogeneity", "surface_roughness"]
+    assert all(g in cfg.metrics for g in gis)
+    store = Store(cfg.metrics, cfg)
+    buf = ops.Buffer(cfg.metrics)
+    means = {n: 100.0 for n in ("R", "G", "B", "L", "u", "v")}
+
+    def feat(g0, sig):
+        return Feature(
+            kind="ellipsoid",
+            centroid_m=np.array([1.0, 2.0, 0.5]),
+            axes_m=np.array([0.1, 0.08, 0.05]),
+            quat_xyzw=np.array([0.0, 0.0, 0.0, 1.0]),
+            means={**means, **{g: g0 + k for k, g in enumerate(gis)}},
+            sigmas={**{n: 0.01 for n in cfg.metrics}, **{g: sig for g in gis}},
+        )
+
+    buf.add_features([feat(2.0, 1.0), feat(4.0, 1.0)])  # one feature seen twice
+    ops.dbutil_cycle(store, buf)
+    r = store.get(store.ids())
+    cols = [cfg.metrics.index(g) for g in gis]
+    assert len(r) == 1 and np.allclose(r.values[0, cols], [3.0, 4.0, 5.0, 6.0])
+    assert np.allclose(r.sigmas[0, cols], 1 / np.sqrt(2))
+    buf.add_features([feat(6.0, 1.0 / np.sqrt(2))], ids=r.ids)  # inverse-variance update
+    ops.dbutil_cycle(store, buf)
+    r = store.get(store.ids())
+    assert np.allclose(r.values[0, cols], [4.5, 5.5, 6.5, 7.5]) and r.n_obs[0] == 3
+    rec = map_json(store)["features"][0]
+    assert rec["means"]["surface_roughness"] == pytest.approx(7.5)
