@@ -91,7 +91,7 @@ def evaluate_association(
     """
     from cans.config import CansConfig
     from cans.imaging.pipeline import ImagingPipeline
-    from cans.imaging.synthetic import SyntheticSource
+    from cans.imaging.sources.synthetic import SyntheticSource
     from cans.kvdb.ops import Buffer, dbutil_cycle
     from cans.kvdb.store import Store
     from cans.slam.association import associate_arrays, globalise_values

@@ -372,9 +372,9 @@ def build_maps(seeds, map_dir, frames: int, config: Any = None) -> list:
     for seed in seeds:
         run = Path(map_dir) / f"seed_{int(seed)}"
         if not ((run / "map.json").is_file() and (run / "trajectory.tum").is_file()):
-            from cans.agents.lockstep import run_lockstep
+            from cans.agents.runtime.lockstep import run_lockstep
             from cans.config import CansConfig
-            from cans.imaging.synthetic import SyntheticSource
+            from cans.imaging.sources.synthetic import SyntheticSource
 
             cfg = config if config is not None and hasattr(config, "imaging") else CansConfig()
             src = SyntheticSource(int(seed), cfg, frames=int(frames))
