@@ -236,7 +236,9 @@ def default_agents() -> dict[str, AgentSpec]:
             inputs=["sensor/imu", "sensor/rgbd", "imaging/features", "match/matches"],
             outputs=["slam/state", "kvdb/buffer"],
         ),
-        "dbutil": _spec(inputs=["kvdb/buffer"], trigger="rate", rate_hz=10.0, store="write"),
+        "dbutil": _spec(
+            inputs=["kvdb/buffer", "slam/state"], trigger="rate", rate_hz=10.0, store="write"
+        ),
         "planner": _spec(
             inputs=["slam/state", "planning/goal"],
             outputs=["planning/trajectory"],

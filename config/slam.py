@@ -72,6 +72,14 @@ class SlamConfig(Section):
     merge_colour_tol: float = Field(
         25.0, ge=0, description="Largest colour-mean difference of merged ellipsoids, levels"
     )
+    carve_radius_m: float = Field(
+        0.1,
+        ge=0,
+        le=2.0,
+        description="dbutil keeps a ball of this radius about every camera position out of the "
+        "map: a feature reaching into it is cut back or removed (the space the camera went "
+        "through is free; 0 = off), metres",
+    )
     prune_after_s: float = Field(
         2.0,
         ge=0,

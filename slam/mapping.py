@@ -30,7 +30,7 @@ from cans.kvdb.geometry import (
     quats_from_matrices,
 )
 
-__all__ = ["merge_duplicates"]
+__all__ = ["carve_visited", "merge_duplicates"]
 
 #: Chromaticity metrics compared (CIE u v do not change with shading, unlike R G B and L).
 _COLOUR = ("u", "v")
@@ -165,3 +165,138 @@ def merge_duplicates(
                 )
             store.remove(ids[sorted(gone)])
     return merges
+
+
+def carve_visited(
+    store,
+    positions_m,
+    *,
+    radius_m: float = 0.1,
+    min_half_m: float = 0.0025,
+    log: list[tuple[int, str]] | None = None,
+) -> tuple[int, int]:
+    """Keep the space the camera has been through out of every feature.
+
+    The camera was at each of ``positions_m``, so a ball of ``radius_m`` about each is free
+    space (the camera's own body). A map feature that reaches into such a ball (an estimate
+    fused from a wrong association, a patch fitted to stray points) is cut back, the rest of
+    its geometry kept:
+
+    * a prism is cut by the plane, perpendicular to one of its axes, that puts the ball just
+      outside it: of the six cuts (each axis, either side of the ball) the one keeping the
+      most of the box; a box left thinner than ``min_half_m`` along the cut is removed;
+    * an ellipsoid is scaled about its centre by ``f = d - r / a_min`` (``d < 1`` the
+      normalised radius of the position, ``a_min`` the smallest semi-axis), after which the
+      ball lies outside it; below ``f = 0.25`` it is removed.
+
+    Cuts repeat (at most 8 rounds) until no ball meets a feature. The store is changed in one
+    update and one removal (:meth:`Store.deferred`); ``log`` receives ``(id, "cut" |
+    "removed")`` per feature changed.
+
+    Parameters
+    ----------
+    store : cans.kvdb.store.Store
+        Needs metrics ``x y z a b c qx qy qz qw``.
+    positions_m : array_like, shape (n, 3)
+        Camera positions, world frame, metres.
+    radius_m : float
+        Radius of the free ball about each position, metres (>= 0).
+
+    Returns
+    -------
+    (cut, removed) : tuple of int
+    """
+    from cans.config.validation import check_array
+
+    pos = check_array(positions_m, "positions_m", shape=(None, 3), finite=True)
+    if not (np.isfinite(radius_m) and radius_m >= 0 and min_half_m >= 0):
+        raise InputError(f"radius_m and min_half_m: expected >= 0, got {radius_m}, {min_half_m}")
+    metrics = list(store.metrics)
+    try:
+        xyz = [metrics.index(c) for c in ("x", "y", "z")]
+        abc = [metrics.index(c) for c in ("a", "b", "c")]
+        qc = [metrics.index(c) for c in ("qx", "qy", "qz", "qw")]
+    except ValueError:
+        raise InputError(f"store: expected metrics x y z a b c qx..qw, got {metrics}") from None
+    if len(store) == 0 or len(pos) == 0:
+        return 0, 0
+    rows = store.rows()
+    ids = rows.ids
+    vals = rows.values.copy()
+    prism = np.array(rows.kinds) == "prism"
+    R = matrices_from_quats(vals[:, qc])
+    r = float(radius_m)
+    alive = np.ones(len(ids), bool)
+    changed = np.zeros(len(ids), bool)
+    for _ in range(8):
+        c = vals[:, xyz]
+        h = vals[:, abc]
+        # cheap prefilter: the ball meets the bounding sphere
+        reach = np.where(prism, np.linalg.norm(h, axis=1), h.max(axis=1)) + r
+        d2 = ((pos[:, None, :] - c[None]) ** 2).sum(axis=2)  # (P, K)
+        near = (d2 < reach[None] ** 2) & alive[None]
+        if not near.any():
+            break
+        hit_any = False
+        for k in np.flatnonzero(near.any(axis=0)):
+            u = (pos[near[:, k]] - c[k]) @ R[k]  # body coordinates of the nearby positions
+            hk = h[k]
+            if prism[k]:
+                inside = np.all(np.abs(u) < hk + r, axis=1)
+            else:
+                inside = ((u / np.maximum(hk + r, 1e-12)) ** 2).sum(axis=1) < 1.0
+            if not inside.any():
+                continue
+            hit_any = True
+            uk = u[inside][0]  # one position at a time: the loop repeats for the others
+            if prism[k]:
+                best = None
+                for ax in range(3):
+                    for side in (-1.0, 1.0):
+                        # keep [lo, hi] along ax: the side of the ball away from which the
+                        # box is kept
+                        lo, hi = -hk[ax], hk[ax]
+                        if side < 0:
+                            hi = uk[ax] - r  # keep below the ball
+                        else:
+                            lo = uk[ax] + r  # keep above the ball
+                        keep = (hi - lo) / (2 * hk[ax]) if hk[ax] > 0 else 0.0
+                        if best is None or keep > best[0]:
+                            best = (keep, ax, lo, hi)
+                keep, ax, lo, hi = best
+                if (hi - lo) / 2 < min_half_m:
+                    alive[k] = False
+                    continue
+                shift = (lo + hi) / 2
+                vals[k, xyz] = c[k] + R[k][:, ax] * shift
+                half = hk.copy()
+                half[ax] = (hi - lo) / 2
+                vals[k, abc] = half
+            else:
+                amin = max(float(hk.min()), 1e-12)
+                dn = float(np.sqrt(((uk / np.maximum(hk, 1e-12)) ** 2).sum()))
+                f = dn - r / amin
+                if f < 0.25:
+                    alive[k] = False
+                    continue
+                vals[k, abc] = hk * f
+            changed[k] = True
+        if not hit_any:
+            break
+    # the cut boxes back in canonical form (axes descending, right-handed)
+    cut = np.flatnonzero(changed & alive)
+    gone = np.flatnonzero(~alive)
+    if len(cut):
+        h, Rc, _ = canonical_shapes(vals[cut][:, abc], R[cut])
+        vals[np.ix_(cut, abc)] = h
+        vals[np.ix_(cut, qc)] = quats_from_matrices(Rc)
+    if len(cut) or len(gone):
+        with store.deferred():
+            if len(cut):
+                store.update(ids[cut], vals[cut], rows.sigmas[cut])
+            if len(gone):
+                store.remove(ids[gone])
+    if log is not None:
+        log.extend((int(ids[k]), "cut") for k in cut)
+        log.extend((int(ids[k]), "removed") for k in gone)
+    return len(cut), len(gone)

@@ -2,7 +2,10 @@
 
 Every cycle it collapses the buffer (:func:`cans.kvdb.ops.dbutil_cycle`: merge the entries per
 feature, update the matched features, add the new ones, re-sort or rebuild the indices that
-need it, commit to ``map.sqlite``), then merges duplicate ellipsoids
+need it, commit to ``map.sqlite``), then keeps the space the camera went through free (every
+``slam/state`` position since the last cycle: :func:`cans.slam.mapping.carve_visited` cuts back
+or removes a feature reaching into a ball of ``slam.carve_radius_m`` about it; logged to
+``carves.jsonl``), merges duplicate ellipsoids
 (:func:`cans.slam.mapping.merge_duplicates`) and prunes *tentative* features — seen once and not again for ``slam.prune_after_s`` seconds — so that
 one-off segmentation artefacts do not clutter the map; the indices take the merges and the
 pruning in one step. At the end of a run it flushes the buffer, commits and writes ``map.json``.
@@ -20,7 +23,7 @@ from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
 from cans.kvdb.export import map_json
 from cans.kvdb.ops import Buffer, dbutil_cycle
-from cans.slam.mapping import merge_duplicates
+from cans.slam.mapping import carve_visited, merge_duplicates
 
 __all__ = ["DbUtilAgent", "write_map_json"]
 
@@ -38,7 +41,7 @@ class DbUtilAgent(Agent):
     """Applies the buffer to the store at its own rate (module docstring)."""
 
     name = "dbutil"
-    inputs = (Topic.BUFFER,)
+    inputs = (Topic.BUFFER, Topic.STATE)
     outputs = ()
 
     def __init__(self, bus: Bus, context: RunContext) -> None:
@@ -60,6 +63,9 @@ class DbUtilAgent(Agent):
             self.context.store = self.store
         self.buffer = Buffer(self.store.metrics)
         self.bus.subscribe(Topic.BUFFER, self._on_buffer)
+        # every camera position since the last cycle: the space the camera went through is
+        # kept out of the map (carve_visited)
+        self.states = self.queue(Topic.STATE, maxlen=100000)
 
     def _on_buffer(self, key: str, msg) -> None:
         metrics = list(self.store.metrics)
@@ -120,18 +126,28 @@ class DbUtilAgent(Agent):
             twin.step(100.0)
 
     def step(self, now_s: float) -> bool:
+        positions = [m.position_m for m in self.states.drain()]
         with self._lock:
-            if len(self.buffer) == 0:
+            if len(self.buffer) == 0 and not positions:
                 return False
-            res = dbutil_cycle(self.store, self.buffer)
+            res = dbutil_cycle(self.store, self.buffer) if len(self.buffer) else None
         self.cycles += 1
-        self.counters["added"] += res["added"]
-        self.counters["updated"] += res["updated"]
-        # merges and pruning change the indices in one step (Store.deferred) and go to the
-        # file in one commit; their order does not matter: merges take confirmed features only
-        # (seen at least twice), pruning removes features seen once
+        if res is not None:
+            self.counters["added"] += res["added"]
+            self.counters["updated"] += res["updated"]
+        # carving, merges and pruning change the indices in one step (Store.deferred) and go
+        # to the file in one commit; merges take confirmed features only (seen at least
+        # twice), pruning removes features seen once; carving first, so that nothing merged
+        # or kept reaches into the space the camera went through
         pairs: list[tuple[int, int]] = []
+        carved: list[tuple[int, str]] = []
         with self.store.deferred():
+            radius = self.config.slam.carve_radius_m
+            n_cut = n_gone = 0
+            if positions and radius > 0:
+                n_cut, n_gone = carve_visited(
+                    self.store, np.array(positions), radius_m=radius, log=carved
+                )
             reach = self.config.slam.merge_reach
             merged = 0
             if reach > 0:
@@ -139,13 +155,30 @@ class DbUtilAgent(Agent):
                     self.store, reach=reach, colour_tol=self.config.slam.merge_colour_tol, log=pairs
                 )
             pruned = self._prune(now_s)
-            if merged or pruned:
+            if merged or pruned or n_cut or n_gone:
                 self.store.commit()
+        if n_cut or n_gone:
+            self.counters["carved"] += n_cut
+            self.counters["carved_away"] += n_gone
+            self._log_jsonl(
+                "carves.jsonl",
+                [{"stamp_s": round(now_s, 6), "id": i, "action": a} for i, a in carved],
+            )
         if merged:
             self.counters["merged"] += merged
             self._log_merges(now_s, pairs)  # after their commit
-        self.last_cycle = res
+        if res is not None:
+            self.last_cycle = res
         return True
+
+    def _log_jsonl(self, name: str, records: list[dict]) -> None:
+        """Append ``records`` to ``name`` in the run folder, one JSON line each (after their
+        commit)."""
+        if self.context.out_dir is None or not records:
+            return
+        with open(Path(self.context.out_dir) / name, "a", encoding="utf-8") as fh:
+            for rec in records:
+                fh.write(json.dumps(rec) + "\n")
 
     def _log_merges(self, now_s: float, pairs: list[tuple[int, int]]) -> None:
         """Append the merges of this cycle to ``merges.jsonl`` in the run folder (one line each:
@@ -176,6 +209,19 @@ class DbUtilAgent(Agent):
         with self._lock:
             if self.buffer is not None and len(self.buffer):
                 dbutil_cycle(self.store, self.buffer)
+        states = getattr(self, "states", None)
+        positions = [m.position_m for m in states.drain()] if states is not None else []
+        radius = self.config.slam.carve_radius_m
+        if positions and radius > 0 and self.store is not None:
+            carved: list[tuple[int, str]] = []
+            cut, gone = carve_visited(self.store, np.array(positions), radius_m=radius, log=carved)
+            self.counters["carved"] += cut
+            self.counters["carved_away"] += gone
+            self.store.commit()
+            self._log_jsonl(
+                "carves.jsonl",
+                [{"stamp_s": None, "id": i, "action": a} for i, a in carved],
+            )
         if self.store is not None:
             self.store.commit()
             if self.context.out_dir is not None:

@@ -145,3 +145,44 @@ def test_chains_of_merges_equal_pairwise_merging_one_at_a_time():
     hi = np.full(len(M), np.nan)
     lo[:3], hi[:3] = -1.0, 1.0  # the index stays exact
     assert s.search(lo, hi).tolist() == s.brute_force(lo, hi).tolist()
+
+
+def _shape_store(rows, kinds):
+    s = Store(M, KvdbConfig(metrics=M))
+    s.add(np.array(rows, float), np.full((len(rows), len(M)), 0.01), kinds, n_obs=[3] * len(rows))
+    return s
+
+
+def test_carve_visited_cuts_a_box_back_to_the_free_ball_and_keeps_the_rest():
+    from cans.planning.obstacles import Obstacle, clearance
+    from cans.slam.mapping import carve_visited
+
+    turn = Rotation.from_euler("z", 30, degrees=True)
+    q = turn.as_quat()
+    rows = [
+        [0, 0, 0, 1.0, 0.8, 0.3, *q, 100, 50],  # a slab the camera went through near its top
+        [5, 0, 0, 0.2, 0.1, 0.05, 0, 0, 0, 1, 100, 50],  # far away: untouched
+        [0, 3, 0, 0.2, 0.15, 0.1, 0, 0, 0, 1, 100, 50],  # an ellipsoid around a visited pose
+        [0, -3, 0, 0.04, 0.03, 0.004, 0, 0, 0, 1, 100, 50],  # a small box the ball swallows
+    ]
+    s = _shape_store(rows, ["prism", "prism", "ellipsoid", "prism"])
+    pos = np.array([[0.0, 0.0, 0.2], [0.0, 3.12, 0.0], [0.0, -3.0, 0.0]])
+    log: list = []
+    assert carve_visited(s, pos, radius_m=0.05, log=log) == (2, 1)
+    assert sorted(log) == [(0, "cut"), (2, "cut"), (3, "removed")]
+    r = s.get([0, 1, 2])
+    # the slab: cut along its thin axis (z) just below the ball, the largest part kept:
+    # z in [-0.3, 0.15], so half 0.225 centred at z = -0.075; x y extents and turn unchanged
+    assert np.allclose(r.values[0, :6], [0, 0, -0.075, 1.0, 0.8, 0.225])
+    assert abs(abs(r.values[0, 6:10] @ q) - 1) < 1e-12
+    assert np.array_equal(r.values[1], np.array(rows[1], float))
+    # the ellipsoid: the pose 12 cm off its centre along b = 0.15 (d = 0.8), scaled by
+    # f = d - r / a_min = 0.8 - 0.05 / 0.1 = 0.3
+    assert np.allclose(r.values[2, 3:6], [0.06, 0.045, 0.03])
+    assert 3 not in s.ids().tolist()
+    # whatever was kept, no visited ball meets a feature any more
+    obs = [
+        Obstacle.from_metrics(k, v[0:3], v[3:6], v[6:10])
+        for k, v in zip(s.get(s.ids()).kinds, s.get(s.ids()).values, strict=True)
+    ]
+    assert (clearance(pos, obs) >= 0.05 - 1e-9).all()
