@@ -1,4 +1,4 @@
-"""``cans bench kvdb|imaging|bus|planning|realtime|codec|faults``: benchmarks and harnesses.
+"""``cans bench kvdb|imaging|bus|planning|association|realtime|codec|faults``: benchmarks and harnesses.
 
 Each benchmark lives in :mod:`cans.agents.bench` as a module with ``add_arguments(parser)`` and
 ``main(args) -> int``; those modules keep their top-level imports light (heavy ones inside
@@ -17,6 +17,7 @@ BENCHES = {
     "bus": "cans.agents.bench.bus",
     "realtime": "cans.agents.bench.realtime",
     "planning": "cans.agents.bench.planning",
+    "association": "cans.agents.bench.association",
     "codec": "cans.agents.bench.codec",
     "faults": "cans.agents.bench.faults",
 }
