@@ -3,7 +3,9 @@
 Thesis sections III.A.4–III.A.5. Segments of a label map are classified by the predicates
 P1–P5 (eqs. 3.1–3.5) into *labels of interest*, modelled as ellipsoids by the thesis's averaging
 method and then checked by P6–P9 (eqs. 3.7–3.10), and *patches*, modelled as oriented boxes
-(prisms) for the planner.
+(prisms) for the planner: thin boxes on the planar parts of each patch (RANSAC, then the
+principal axes of the inliers; see :func:`_fit_plane_boxes`), so that surfaces stay as thin as
+they are.
 
 The ellipsoid method (after B. Morrell, thesis III.A.5):
 
@@ -452,9 +454,12 @@ def extract_features(
         P1–P9 thresholds and extraction parameters (Table V.1 defaults).
     patches : bool
         Also model the segments that fail P1–P5 as prisms (for the planner): segments with at
-        least ``min_patch_points`` valid points, at most ``max_patches`` of them (the largest),
-        boxes on their principal axes spanning every point (:func:`fit_prism` is the robust
-        single-segment variant).
+        least ``min_patch_points`` valid points, at most ``max_patches`` of them (the largest).
+        With ``extraction.prism_fit = "planes"`` (default) a patch gives up to
+        ``prism_max_planes`` thin boxes, one per planar part (:func:`_fit_plane_boxes`; a part
+        needs ``min_patch_points`` inliers and carries the segment's channel means, pixel
+        counts and label); with ``"box"`` one box on its principal axes spanning every point
+        (:func:`fit_prism` is the robust single-segment variant of that).
 
     Returns
     -------
