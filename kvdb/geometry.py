@@ -82,12 +82,47 @@ def matrices_from_quats(quat_xyzw: np.ndarray) -> np.ndarray:
 
 
 def quats_from_matrices(R: np.ndarray) -> np.ndarray:
-    """(n, 4) unit quaternions (scalar last, ``qw >= 0``) of (n, 3, 3) rotation matrices."""
-    from scipy.spatial.transform import Rotation
+    """(n, 4) unit quaternions (scalar last, ``qw >= 0``) of (n, 3, 3) rotation matrices.
 
-    q = Rotation.from_matrix(np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)).as_quat()
+    Shepperd's method, vectorised: per matrix the largest of ``1 + tr``, ``1 + 2 R_ii - tr``
+    picks the well-conditioned formula (S. W. Shepperd, "Quaternion from rotation matrix",
+    JGCD 1, 1978); about 10 times faster than scipy's ``Rotation.from_matrix`` for the few
+    dozen matrices of a database cycle.
+    """
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
+    cand = np.stack([1 + tr, 1 + 2 * R[:, 0, 0] - tr, 1 + 2 * R[:, 1, 1] - tr,
+                     1 + 2 * R[:, 2, 2] - tr], axis=1)  # fmt: skip
+    k = np.argmax(cand, axis=1)
+    r = np.sqrt(np.maximum(cand[np.arange(len(R)), k], 1e-300))
+    q = np.empty((len(R), 4))
+    d21 = R[:, 2, 1] - R[:, 1, 2]
+    d02 = R[:, 0, 2] - R[:, 2, 0]
+    d10 = R[:, 1, 0] - R[:, 0, 1]
+    s01 = R[:, 0, 1] + R[:, 1, 0]
+    s02 = R[:, 0, 2] + R[:, 2, 0]
+    s12 = R[:, 1, 2] + R[:, 2, 1]
+    for kk, (x, y, z, w) in enumerate(
+        (
+            (d21, d02, d10, r * r),
+            (r * r, s01, s02, d21),
+            (s01, r * r, s12, d02),
+            (s02, s12, r * r, d10),
+        )
+    ):
+        m = k == kk
+        q[m] = np.stack([x[m], y[m], z[m], w[m]], axis=1) / (2 * r[m, None])
     q[q[:, 3] < 0] *= -1.0
     return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def _det(R: np.ndarray) -> np.ndarray:
+    """Determinants of (n, 3, 3) matrices (the rule of Sarrus, without numpy's LU per matrix)."""
+    return (
+        R[:, 0, 0] * (R[:, 1, 1] * R[:, 2, 2] - R[:, 1, 2] * R[:, 2, 1])
+        - R[:, 0, 1] * (R[:, 1, 0] * R[:, 2, 2] - R[:, 1, 2] * R[:, 2, 0])
+        + R[:, 0, 2] * (R[:, 1, 0] * R[:, 2, 1] - R[:, 1, 1] * R[:, 2, 0])
+    )
 
 
 def quat_average(quat_xyzw, weights=None) -> np.ndarray:
@@ -128,7 +163,7 @@ def canonical_shapes(
     order = np.argsort(-half, axis=1, kind="stable")
     half = np.take_along_axis(half, order, axis=1)
     R = np.take_along_axis(R, order[:, None, :], axis=2).copy()
-    flip = np.linalg.det(R) < 0
+    flip = _det(R) < 0
     R[flip, :, 2] *= -1.0
     if sig_half is not None:
         sig_half = np.take_along_axis(sig_half, order, axis=1)
@@ -158,7 +193,7 @@ def align_shapes(
 def project_to_rotations(S: np.ndarray) -> np.ndarray:
     """The rotation nearest to each (G, 3, 3) matrix in the Frobenius norm (SVD)."""
     U, _, Vt = np.linalg.svd(S)
-    d = np.sign(np.linalg.det(U @ Vt))
+    d = np.sign(_det(U @ Vt))
     d = np.where(d == 0, 1.0, d)
     D = np.ones((len(S), 3))
     D[:, 2] = d

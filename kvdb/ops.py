@@ -323,11 +323,18 @@ def _fuse_shape_columns(
     if cols is None or len(starts) == 0:
         return
     ac, qc = cols
-    wq = 1.0 / np.maximum((sigmas[:, qc] ** 2).mean(axis=1), _EPS_VAR)
-    h, sh, q = fuse_shapes(starts, values[:, ac], sigmas[:, ac], values[:, qc], wq)
-    out_values[:, ac] = h
-    out_sigmas[:, ac] = sh
-    out_values[:, qc] = q
+    sizes = np.diff(np.r_[starts, len(values)])
+    multi = np.flatnonzero(sizes > 1)  # a group of one keeps its shape (already canonical)
+    if len(multi) == 0:
+        return
+    take = np.concatenate([np.arange(starts[g], starts[g] + sizes[g]) for g in multi])
+    sub_starts = np.r_[0, np.cumsum(sizes[multi])[:-1]]
+    v, s = values[take], sigmas[take]
+    wq = 1.0 / np.maximum((s[:, qc] ** 2).mean(axis=1), _EPS_VAR)
+    h, sh, q = fuse_shapes(sub_starts, v[:, ac], s[:, ac], v[:, qc], wq)
+    out_values[np.ix_(multi, ac)] = h
+    out_sigmas[np.ix_(multi, ac)] = sh
+    out_values[np.ix_(multi, qc)] = q
 
 
 def _fuse(values: np.ndarray, sigmas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
