@@ -14,6 +14,7 @@ __all__ = [
     "CENTROID",
     "COLOUR",
     "GEOMETRY",
+    "GIS",
     "LUV",
     "QUAT_XYZW",
     "RGB",
@@ -34,5 +35,12 @@ RGB: tuple[str, ...] = ("R", "G", "B")
 LUV: tuple[str, ...] = ("L", "u", "v")
 #: Every colour metric, in store order.
 COLOUR: tuple[str, ...] = RGB + LUV
+#: The GIS metrics of Table III.4 (the default ``imaging.gis_metrics``), dimensionless or 1/m.
+GIS: tuple[str, ...] = (
+    "slope_azimuth_divergence",
+    "slope_azimuth_convergence",
+    "slope_azimuth_homogeneity",
+    "surface_roughness",
+)
 #: The store's columns by default (:attr:`cans.config.kvdb.KvdbConfig.metrics`).
-STORE_DEFAULT: tuple[str, ...] = GEOMETRY + COLOUR
+STORE_DEFAULT: tuple[str, ...] = GEOMETRY + COLOUR + GIS

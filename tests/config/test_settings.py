@@ -130,3 +130,11 @@ def test_gis_metrics_of_the_store_must_be_computed_by_imaging():
     base = [m for m in cfg.kvdb.metrics if m not in gis]
     ok = load_config(None, ["imaging.gis_metrics=[]", f"kvdb.metrics={json.dumps(base)}"], env={})
     assert ok.kvdb.metrics == base
+
+
+def test_the_metric_name_list_and_the_config_defaults_agree():
+    from cans.config.metrics import GIS, STORE_DEFAULT
+
+    cfg = CansConfig()
+    assert tuple(cfg.kvdb.metrics) == STORE_DEFAULT
+    assert tuple(cfg.imaging.gis_metrics) == GIS
