@@ -11,6 +11,7 @@ from cans.agents.runtime.agent import RunContext
 from cans.agents.runtime.bus import InProcessBus, Topic
 from cans.agents.runtime.messages import FeaturesMsg, MatchesMsg, RGBDFrameMsg
 from cans.config import load_config
+from cans.config.metrics import COLOUR, GIS
 from cans.imaging.features import Feature
 from cans.imaging.sources.synthetic import SyntheticSource
 from cans.kvdb.store import Store
@@ -22,7 +23,9 @@ def _feature(x: float) -> Feature:
         centroid_m=np.array([x, 0.0, 1.5]),
         axes_m=np.array([0.1, 0.05, 0.02]),
         quat_xyzw=np.array([0.0, 0.0, 0.0, 1.0]),
-        means={n: 100.0 for n in ("R", "G", "B", "L", "u", "v")},
+        # every channel the store keeps (colour and the GIS metrics): a feature lacking one is
+        # left out of the buffer
+        means={n: 100.0 for n in (*COLOUR, *GIS)},
         sigmas={"x": 0.01, "y": 0.01, "z": 0.01},
     )
 
