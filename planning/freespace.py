@@ -25,7 +25,7 @@ from numba import njit
 from cans.config.errors import InputError
 from cans.config.validation import check_array
 
-__all__ = ["FREE", "FREE_STEP", "HIT_STEP", "OCCUPIED", "UNKNOWN", "FreeSpace"]
+__all__ = ["FREE", "FREE_STEP", "HIT_STEP", "OCCUPIED", "UNKNOWN", "FreeSpace", "veto_obstacles"]
 
 UNKNOWN, FREE, OCCUPIED = 0, 1, 2
 #: Log-odds steps (integers, clamped to +-``_CLAMP``): a pass through a voxel, a hit in it.
@@ -230,3 +230,70 @@ class FreeSpace:
             near[tuple(sl_hi)] |= unknown[tuple(sl_lo)]
         idx = np.argwhere(free & near)
         return self.lo + (idx + 0.5) * self.voxel
+
+    def save(self, path: Any) -> None:
+        """Write the record to ``path`` (``.npz``: ``lo_m``, ``voxel_m``, ``odds``, ``touched``)."""
+        np.savez_compressed(
+            path, lo_m=self.lo, voxel_m=np.float64(self.voxel), odds=self.odds, touched=self.touched
+        )
+
+    @classmethod
+    def load(cls, path: Any) -> FreeSpace:
+        """Read a record written by :meth:`save`."""
+        from cans.config.errors import DataError
+
+        try:
+            with np.load(path) as z:
+                lo, voxel, odds, touched = z["lo_m"], float(z["voxel_m"]), z["odds"], z["touched"]
+        except (OSError, KeyError, ValueError) as exc:
+            raise DataError(f"{path}: not a free-space record ({exc})") from None
+        if odds.shape != touched.shape or odds.ndim != 3:
+            raise DataError(f"{path}: odds {odds.shape} and touched {touched.shape} differ")
+        fs = cls(lo, lo + np.array(odds.shape) * voxel, voxel)
+        fs.odds[...] = odds
+        fs.touched[...] = touched
+        return fs
+
+
+def veto_obstacles(obstacles, free: FreeSpace, *, free_odds: int = -3, samples: int = 5):
+    """Split obstacles into those kept and those lying wholly in space seen free.
+
+    An obstacle is vetoed when every one of ``samples``**3 points spread over its body (the
+    centre, and a regular grid over its box of half extents, rotated into the world) falls in a
+    voxel of the grid whose count is at most ``free_odds`` (several rays passed through it and
+    none ended there). A map feature there is a ghost: the depth saw through it. Points outside
+    the grid, in unknown or occupied voxels keep the obstacle.
+
+    Parameters
+    ----------
+    obstacles : sequence of Obstacle
+        Map obstacles (:class:`cans.planning.obstacles.Obstacle`).
+    free : FreeSpace
+        The record.
+    free_odds : int
+        A voxel counts as confidently free at or below this log-odds count (< 0).
+    samples : int
+        Points per axis of the body grid (>= 1; 1 = the centre only).
+
+    Returns
+    -------
+    kept, vetoed : list of Obstacle
+    """
+    from cans.planning.obstacles import to_obstacles
+
+    if free_odds >= 0 or samples < 1:
+        raise InputError(f"free_odds < 0 and samples >= 1 expected, got {free_odds}, {samples}")
+    obs = to_obstacles(obstacles)
+    g = np.linspace(-1.0, 1.0, samples) if samples > 1 else np.zeros(1)
+    unit = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    kept, vetoed = [], []
+    for ob in obs:
+        pts = ob.center_m + (unit * ob.axes_m) @ ob.rotation.T
+        idx, inside = free.index(pts)
+        if not inside.all():
+            kept.append(ob)
+            continue
+        o = free.odds[idx[:, 0], idx[:, 1], idx[:, 2]]
+        t = free.touched[idx[:, 0], idx[:, 1], idx[:, 2]]
+        (vetoed if bool((t & (o <= free_odds)).all()) else kept).append(ob)
+    return kept, vetoed

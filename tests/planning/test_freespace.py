@@ -101,3 +101,20 @@ def test_far_returns_clear_space_without_a_hit_and_bad_input_is_refused():
         fs.integrate(np.ones((4, 4)), INTR, _pose(), stride=0)
     with pytest.raises(InputError, match="intrinsics"):
         fs.integrate(np.ones((4, 4)), object(), _pose())
+
+
+def test_an_obstacle_in_space_seen_free_is_vetoed_one_on_the_wall_kept(tmp_path):
+    from cans.planning.freespace import veto_obstacles
+    from cans.planning.obstacles import Obstacle
+
+    fs = _grid()
+    ghost = Obstacle("prism", [1.2, 1.5, 1.5], [0.1, 0.1, 0.1], id=1)  # in the view, before it
+    plate = Obstacle("prism", [WALL_X, 1.5, 1.5], [0.005, 0.5, 0.4], id=2)  # the wall itself
+    behind = Obstacle("ellipsoid", [2.5, 1.5, 1.5], [0.2, 0.2, 0.2], id=3)  # never seen
+    kept, vetoed = veto_obstacles([ghost, plate, behind], fs)
+    assert [o.id for o in vetoed] == [1] and [o.id for o in kept] == [2, 3]
+    # the record round-trips through a file
+    fs.save(tmp_path / "fs.npz")
+    back = FreeSpace.load(tmp_path / "fs.npz")
+    assert np.array_equal(back.odds, fs.odds) and np.array_equal(back.touched, fs.touched)
+    assert back.shape == fs.shape and np.allclose(back.lo, fs.lo)
