@@ -26,9 +26,13 @@ class KvdbConfig(Section):
     """The k-vector store."""
 
     metrics: list[str] = Field(
+        # the GIS metrics of Table III.4 are stored, fused and searchable like the others;
+        # their database uncertainty (gis_uncertainty, Table V.1: 130) leaves association as
+        # without them (docs/slam.md)
         default_factory=lambda: list(STORE_DEFAULT),
         min_length=1,
-        description="Metric columns of the Object Set table, in order",
+        description="Metric columns of the Object Set table, in order (a GIS metric here must "
+        "be one of imaging.gis_metrics, or every feature lacks it)",
     )
     uncertainty: dict[str, float] = Field(
         default_factory=_default_uncertainty,
