@@ -236,17 +236,60 @@ def _row_in_box(values, r, lo, hi, cols, skip):
     return True
 
 
+@njit(cache=True, inline="always")
+def _bs_lower_in(arr, lo, hi, a):
+    # first index in [lo, hi) of sorted arr[lo:hi] with arr[i] >= a
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if arr[mid] < a:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True, inline="always")
+def _bs_upper_in(arr, lo, hi, b):
+    # first index in [lo, hi) of sorted arr[lo:hi] with arr[i] > b
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if arr[mid] > b:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+@njit(cache=True, inline="always")
+def _bucket(v, q0, s0, nb):
+    """Bucket of the level-0 buffer holding key ``v``: ``clip(floor((v - q0) s0), 0, nb - 1)``
+    (monotone in ``v``, so the buckets of a key range are one contiguous range)."""
+    t = (np.float64(v) - q0) * s0
+    if not t >= 0.0:
+        return 0
+    if t >= nb:
+        return nb - 1
+    b = int(t)
+    return b if b < nb else nb - 1
+
+
 @njit(cache=True)
-def kv_search_many(ys, rows, k, m, q, dys, drows, nd, col, f32, values, lo, hi, qsel, cols):
+def kv_search_many(
+    ys, rows, k, m, q, dys, drows, doff, bkeys, brows, bcnt, bq0, bs0,
+    col, f32, values, lo, hi, qsel, cols,
+):  # fmt: skip
     """Conjunctive box queries answered from the 1-D k-vector of column ``col``.
 
-    For each query ``qi = qsel[t]``, the candidates come from the static part (k-vector search
-    of the key range of ``[lo[qi, col], hi[qi, col]]``, tombstones ``rows == -1`` skipped) and
-    the dynamic part (``dys[:nd]``, exact float64, binary search of the same range); each is
+    For each query ``qi = qsel[t]`` the candidates come from the three parts of the index
+    (see :mod:`cans.kvdb.kvector`): the static k-vector (``ys rows k m q``, eqs. 4.1-4.4 with
+    the exact boundary check, tombstones ``rows == -1`` skipped), each sorted run of the
+    dynamic part (``dys drows``, run ``i`` at ``[doff[i], doff[i + 1])``, binary search) and
+    the level-0 buckets (``bkeys brows``, ``bcnt[b]`` slots used in bucket ``b``, bucket map
+    ``q0 s0``, every slot of the buckets overlapping the range checked). Each candidate is
     then checked on the columns ``cols`` of ``values`` (int64: every column bounded in some
     query of the batch; the others must be ``(-inf, +inf)`` in every query). With ``f32`` the
-    keys ``ys`` are rounded float32 values: the key range is then ``[a', b']`` of
-    :func:`f32_key_bounds`, a superset, and the static candidates are checked on ``col`` too;
+    keys are rounded float32 values: the key range is then ``[a', b']`` of
+    :func:`f32_key_bounds`, a superset, and every candidate is checked on ``col`` too;
     otherwise the keys are the exact values and ``col`` is not checked again. Returns the flat
     row list (each query's rows ascending) and the per-query counts.
     """
@@ -255,6 +298,9 @@ def kv_search_many(ys, rows, k, m, q, dys, drows, nd, col, f32, values, lo, hi, 
     out = np.empty(max(16, 4 * nq), dtype=np.int32)
     n_out = 0
     skip = -1 if f32 else col
+    n_runs = doff.shape[0] - 1
+    nb = bcnt.shape[0]
+    cap = bkeys.shape[0] // nb if nb > 0 else 0
     for t in range(nq):
         qi = qsel[t]
         a = lo[qi, col]
@@ -263,11 +309,10 @@ def kv_search_many(ys, rows, k, m, q, dys, drows, nd, col, f32, values, lo, hi, 
         qhi = hi[qi]
         start = n_out
         if f32:
-            s = kv_lower(ys, k, m, q, _f32_below(a))
-            e = kv_upper(ys, k, m, q, _f32_above(b))
-        else:
-            s = kv_lower(ys, k, m, q, a)
-            e = kv_upper(ys, k, m, q, b)
+            a = _f32_below(a)
+            b = _f32_above(b)
+        s = kv_lower(ys, k, m, q, a)
+        e = kv_upper(ys, k, m, q, b)
         if e > s:
             out = _grow(out, n_out + (e - s))
             for i in range(s, e):
@@ -275,14 +320,31 @@ def kv_search_many(ys, rows, k, m, q, dys, drows, nd, col, f32, values, lo, hi, 
                 if r >= 0 and _row_in_box(values, r, qlo, qhi, cols, skip):
                     out[n_out] = r
                     n_out += 1
-        if nd > 0:
-            s = bs_lower(dys, nd, a)
-            e = bs_upper(dys, nd, b)
+        for u in range(n_runs):
+            s = _bs_lower_in(dys, doff[u], doff[u + 1], a)
+            e = _bs_upper_in(dys, s, doff[u + 1], b)
             if e > s:
                 out = _grow(out, n_out + (e - s))
                 for i in range(s, e):
                     r = drows[i]
-                    if _row_in_box(values, r, qlo, qhi, cols, col):
+                    if r >= 0 and _row_in_box(values, r, qlo, qhi, cols, skip):
+                        out[n_out] = r
+                        n_out += 1
+        if nb > 0:
+            b0 = _bucket(a, bq0, bs0, nb)
+            b1 = _bucket(b, bq0, bs0, nb)
+            for bk in range(b0, b1 + 1):
+                base = bk * cap
+                c = bcnt[bk]
+                if c == 0:
+                    continue
+                out = _grow(out, n_out + c)
+                for i in range(base, base + c):
+                    r = brows[i]
+                    if r < 0:
+                        continue
+                    y = bkeys[i]
+                    if y >= a and y <= b and _row_in_box(values, r, qlo, qhi, cols, skip):
                         out[n_out] = r
                         n_out += 1
         if n_out - start > 1:
@@ -291,9 +353,43 @@ def kv_search_many(ys, rows, k, m, q, dys, drows, nd, col, f32, values, lo, hi, 
     return out[:n_out], counts
 
 
+@njit(cache=True)
+def kv_candidates(ys, rows, k, m, q, dys, drows, doff, bkeys, brows, bcnt, bq0, bs0, a, b):
+    """Rows of every part of a 1-D index whose key lies in ``[a, b]`` (key bounds; unsorted):
+    the stand-alone :meth:`KVector.search`, which checks float32 keys on its source."""
+    n_runs = doff.shape[0] - 1
+    nb = bcnt.shape[0]
+    cap = bkeys.shape[0] // nb if nb > 0 else 0
+    s = kv_lower(ys, k, m, q, a)
+    e = kv_upper(ys, k, m, q, b)
+    out = np.empty(max(16, e - s), dtype=np.int32)
+    n_out = 0
+    for i in range(s, e):
+        if rows[i] >= 0:
+            out[n_out] = rows[i]
+            n_out += 1
+    for u in range(n_runs):
+        s = _bs_lower_in(dys, doff[u], doff[u + 1], a)
+        e = _bs_upper_in(dys, s, doff[u + 1], b)
+        out = _grow(out, n_out + (e - s))
+        for i in range(s, e):
+            if drows[i] >= 0:
+                out[n_out] = drows[i]
+                n_out += 1
+    if nb > 0:
+        for bk in range(_bucket(a, bq0, bs0, nb), _bucket(b, bq0, bs0, nb) + 1):
+            out = _grow(out, n_out + bcnt[bk])
+            for i in range(bk * cap, bk * cap + bcnt[bk]):
+                if brows[i] >= 0 and bkeys[i] >= a and bkeys[i] <= b:
+                    out[n_out] = brows[i]
+                    n_out += 1
+    return out[:n_out]
+
+
 @njit(cache=True, inline="always")
 def kv_estimate_one(ys, k, m, q, nd, a, b):
-    """:func:`kv_estimate` of one range ``[a, b]`` (a float)."""
+    """:func:`kv_estimate` of one range ``[a, b]`` (a float): the static k-vector's count
+    scaled by the entries of the dynamic part (``nd``)."""
     n = ys.shape[0]
     if n == 0:
         return np.float64(nd)
@@ -329,50 +425,129 @@ def kv_estimate(ys, k, m, q, nd, lo, hi, col, qsel):
 
 
 # --------------------------------------------------------------------------------------------
-# dynamic part of a 1-D k-vector: a sorted side list
+# dynamic part of a 1-D k-vector: level-0 buckets and sorted runs merged geometrically
 
 
 @njit(cache=True, nogil=True)
-def sorted_merge_insert(dys, drows, nd, vals, rws):
-    """Merge sorted (vals, rws) into the sorted side list ``dys[:nd]`` in place, from the end.
+def l0_insert(bkeys, brows, bcnt, bq0, bs0, vals, rws, i0, f32):
+    """Append ``(vals[i], rws[i])``, ``i >= i0``, to their level-0 buckets, in order.
 
-    ``dys``/``drows`` must have room for ``nd + len(vals)`` entries. Returns the new length.
+    ``vals`` are float64 values; with ``f32`` (float32 ``bkeys``) they are clipped to the
+    float32 range and rounded to nearest here, as :func:`cans.kvdb.kvector._to_key` does.
+    Stops at the first entry whose bucket is full and returns its index (``len(vals)`` when
+    all went in): the caller then flushes the buckets into a run and continues from there.
     """
-    b = vals.shape[0]
-    if b == 0:
-        return nd
-    i = nd - 1
-    j = b - 1
-    w = nd + b - 1
-    while j >= 0:
-        vj = vals[j]
-        if i >= 0 and dys[i] > vj:
-            dys[w] = dys[i]
-            drows[w] = drows[i]
-            i -= 1
-        else:
-            dys[w] = vj
-            drows[w] = rws[j]
-            j -= 1
-        w -= 1
-    return nd + b
+    nb = bcnt.shape[0]
+    cap = bkeys.shape[0] // nb
+    n = vals.shape[0]
+    for i in range(i0, n):
+        y = vals[i]
+        if f32:
+            y = np.float64(np.float32(min(max(y, -_F32MAX), _F32MAX)))
+        bk = _bucket(y, bq0, bs0, nb)
+        c = bcnt[bk]
+        if c == cap:
+            return i
+        w = bk * cap + c
+        bkeys[w] = y
+        brows[w] = rws[i]
+        bcnt[bk] = c + 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def l0_flush(bkeys, brows, bcnt, dys, drows, w):
+    """Write the live level-0 entries to ``dys``/``drows`` from ``w`` on as one sorted run
+    (buckets in order, each sorted by insertion: they hold disjoint key ranges) and empty the
+    buckets. Returns the end of the run."""
+    nb = bcnt.shape[0]
+    cap = bkeys.shape[0] // nb
+    for bk in range(nb):
+        c = bcnt[bk]
+        if c == 0:
+            continue
+        base = bk * cap
+        s = w
+        for i in range(base, base + c):
+            r = brows[i]
+            if r < 0:
+                continue
+            y = bkeys[i]
+            j = w - 1
+            while j >= s and dys[j] > y:
+                dys[j + 1] = dys[j]
+                drows[j + 1] = drows[j]
+                j -= 1
+            dys[j + 1] = y
+            drows[j + 1] = r
+            w += 1
+        bcnt[bk] = 0
+    return w
+
+
+@njit(cache=True, nogil=True)
+def merge_runs(dys, drows, s1, e1, e2, tk, tr):
+    """Merge the adjacent sorted runs ``[s1, e1)`` and ``[e1, e2)`` in place (the first is
+    copied to ``tk``/``tr``, room for ``e1 - s1``), dropping tombstones (row -1); ties keep
+    the first run's entries first. Returns the end of the merged run."""
+    na = 0
+    for i in range(s1, e1):
+        if drows[i] >= 0:
+            tk[na] = dys[i]
+            tr[na] = drows[i]
+            na += 1
+    # compact the second run's tombstones first, so that the merge loop has no branch on
+    # them (the loop below then runs on two clean sorted runs)
+    e = e1
+    for j in range(e1, e2):
+        if drows[j] >= 0:
+            dys[e] = dys[j]
+            drows[e] = drows[j]
+            e += 1
+    i = 0
+    j = e1
+    w = s1
+    while i < na and j < e:
+        y = dys[j]
+        x = tk[i]
+        take = y < x
+        dys[w] = y if take else x
+        drows[w] = drows[j] if take else tr[i]
+        j += take
+        i += 1 - take
+        w += 1
+    while i < na:
+        dys[w] = tk[i]
+        drows[w] = tr[i]
+        i += 1
+        w += 1
+    while j < e:
+        dys[w] = dys[j]
+        drows[w] = drows[j]
+        j += 1
+        w += 1
+    return w
 
 
 @njit(cache=True)
-def kv_delete(ys, rows, k, m, q, dys, drows, nd, vals, vlo, vhi, rws):
-    """Delete rows ``rws`` whose indexed values are ``vals`` from both parts of a 1-D index.
+def kv_delete(
+    ys, rows, k, m, q, dys, drows, doff, bkeys, brows, bcnt, bq0, bs0, vals, vlo, vhi, rws
+):  # fmt: skip
+    """Delete rows ``rws`` whose indexed values are ``vals`` from every part of a 1-D index.
 
-    ``[vlo, vhi]`` is the key range holding each value's static key (the value itself for
-    exact keys, its float32 neighbours for rounded keys). Static entries become tombstones (``rows[i] = -1``); dynamic entries are removed and the
-    side list compacted. Returns ``(new nd, deleted from static, deleted from dynamic, missing)``.
+    ``[vlo, vhi]`` is the key range holding each value's key (the value itself for exact
+    keys, its float32 neighbours for rounded keys). Every deleted entry becomes a tombstone
+    (row -1; merges and rebuilds drop them). Returns ``(deleted from the static part,
+    deleted from the dynamic part, missing)``.
     """
     b = vals.shape[0]
     n_static = 0
     n_dyn = 0
     missing = 0
-    mark = False
+    n_runs = doff.shape[0] - 1
+    nb = bcnt.shape[0]
+    cap = bkeys.shape[0] // nb if nb > 0 else 0
     for t in range(b):
-        v = vals[t]
         r = rws[t]
         s = kv_lower(ys, k, m, q, vlo[t])
         e = kv_upper(ys, k, m, q, vhi[t])
@@ -383,39 +558,48 @@ def kv_delete(ys, rows, k, m, q, dys, drows, nd, vals, vlo, vhi, rws):
                 n_static += 1
                 found = True
                 break
-        if not found and nd > 0:
-            s = bs_lower(dys, nd, v)
-            e = bs_upper(dys, nd, v)
+        u = 0
+        while not found and u < n_runs:
+            s = _bs_lower_in(dys, doff[u], doff[u + 1], vlo[t])
+            e = _bs_upper_in(dys, s, doff[u + 1], vhi[t])
             for i in range(s, e):
                 if drows[i] == r:
                     drows[i] = -1
                     n_dyn += 1
-                    mark = True
                     found = True
+                    break
+            u += 1
+        if not found and nb > 0:
+            b0 = _bucket(vlo[t], bq0, bs0, nb)
+            b1 = _bucket(vhi[t], bq0, bs0, nb)
+            for bk in range(b0, b1 + 1):
+                for i in range(bk * cap, bk * cap + bcnt[bk]):
+                    if brows[i] == r:
+                        brows[i] = -1
+                        n_dyn += 1
+                        found = True
+                        break
+                if found:
                     break
         if not found:
             missing += 1
-    if mark:
-        w = 0
-        for i in range(nd):
-            if drows[i] >= 0:
-                dys[w] = dys[i]
-                drows[w] = drows[i]
-                w += 1
-        nd = w
-    return nd, n_static, n_dyn, missing
+    return n_static, n_dyn, missing
 
 
 @njit(cache=True, nogil=True)
 def kv_collect(ys, rows, dys, drows, nd):
-    """Every live (value, row) pair of both parts, sorted by value (a merge)."""
+    """Every live (key, row) pair of the static part and the sorted run ``dys[:nd]``, sorted
+    by key (a merge; ties: static first). Keys keep the dtype of ``ys``."""
     n = ys.shape[0]
     live = 0
     for i in range(n):
         if rows[i] >= 0:
             live += 1
-    tot = live + nd
-    v = np.empty(tot, dtype=np.float64)
+    for j in range(nd):
+        if drows[j] >= 0:
+            live += 1
+    tot = live
+    v = np.empty(tot, dtype=ys.dtype)
     r = np.empty(tot, dtype=np.int32)
     i = 0
     j = 0
@@ -423,6 +607,8 @@ def kv_collect(ys, rows, dys, drows, nd):
     while w < tot:
         while i < n and rows[i] < 0:
             i += 1
+        while j < nd and drows[j] < 0:
+            j += 1
         if i < n and (j >= nd or ys[i] <= dys[j]):
             v[w] = ys[i]
             r[w] = rows[i]
@@ -463,18 +649,21 @@ def nd_cells(coords, glo, ginv, nc):
 
 
 @njit(cache=True, nogil=True)
-def nd_build(coords, rws, cell, n_cells, svals):
-    """Counting sort of the points by cell: ``cell_start`` (n_cells + 1) and slot rows; the
-    coordinates are written to ``svals`` (n, D) in slot order."""
+def nd_build(coords, rws, cell, n_cells, slack, svals_dtype):
+    """Counting sort of the points by cell into slots with ``slack`` free slots after each
+    cell's points: ``cell_start`` (n_cells + 1), slot rows (-1 = free) and the coordinates in
+    slot order (``svals``, (slots, D) of ``svals_dtype``)."""
     n = coords.shape[0]
     dim = coords.shape[1]
     start = np.zeros(n_cells + 1, dtype=np.int32)
     for i in range(n):
         start[cell[i] + 1] += 1
     for c in range(n_cells):
-        start[c + 1] += start[c]
+        start[c + 1] += start[c] + slack
+    total = start[n_cells]
     fill = start[:n_cells].copy()
-    srows = np.empty(n, dtype=np.int32)
+    srows = np.full(total, -1, dtype=np.int32)
+    svals = np.zeros((total, dim), dtype=svals_dtype)
     for i in range(n):
         c = cell[i]
         s = fill[c]
@@ -660,15 +849,45 @@ def nd_estimate_one(dims, glo, ginv, nc, cell_load, lo, hi):
 
 
 @njit(cache=True)
-def nd_insert(ohead, orow, onext, ovals, n_ovf, cell, rws, coords):
-    """Chain new points into the overflow pool of their cells (room must exist)."""
+def nd_insert(start, srows, svals, ohead, orow, onext, ovals, n_ovf, cell, rws, coords):
+    """Put new points into a free slot of their cell, or chain them into the overflow pool
+    of the cell when it has none (the pool must have room for every point). Returns the new
+    pool length.
+
+    In passes over the batch (the cell starts, then the slots, then the coordinates): each
+    pass's memory reads are independent of one another, so the processor keeps many cache
+    misses in flight instead of one chain of dependent misses per point (about twice as fast
+    at 10^6 cells).
+    """
+    b = rws.shape[0]
     dim = coords.shape[1]
-    for i in range(rws.shape[0]):
+    s0 = np.empty(b, dtype=np.int64)
+    s1 = np.empty(b, dtype=np.int64)
+    for i in range(b):
+        c = cell[i]
+        s0[i] = start[c]
+        s1[i] = start[c + 1]
+    slot = np.empty(b, dtype=np.int64)
+    for i in range(b):
+        w = -1
+        for s in range(s0[i], s1[i]):
+            if srows[s] < 0:
+                w = s
+                break
+        if w >= 0:
+            srows[w] = rws[i]  # at once: a later point of the same cell sees the slot taken
+        slot[i] = w
+    for i in range(b):
+        w = slot[i]
+        if w >= 0:
+            for d in range(dim):
+                svals[w, d] = coords[i, d]
+            continue
+        c = cell[i]
         h = n_ovf
         orow[h] = rws[i]
         for d in range(dim):
             ovals[h, d] = coords[i, d]
-        c = cell[i]
         onext[h] = ohead[c]
         ohead[c] = h
         n_ovf += 1
@@ -757,31 +976,15 @@ def gather_rows(rows, kinds, code, limit, ids, values, n_obs):
 
 @njit(cache=True)
 def kv_query_rows(
-    ys,
-    rows,
-    k,
-    m,
-    q,
-    dys,
-    drows,
-    nd,
-    col,
-    f32,
-    values,
-    lo,
-    hi,
-    cols,
-    kinds,
-    code,
-    limit,
-    ids,
-    n_obs,
-):
+    ys, rows, k, m, q, dys, drows, doff, bkeys, brows, bcnt, bq0, bs0,
+    col, f32, values, lo, hi, cols, kinds, code, limit, ids, n_obs,
+):  # fmt: skip
     """One box answered from a 1-D k-vector (:func:`kv_search_many`), its rows gathered
     (:func:`gather_rows`, same return), in one call."""
     flat, _ = kv_search_many(
-        ys, rows, k, m, q, dys, drows, nd, col, f32, values, lo, hi, np.zeros(1, np.int64), cols
-    )
+        ys, rows, k, m, q, dys, drows, doff, bkeys, brows, bcnt, bq0, bs0,
+        col, f32, values, lo, hi, np.zeros(1, np.int64), cols,
+    )  # fmt: skip
     return gather_rows(flat, kinds, code, limit, ids, values, n_obs)
 
 

@@ -78,6 +78,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=[500, 5000],
         help="store sizes of the single-call timing (rows)",
     )
+    parser.add_argument(
+        "--sustain-rows",
+        type=int,
+        default=1000000,
+        help="sustained inserts: rows inserted in batches of 1000 into a store of the largest "
+        "--sizes N, reported per window of --sustain-window rows beside cKDTree rebuilds "
+        "(0: skip)",
+    )
+    parser.add_argument(
+        "--sustain-window", type=int, default=100000, help="rows per window of --sustain-rows"
+    )
     parser.add_argument("--repeat", type=int, default=5, help="repeats per timing (best of)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the workload")
     parser.add_argument(
@@ -162,6 +173,106 @@ def _warmup():
         ops.collapse_buffer(b)
         s.rebuild(compact=False)
         s.rebuild()
+        # the log-structured dynamic part: level-0 flushes, run merges (with tombstones) and
+        # the fold into the static part, each with a search in between
+        s = Store(METRICS, cfg)
+        s.add(v[:200], None, "ellipsoid")
+        for _ in range(12):
+            ids = s.add(np.clip(_workload(rng, 100), v.min(0), v.max(0)), None, "prism")
+            s.remove(ids[:3])
+            s.search_many_flat(lo, hi)
+            s.search(lo[0], hi[0])
+
+
+def _sustained(n, rows, window, batch, q, rng, repeat):
+    """Sustained dynamic inserts (issue 15, item 5): ``rows`` rows in batches of ``batch``
+    into a store of ``n`` rows, timed per window of ``window`` rows, each window followed by
+    the association queries on the store and a cKDTree rebuilt over every row (the peer).
+
+    Returns ``{"windows": [...], "summary": {...}}``; the store's answers are compared with
+    the cKDTree's in every window and with the compiled full scan after the last one.
+    """
+    import time
+
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from cans.kvdb import _kernels as K
+    from cans.kvdb.store import Store
+
+    values = _workload(rng, n)
+    _, lo, hi = _boxes(rng, values, q)
+    half = np.array(HALF)
+    centre = (lo + hi) / 2 / half
+    store = Store(METRICS)
+    store.add(values, None, "ellipsoid")
+    store.reserve(n + rows)
+    mins, maxs = values.min(axis=0), values.max(axis=0)
+    parts = [values]
+    windows = []
+    tot_wall = tot_cpu = 0.0
+    for w in range(max(1, rows // window)):
+        batches = [np.clip(_workload(rng, batch), mins, maxs) for _ in range(window // batch)]
+        r0 = store.stats.total_static_rebuilds
+        c0 = time.process_time()
+        t0 = time.perf_counter()
+        for b in batches:
+            store.add(b, None, "prism")
+        wall = time.perf_counter() - t0
+        cpu_s = time.process_time() - c0
+        tot_wall += wall
+        tot_cpu += cpu_s
+        parts.extend(batches)
+        cpu: dict = {}
+        t_q, (flat, off) = _timeit(lambda: store.search_many_flat(lo, hi), repeat, cpu)
+        every = np.vstack(parts)
+        t1 = time.perf_counter()
+        tree = cKDTree(every / half)
+        t_tree = time.perf_counter() - t1
+        t_tq, res = _timeit(lambda t=tree: t.query_ball_point(centre, r=1.0, p=np.inf), 1)
+        o = off.tolist()
+        differ = sum(
+            not np.array_equal(flat[o[i] : o[i + 1]], np.sort(np.asarray(res[i], dtype=np.int64)))
+            for i in range(q)
+        )
+        kv = store._kv[0]
+        windows.append(
+            {
+                "rows_inserted": (w + 1) * window,
+                "store_rows": len(store),
+                "rows_per_s": window / wall,
+                "cpu_rows_per_s": window / cpu_s,
+                "static_rebuilds": store.stats.total_static_rebuilds - r0,
+                "runs_x": kv.n_runs,
+                "us_per_query": t_q / q * 1e6,
+                "cpu_us_per_query": cpu["s"] / q * 1e6,
+                "ckdtree_rebuild_ms": t_tree * 1e3,
+                "ckdtree_rebuild_rows_per_s": window / t_tree,
+                "ckdtree_us_per_query": t_tq / q * 1e6,
+                "differ_from_ckdtree": int(differ),
+            }
+        )
+    every = np.vstack(parts)
+    tf, tc = K.scan_many(
+        every, np.ones(every.shape[0], np.bool_), every.shape[0], lo, hi, np.arange(q)
+    )
+    flat, off = store.search_many_flat(lo, hi)
+    exact = bool(np.array_equal(flat, tf) and np.array_equal(np.diff(off), tc))
+    summary = {
+        "n": n,
+        "rows": len(windows) * window,
+        "batch": batch,
+        "rows_per_s": len(windows) * window / tot_wall,
+        "cpu_rows_per_s": len(windows) * window / tot_cpu,
+        "min_window_rows_per_s": min(x["rows_per_s"] for x in windows),
+        "max_us_per_query": max(x["us_per_query"] for x in windows),
+        "max_cpu_us_per_query": max(x["cpu_us_per_query"] for x in windows),
+        "exact_at_end": exact,
+        "differ_from_ckdtree": sum(x["differ_from_ckdtree"] for x in windows),
+        "rows_per_s_target": 2e6,
+        "us_per_query_target": 2.0,
+    }
+    return {"windows": windows, "summary": summary}
 
 
 def _fit(form: str, n, t, z):
@@ -712,6 +823,12 @@ def main(args: argparse.Namespace) -> int:
         "memory": {str(n): v for n, v in memory.items()},
         "targets": targets,
     }
+    if args.sustain_rows > 0:
+        say(f"[sustained inserts] N = {top} + {args.sustain_rows}", flush=True)
+        window = max(1000, min(args.sustain_window, args.sustain_rows))
+        report["sustained"] = _sustained(
+            top, args.sustain_rows, window, 1000, args.queries, rng, min(args.repeat, 3)
+        )
     if args.single_calls > 0:
         single = {}
         for n in sorted(set(args.single_sizes)):
@@ -773,6 +890,32 @@ def main(args: argparse.Namespace) -> int:
                     f"{n:>8s}  {name:28s}{r['median_us']:11.1f}{r['p99_us']:9.1f}"
                     f"{r['mismatches']:7d}"
                 )
+    if "sustained" in report:
+        sus = report["sustained"]
+        sm = sus["summary"]
+        print(
+            f"\nSustained inserts: {sm['rows']} rows in batches of {sm['batch']} into N = "
+            f"{sm['n']} (per window; the cKDTree rebuilt over every row after each window)"
+        )
+        print(
+            f"{'inserted':>9s}{'rows':>9s}{'M rows/s':>9s}{'cpu':>7s}{'rebuilds':>9s}{'runs':>5s}"
+            f"{'us/q':>7s}{'cpu':>6s}{'kd build ms':>12s}{'kd M rows/s':>12s}{'kd us/q':>8s}"
+            f"{'differ':>7s}"
+        )
+        for x in sus["windows"]:
+            print(
+                f"{x['rows_inserted']:9d}{x['store_rows']:9d}{x['rows_per_s'] / 1e6:9.2f}"
+                f"{x['cpu_rows_per_s'] / 1e6:7.2f}{x['static_rebuilds']:9d}{x['runs_x']:5d}"
+                f"{x['us_per_query']:7.2f}{x['cpu_us_per_query']:6.2f}"
+                f"{x['ckdtree_rebuild_ms']:12.0f}{x['ckdtree_rebuild_rows_per_s'] / 1e6:12.2f}"
+                f"{x['ckdtree_us_per_query']:8.2f}{x['differ_from_ckdtree']:7d}"
+            )
+        print(
+            f"over all windows: {sm['rows_per_s'] / 1e6:.2f} M rows/s (cpu "
+            f"{sm['cpu_rows_per_s'] / 1e6:.2f}), slowest window {sm['min_window_rows_per_s'] / 1e6:.2f}"
+            f"; queries at most {sm['max_us_per_query']:.2f} us (cpu {sm['max_cpu_us_per_query']:.2f})"
+            f"; exact at the end: {sm['exact_at_end']}"
+        )
     print(f"\nTargets at N = {top}:")
     for k, v in targets.items():
         print(f"  {k}: {v}")

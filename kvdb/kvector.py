@@ -14,14 +14,25 @@ differs from it only by entries in the two boundary bins, which are checked exac
 search inside the bracket ``[k(j - 1), k(j + 1)]``, widened if floating-point rounding ever
 moved it), so the result is exact.
 
-Dynamic part (section IV.F): rows inserted after the last static build go into a small sorted
-side list (searched by binary search) instead of shifting the whole static list; rows removed
-from the static part become tombstones (row ``-1``). The allowance of eq. 4.14,
-``A = n_B / (n_old - 1)`` with ``n_B`` the inserts and deletes since the last static build and
-``n_old`` the rows of that build (the magnitude of ``1 - m_old / m_new``), and the extremes
-``[y_min, y_max]`` of the static build decide when the metric reverts to a static sort and
-build: :meth:`KVector.insert` rebuilds when ``A`` would reach the threshold or a value falls
-outside ``[y_min, y_max]``.
+Dynamic part (section IV.F), log-structured so that sustained inserts stay cheap: rows
+inserted after the static build go first into *level-0 buckets* (the value range of the
+static build cut into equal buckets of a few dozen slots; an insert is an append to its
+bucket, no sort), which are flushed as one *sorted run* when a bucket fills (each bucket sorted
+on its own: they hold disjoint ranges). Runs are kept in decreasing size and the two newest
+are merged while the older is not larger (a binary counter, so an entry is merged
+O(log(n / run)) times); once the runs hold as many entries as the static part, everything is
+folded into a new static sort and build (eqs. 4.11-4.13 again), so the static part always
+holds at least half the entries. A search reads the static k-vector, each run (binary search)
+and the buckets overlapping the range. Deleted entries become tombstones (row ``-1``)
+wherever they are; merges and builds drop them.
+
+The allowance of eq. 4.14, ``A = n_B / (n_old - 1)`` (the magnitude of
+``1 - m_old / m_new``), measures how far the static line has drifted from the entries it
+maps. Here an insert never touches a built k-vector (it lands in a bucket or a run with its
+own range), so ``n_B`` counts the entries *removed* from the static part since its build
+(deletes, and the old side of moves); when ``A`` would reach ``allowance_threshold`` the
+metric reverts to a static sort and build. ``allowance_threshold = 0`` keeps the static
+k-vector of the thesis: every change rebuilds.
 
 References
 ----------
@@ -40,6 +51,13 @@ from cans.kvdb import _kernels as K
 __all__ = ["KVector", "key_hi", "key_lo"]
 
 _F32MAX = float(np.finfo(np.float32).max)
+# level-0 buckets: slots per bucket, static entries per bucket, most buckets. 16384 x 32 slots
+# take 4 MB (float32 keys) and flush every ~300 000 uniform inserts (see docs/kvdb.md)
+_L0_CAP = 32
+_L0_LOAD = 32
+_L0_MAX_BUCKETS = 16384
+_EMPTY_KEYS = {"float32": np.empty(0, np.float32), "float64": np.empty(0, np.float64)}
+_EMPTY_ROWS = np.empty(0, np.int32)
 
 
 def _to_key(y: np.ndarray, dtype) -> np.ndarray:
@@ -179,15 +197,89 @@ class KVector:
         self.n_old = n
         self.n_changes = 0
         self.n_dead = 0
-        self.dys = np.empty(16, dtype=np.float64)
-        self.drows = np.empty(16, dtype=np.int32)
-        self.nd = 0
         self.n_static_builds += 1
+        self._reset_dynamic()
+
+    def _reset_dynamic(self) -> None:
+        kd = self.key_dtype
+        self.dys = np.empty(0, dtype=kd)  # the runs, newest last: run i at doff[i]:doff[i+1]
+        self.drows = np.empty(0, dtype=np.int32)
+        self.doff = np.zeros(1, dtype=np.int64)
+        self._tk = np.empty(0, dtype=kd)  # merge scratch
+        self._tr = np.empty(0, dtype=np.int32)
+        # level-0 buckets (allocated by the first insert): about one per _L0_LOAD static
+        # entries, a power of two up to _L0_MAX_BUCKETS, _L0_CAP slots each
+        nb = 1
+        while nb < _L0_MAX_BUCKETS and nb * _L0_LOAD < self.n_old:
+            nb *= 2
+        self._l0_buckets = nb
+        self.bkeys = _EMPTY_KEYS[np.dtype(kd).name]
+        self.brows = _EMPTY_ROWS
+        self.bcnt = _EMPTY_ROWS
+        span = self.y_max - self.y_min
+        self.bq0 = float(self.y_min)
+        self.bs0 = float(nb / span) if span > 0 and np.isfinite(nb / span) else 0.0
+        self.n_l0 = 0  # level-0 slots used (tombstones included)
+        self.nd = 0  # live entries of the dynamic part (runs and buckets)
+        self.n_ddead = 0  # tombstones in the dynamic part
+
+    def dyn_args(self) -> tuple:
+        """The dynamic part as the kernels take it: ``(dys, drows, doff, bkeys, brows, bcnt,
+        bq0, bs0)``."""
+        return (
+            self.dys, self.drows, self.doff, self.bkeys, self.brows, self.bcnt, self.bq0, self.bs0
+        )  # fmt: skip
 
     def rebuild(self) -> None:
         """Static sort and build of every live entry (folds the dynamic part in)."""
-        v, r = K.kv_collect(self.ys, self.rows, self.dys, self.drows, self.nd)
+        v, r = self._collect()
         self._build(v, r, presorted=True)
+
+    def _collect(self) -> tuple[np.ndarray, np.ndarray]:
+        # every live (key, row), sorted: flush level 0, merge every run into one, then merge
+        # that with the static part
+        self._flush_l0(cascade=False)
+        while self.doff.shape[0] > 2:
+            self._merge_top()
+        return K.kv_collect(self.ys, self.rows, self.dys, self.drows, int(self.doff[-1]))
+
+    def _ensure_runs(self, extra: int) -> None:
+        need = int(self.doff[-1]) + extra
+        if need > self.dys.shape[0]:
+            cap = max(need, 2 * self.dys.shape[0], 1024)
+            dys = np.empty(cap, dtype=self.key_dtype)
+            drows = np.empty(cap, dtype=np.int32)
+            e = int(self.doff[-1])
+            dys[:e] = self.dys[:e]
+            drows[:e] = self.drows[:e]
+            self.dys, self.drows = dys, drows
+
+    def _flush_l0(self, *, cascade: bool = True) -> None:
+        """Level-0 buckets -> one new sorted run; then merge runs (and fold) by the rules."""
+        if self.n_l0 == 0:
+            return
+        self._ensure_runs(self.n_l0)
+        e0 = int(self.doff[-1])
+        e1 = int(K.l0_flush(self.bkeys, self.brows, self.bcnt, self.dys, self.drows, e0))
+        self.n_ddead -= self.n_l0 - (e1 - e0)  # tombstones of the buckets were dropped
+        self.n_l0 = 0
+        if e1 > e0:
+            self.doff = np.append(self.doff, e1)
+        if cascade:
+            sizes = np.diff(self.doff)
+            while sizes.shape[0] >= 2 and sizes[-2] <= sizes[-1]:
+                self._merge_top()
+                sizes = np.diff(self.doff)
+
+    def _merge_top(self) -> None:
+        s1, e1, e2 = (int(x) for x in self.doff[-3:])
+        if self._tk.shape[0] < e1 - s1:
+            cap = max(e1 - s1, 2 * self._tk.shape[0])
+            self._tk = np.empty(cap, dtype=self.key_dtype)
+            self._tr = np.empty(cap, dtype=np.int32)
+        w = int(K.merge_runs(self.dys, self.drows, s1, e1, e2, self._tk, self._tr))
+        self.n_ddead -= e2 - w  # tombstones dropped by the merge
+        self.doff = np.append(self.doff[:-2], w) if w > s1 else self.doff[:-2].copy()
 
     # ---------------------------------------------------------------- properties
     def __len__(self) -> int:
@@ -195,19 +287,29 @@ class KVector:
 
     @property
     def allowance(self) -> float:
-        """A of eq. 4.14: changes since the last static build over ``n_old - 1``."""
+        """A of eq. 4.14: entries removed from the static part since its build over
+        ``n_old - 1`` (inserts never change a built k-vector here, see the module notes)."""
         return self.n_changes / max(self.n_old - 1, 1)
+
+    @property
+    def n_runs(self) -> int:
+        """Sorted runs in the dynamic part (level-0 buckets not counted)."""
+        return int(self.doff.shape[0] - 1)
 
     @property
     def nbytes(self) -> int:
         """Bytes held by the index arrays."""
-        return (
-            self.ys.nbytes + self.rows.nbytes + self.k.nbytes + self.dys.nbytes + self.drows.nbytes
-        )
+        return sum(
+            a.nbytes
+            for a in (
+                self.ys, self.rows, self.k, self.dys, self.drows, self.doff, self._tk, self._tr,
+                self.bkeys, self.brows, self.bcnt,
+            )
+        )  # fmt: skip
 
     # ---------------------------------------------------------------- search
     def search(self, a: float, b: float) -> np.ndarray:
-        """Rows whose value ``y`` satisfies ``a <= y <= b``: static part, then dynamic part.
+        """Rows whose value ``y`` satisfies ``a <= y <= b``, ascending.
 
         NaN bounds mean unbounded on that side; ``a > b`` raises :class:`InputError`.
         """
@@ -218,22 +320,17 @@ class KVector:
         exact = self.key_dtype == np.float64
         if not exact and self.source is None:
             raise InputError("search: float32 keys need a source of exact values")
+        cand = self._candidates(a, b)
+        if not exact and cand.size:
+            v = np.asarray(self.source(cand), dtype=np.float64)
+            cand = cand[(v >= a) & (v <= b)]
+        return np.sort(cand)
+
+    def _candidates(self, a: float, b: float) -> np.ndarray:
+        # rows whose key lies in the key range of [a, b] (every part of the index)
         ka = float(key_lo(a, self.key_dtype))
         kb = float(key_hi(b, self.key_dtype))
-        s = K.kv_lower(self.ys, self.k, self.m, self.q, ka)
-        e = K.kv_upper(self.ys, self.k, self.m, self.q, kb)
-        main = self.rows[s:e]
-        if self.n_dead:
-            main = main[main >= 0]
-        if not exact and main.size:
-            v = np.asarray(self.source(main), dtype=np.float64)
-            main = main[(v >= a) & (v <= b)]
-        if self.nd:
-            ds = K.bs_lower(self.dys, self.nd, a)
-            de = K.bs_upper(self.dys, self.nd, b)
-            if de > ds:
-                return np.concatenate([main, self.drows[ds:de]])
-        return main.copy()
+        return K.kv_candidates(self.ys, self.rows, self.k, self.m, self.q, *self.dyn_args(), ka, kb)
 
     def bounds(self, a: float, b: float) -> tuple[int, int]:
         """Slots ``[start, end)`` of the static part whose keys lie in ``[a, b]`` (0-based).
@@ -247,58 +344,70 @@ class KVector:
         )
 
     # ---------------------------------------------------------------- dynamic operations
-    def needs_rebuild(self, values: np.ndarray, extra_changes: int) -> bool:
-        """Whether adding ``values`` (and ``extra_changes``) breaks the rules of section IV.F."""
-        if values.size == 0:
-            return self._breaks(extra_changes, 0.0, 0.0, False)
-        return self._breaks(extra_changes, float(values.min()), float(values.max()), True)
+    def needs_rebuild(self, n_del: int, n_ins: int) -> bool:
+        """Whether ``n_del`` deletes and ``n_ins`` inserts take a static sort and build.
 
-    def _breaks(self, extra: int, vmin: float, vmax: float, check_range: bool) -> bool:
-        a_new = (self.n_changes + extra) / max(self.n_old - 1, 1)
-        if self.n_old < 2 or a_new >= self.allowance_threshold:
-            return True
-        if not check_range:
+        True for an index of fewer than two entries at its build, for every change with
+        ``allowance_threshold = 0``, and when ``A`` with the deletes reaches the threshold.
+        """
+        if n_del + n_ins == 0:
             return False
-        if self.key_dtype != np.float64:
-            # compare in key space: rounding is monotone, so a value inside the range of the
-            # build never looks outside it
-            vmin, vmax = (float(x) for x in _to_key(np.array([vmin, vmax]), self.key_dtype))
-        return vmin < self.y_min or vmax > self.y_max
+        thr = self.allowance_threshold
+        if thr == 0 or (n_ins and self.n_old < 2):
+            return True
+        # deletes push A up; an insert meeting an A already at the threshold rebuilds too
+        return (self.n_changes + n_del) / max(self.n_old - 1, 1) >= thr
 
     def insert(self, values, rows) -> bool:
-        """Insert ``rows`` with ``values``; returns True if it took a static rebuild.
+        """Insert ``rows`` with ``values``; returns True if it took a static build.
 
-        Dynamic path (section IV.F): each value's place in the sorted side list is found by
-        binary search and the entry shifted in; the allowance then grows by ``len(values)``.
+        Dynamic path: the entries are appended to their level-0 buckets (a full bucket flushes
+        the buckets into a sorted run first); runs merge, and fold into the static part, by
+        the rules of the module notes.
         """
         v = check_array(values, "values", ndim=1, finite=True)
         r = _check_rows(rows, v.shape[0])
         if v.shape[0] == 0:
             return False
-        return self._insert(v, r, float(v.min()), float(v.max()))
+        return self._insert(v, r)
 
-    def _insert(self, v: np.ndarray, r: np.ndarray, vmin: float, vmax: float) -> bool:
-        # v float64 contiguous, r int32, both checked by the caller
-        if self._breaks(v.shape[0], vmin, vmax, True):
-            cv, cr = K.kv_collect(self.ys, self.rows, self.dys, self.drows, self.nd)
-            self._build(np.concatenate([cv, v]), np.concatenate([cr, r]), presorted=False)
+    def _insert(self, v: np.ndarray, r: np.ndarray) -> bool:
+        # v float64 contiguous (or keys of the key dtype), r int32, both checked by the caller
+        if self.needs_rebuild(0, v.shape[0]):
+            cv, cr = self._collect()
+            keys = _to_key(v, self.key_dtype)
+            self._build(np.concatenate([cv, keys]), np.concatenate([cr, r]), presorted=False)
             return True
-        self._insert_dynamic(v, r)
-        return False
+        return self._insert_dynamic(v, r)
 
-    def _insert_dynamic(self, v: np.ndarray, r: np.ndarray) -> None:
-        need = self.nd + v.shape[0]
-        if need > self.dys.shape[0]:
-            cap = max(need, 2 * self.dys.shape[0])
-            dys = np.empty(cap, dtype=np.float64)
-            drows = np.empty(cap, dtype=np.int32)
-            dys[: self.nd] = self.dys[: self.nd]
-            drows[: self.nd] = self.drows[: self.nd]
-            self.dys, self.drows = dys, drows
-        o = np.argsort(v)
-        self.nd = int(K.sorted_merge_insert(self.dys, self.drows, self.nd, v[o], r[o]))
-        self.n_changes += v.shape[0]
-        self.n_dynamic_inserts += v.shape[0]
+    def _insert_dynamic(self, v: np.ndarray, r: np.ndarray) -> bool:
+        """Insert into the dynamic part (no rule checked); True if the runs were folded."""
+        f32 = self.key_dtype != np.float64
+        keys = np.ascontiguousarray(v, dtype=np.float64)  # rounded to the keys in the kernel
+        if self.bcnt.shape[0] == 0:
+            nb = self._l0_buckets
+            self.bkeys = np.empty(nb * _L0_CAP, dtype=self.key_dtype)
+            self.brows = np.empty(nb * _L0_CAP, dtype=np.int32)
+            self.bcnt = np.zeros(nb, dtype=np.int32)
+        n = keys.shape[0]
+        i = 0
+        while True:
+            j = int(
+                K.l0_insert(self.bkeys, self.brows, self.bcnt, self.bq0, self.bs0, keys, r, i, f32)
+            )
+            self.n_l0 += j - i
+            if j == n:
+                break
+            self._flush_l0()
+            i = j
+        self.nd += n
+        self.n_dynamic_inserts += n
+        if int(self.doff[-1]) >= self.n_old - self.n_dead:
+            # the runs hold as many entries as the static part: fold everything into a new
+            # static build (at most once per doubling, so O(1) per insert amortised)
+            self.rebuild()
+            return True
+        return False
 
     def delete(self, values, rows) -> None:
         """Remove ``rows``, whose indexed values are ``values``; unknown pairs raise."""
@@ -316,32 +425,27 @@ class KVector:
             vlo = vhi = v
         else:  # key_lo and key_hi in one compiled call
             vlo, vhi = K.f32_key_bounds(v, v)
-        nd, ns, ndyn, missing = K.kv_delete(
-            self.ys,
-            self.rows,
-            self.k,
-            self.m,
-            self.q,
-            self.dys,
-            self.drows,
-            self.nd,
-            v,
-            vlo,
-            vhi,
-            r,
+        ns, ndyn, missing = K.kv_delete(
+            self.ys, self.rows, self.k, self.m, self.q, *self.dyn_args(), v, vlo, vhi, r
         )
-        self.nd = int(nd)
         self.n_dead += int(ns)
-        self.n_changes += int(ns + ndyn)
+        self.n_changes += int(ns)
+        self.nd -= int(ndyn)
+        self.n_ddead += int(ndyn)
         if missing:
             raise InputError(f"rows: {int(missing)} (value, row) pairs are not in the index")
 
     def remap(self, mapping: np.ndarray) -> None:
         """Renumber the rows: ``row -> mapping[row]`` (every held row must map to >= 0)."""
-        live = self.rows >= 0
-        self.rows[live] = mapping[self.rows[live]]
-        self.drows[: self.nd] = mapping[self.drows[: self.nd]]
+        for arr, n in ((self.rows, self.rows.shape[0]), (self.drows, int(self.doff[-1]))):
+            a = arr[:n]
+            live = a >= 0
+            a[live] = mapping[a[live]]
+        if self.n_l0:
+            used = (np.arange(self.brows.shape[0]) % _L0_CAP) < np.repeat(self.bcnt, _L0_CAP)
+            live = used & (self.brows >= 0)
+            self.brows[live] = mapping[self.brows[live]]
 
     def live(self) -> tuple[np.ndarray, np.ndarray]:
-        """Every live ``(value, row)`` pair, sorted by value."""
-        return K.kv_collect(self.ys, self.rows, self.dys, self.drows, self.nd)
+        """Every live ``(key, row)`` pair, sorted by key."""
+        return self._collect()

@@ -13,9 +13,14 @@ keeps points outside the build extremes findable.
 The number of cells is about ``n / load`` (``load`` points per cell), split between the
 dimensions in proportion to their extents so that cells are near cubes.
 
-Dynamic part (section IV.F, generalised): points inserted after the static build are chained
-into an overflow pool per cell; deleted points become tombstones. The allowance of eq. 4.14
-(changes since the build over ``n_old - 1``) and the build extremes decide when to rebuild.
+Dynamic part (section IV.F, generalised): a build leaves ``_SLACK`` free slots after the
+points of every cell, so a point inserted later takes a free slot of its cell (O(1), and the
+cell's slots stay contiguous, so a search reads the same memory runs as before); a deleted
+point frees its slot. Only a point whose cell has no free slot is chained into an overflow pool
+of the cell. The allowance of eq. 4.14 counts those chained points (the entries the static
+layout does not place) over ``n_old - 1``; reaching the threshold, or a point outside the
+grid's box, reverts to a static build. With uniform inserts three free slots per cell take a
+doubling of the points with about 2 % of them chained.
 
 References
 ----------
@@ -32,6 +37,9 @@ from cans.config.validation import check_array
 from cans.kvdb import _kernels as K
 
 __all__ = ["NDIndex"]
+
+#: Free slots left after the points of each cell by a static build.
+_SLACK = 3
 
 
 class NDIndex:
@@ -123,26 +131,27 @@ class NDIndex:
         self.nc = nc
         self.n_cells = int(np.prod(nc))
         cell = K.nd_cells(c, self.glo, self.ginv, self.nc)
-        svals = np.empty((n, dim), dtype=self.coord_dtype)
-        self.start, self.srows, self.svals = K.nd_build(c, r, cell, self.n_cells, svals)
+        self.start, self.srows, self.svals = K.nd_build(
+            c, r, cell, self.n_cells, _SLACK, self.coord_dtype
+        )
         self.n_old = n
         self.n_changes = 0
-        self.n_dead = 0
+        self.n_live = n  # live points, slots and chains
         self.ohead = np.full(1, -1, dtype=np.int32)
         self.orow = np.empty(0, dtype=np.int32)
         self.onext = np.empty(0, dtype=np.int32)
         self.ovals = np.empty((0, dim), dtype=self.coord_dtype)
         self.n_ovf = 0
-        self.n_ovf_dead = 0
         self.n_static_builds += 1
 
     # ---------------------------------------------------------------- properties
     def __len__(self) -> int:
-        return self.n_old - self.n_dead + self.n_ovf - self.n_ovf_dead
+        return self.n_live
 
     @property
     def allowance(self) -> float:
-        """Changes since the last static build over ``n_old - 1`` (eq. 4.14)."""
+        """Points chained into the overflow pool since the last static build over
+        ``n_old - 1`` (eq. 4.14; points in free slots of their cell do not count)."""
         return self.n_changes / max(self.n_old - 1, 1)
 
     @property
@@ -223,30 +232,33 @@ class NDIndex:
 
     def estimate(self, dims: np.ndarray, lo, hi, qsel) -> np.ndarray:
         """Expected work per query (cells visited times rows per cell)."""
-        load = (self.n_old + self.n_ovf) / max(self.n_cells, 1)
+        load = self.n_live / max(self.n_cells, 1)
         return K.nd_estimate(dims, self.glo, self.ginv, self.nc, load, lo, hi, qsel)
 
     def estimate_one(self, dims: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
         """:meth:`estimate` of one box ``lo, hi`` (m,) (no validation)."""
-        load = (self.n_old + self.n_ovf) / max(self.n_cells, 1)
+        load = self.n_live / max(self.n_cells, 1)
         return K.nd_estimate_one(dims, self.glo, self.ginv, self.nc, load, lo, hi)
 
     # ---------------------------------------------------------------- dynamic operations
-    def needs_rebuild(self, coords: np.ndarray, extra_changes: int) -> bool:
-        """Whether inserting ``coords`` breaks the rules of section IV.F."""
-        a_new = (self.n_changes + extra_changes) / max(self.n_old - 1, 1)
-        if self.n_old < 2 or a_new >= self.allowance_threshold:
+    def needs_rebuild(self, coords: np.ndarray, n_changes: int = 0) -> bool:
+        """Whether inserting ``coords`` takes a static build (section IV.F): an index of
+        fewer than two points at its build, a threshold of 0, a point outside the grid's box,
+        or the allowance already at the threshold. (``n_changes`` is accepted for the callers
+        of the 1-D rule; the chained points are counted as they are chained.)"""
+        if coords.shape[0] == 0:
+            return False
+        thr = self.allowance_threshold
+        if self.n_old < 2 or thr == 0 or self.allowance >= thr:
             return True
-        if coords.size and ((coords < self.glo).any() or (coords > self.ghi).any()):
-            return True
-        return False
+        return bool((coords < self.glo).any() or (coords > self.ghi).any())
 
     def insert(self, coords: np.ndarray, rows: np.ndarray) -> bool:
         """Insert points (validated float64 (b, D), int32 (b,)); True if it rebuilt."""
         b = rows.shape[0]
         if b == 0:
             return False
-        if self.needs_rebuild(coords, b):
+        if self.needs_rebuild(coords):
             c, r = self.live()
             self._build(
                 np.ascontiguousarray(np.concatenate([c, coords])), np.concatenate([r, rows])
@@ -265,12 +277,15 @@ class NDIndex:
             ov[: self.n_ovf] = self.ovals[: self.n_ovf]
             self.ovals = ov
         cell = K.nd_cells(coords, self.glo, self.ginv, self.nc)
+        n0 = self.n_ovf
         self.n_ovf = int(
             K.nd_insert(
-                self.ohead, self.orow, self.onext, self.ovals, self.n_ovf, cell, rows, coords
+                self.start, self.srows, self.svals, self.ohead, self.orow, self.onext,
+                self.ovals, self.n_ovf, cell, rows, coords,
             )
-        )
-        self.n_changes += b
+        )  # fmt: skip
+        self.n_changes += self.n_ovf - n0
+        self.n_live += b
         self.n_dynamic_inserts += b
         return False
 
@@ -282,9 +297,7 @@ class NDIndex:
         ns, no, missing = K.nd_delete(
             self.start, self.srows, self.ohead, self.orow, self.onext, self.n_ovf, cell, rows
         )
-        self.n_dead += int(ns)
-        self.n_ovf_dead += int(no)
-        self.n_changes += int(ns + no)
+        self.n_live -= int(ns + no)
         if missing:
             raise InputError(f"rows: {int(missing)} points are not in the N-D index")
 

@@ -511,12 +511,10 @@ class Store:
         return np.take(self._values, rows, axis=0)[:, self._nd_dims]
 
     def _index_insert(self, rows: np.ndarray, vals: np.ndarray) -> None:
-        vmin = vals.min(axis=0)
-        vmax = vals.max(axis=0)
         b = rows.shape[0]
         for j, name in enumerate(self.metrics):
             col = np.ascontiguousarray(vals[:, j])
-            if self._kv[j]._insert(col, rows, float(vmin[j]), float(vmax[j])):
+            if self._kv[j]._insert(col, rows):
                 self.stats.static_rebuilds[name] += 1
             else:
                 self.stats.dynamic_inserts[name] = self.stats.dynamic_inserts.get(name, 0) + b
@@ -587,15 +585,13 @@ class Store:
         ins_all = ins_mask.all(axis=0)
         n_del_j = del_mask.sum(axis=0)
         n_ins_j = ins_mask.sum(axis=0)
-        vmin = np.where(ins_mask, ins_vals, np.inf).min(axis=0) if ins_rows.shape[0] else None
-        vmax = np.where(ins_mask, ins_vals, -np.inf).max(axis=0) if ins_rows.shape[0] else None
         live = None
         for j, name in enumerate(self.metrics):
             n_del, n_ins = int(n_del_j[j]), int(n_ins_j[j])
             if n_del + n_ins == 0:
                 continue
             kv = self._kv[j]
-            if n_ins and kv._breaks(n_del + n_ins, float(vmin[j]), float(vmax[j]), True):
+            if kv.needs_rebuild(n_del, n_ins):
                 if live is None:
                     live = self._live_rows()
                 kv._build(self._values[live, j], live, presorted=False)
@@ -614,8 +610,12 @@ class Store:
                     c = ins_mask[:, j]
                     iv, ir = np.ascontiguousarray(ins_vals[c, j]), ins_rows[c]
                 # the rules were checked above for the deletes and inserts together
-                kv._insert_dynamic(iv, ir)
-                self.stats.dynamic_inserts[name] = self.stats.dynamic_inserts.get(name, 0) + n_ins
+                if kv._insert_dynamic(iv, ir):
+                    self.stats.static_rebuilds[name] += 1
+                else:
+                    self.stats.dynamic_inserts[name] = (
+                        self.stats.dynamic_inserts.get(name, 0) + n_ins
+                    )
         if self._nd is not None:
             d = self._nd_dims
             dc = del_mask[:, d].any(axis=1)
@@ -806,15 +806,13 @@ class Store:
         # the table first: an index rebuilt during the moves reads exact values from it
         self._values[rows] = v
         n_changed = changed.sum(axis=0)
-        vmin = np.where(changed, v, np.inf).min(axis=0)
-        vmax = np.where(changed, v, -np.inf).max(axis=0)
         live = None  # live rows ascending, for the indices rebuilt from the table
         for j, name in enumerate(self.metrics):
             k = int(n_changed[j])
             if k == 0:
                 continue
             kv = self._kv[j]
-            if kv._breaks(2 * k, float(vmin[j]), float(vmax[j]), True):
+            if kv.needs_rebuild(k, k):
                 # a move is a delete and an insert (2 changes); when they would revert the
                 # index to a static build anyway (section IV.F), build it straight from the
                 # table: the same entries, without the deletes and the merge first
@@ -826,7 +824,7 @@ class Store:
             c = changed[:, j]
             nv = np.ascontiguousarray(v[c, j])
             kv._delete(np.ascontiguousarray(old[c, j]), rows[c])
-            if kv._insert(nv, rows[c], float(vmin[j]), float(vmax[j])):
+            if kv._insert(nv, rows[c]):
                 self.stats.static_rebuilds[name] += 1
             else:
                 self.stats.dynamic_inserts[name] = self.stats.dynamic_inserts.get(name, 0) + k
@@ -1019,7 +1017,7 @@ class Store:
             else:
                 kv = self._kv[best]
                 out = K.kv_query_rows(
-                    kv.ys, kv.rows, kv.k, kv.m, kv.q, kv.dys, kv.drows, kv.nd, best,
+                    kv.ys, kv.rows, kv.k, kv.m, kv.q, *kv.dyn_args(), best,
                     kv.key_dtype != np.float64, vals, los, his, bounded, self._kinds, code,
                     limit, self._ids, self._n_obs,
                 )  # fmt: skip
@@ -1121,7 +1119,7 @@ class Store:
             else:
                 kv = self._kv[c]
                 flat, counts = K.kv_search_many(
-                    kv.ys, kv.rows, kv.k, kv.m, kv.q, kv.dys, kv.drows, kv.nd, c,
+                    kv.ys, kv.rows, kv.k, kv.m, kv.q, *kv.dyn_args(), c,
                     kv.key_dtype != np.float64, vals, los, his, qsel, bounded,
                 )  # fmt: skip
                 name = self.metrics[c]
@@ -1167,7 +1165,7 @@ class Store:
             return flat
         kv = self._kv[best]
         flat, _ = K.kv_search_many(
-            kv.ys, kv.rows, kv.k, kv.m, kv.q, kv.dys, kv.drows, kv.nd, best,
+            kv.ys, kv.rows, kv.k, kv.m, kv.q, *kv.dyn_args(), best,
             kv.key_dtype != np.float64, self._values, los, his, _Q0, bounded,
         )  # fmt: skip
         return flat

@@ -86,18 +86,27 @@ def test_dynamic_insert_delete_move_stay_exact_and_count_rebuilds():
         assert np.array_equal(np.sort(kv.search(a, b)), _truth(vals, a, b)), step
         assert len(kv) == len(vals)
         assert kv.allowance < 0.05 + 20 / 999
-    # 60 steps of 17 changes into 1000 rows with A_THRESH = 0.05: a rebuild every ~3 steps
-    assert 10 <= rebuilt <= 30
+    # 60 steps of 5 removals from the static part (3 deletes, the old side of 2 moves; the 12
+    # inserts never touch the static k-vector and do not count) into ~1000 rows with
+    # A_THRESH = 0.05: a rebuild about every 10 steps
+    assert 3 <= rebuilt <= 10
     assert kv.n_dynamic_inserts > 0
     lv, lr = kv.live()
     assert np.all(np.diff(lv) >= 0) and sorted(lr.tolist()) == sorted(vals)
 
 
-def test_insert_outside_extremes_rebuilds_that_metric():
+def test_insert_outside_extremes_stays_dynamic_and_exact():
+    # a value outside [y_min, y_max] goes to the end bucket of level 0 (its own range), so
+    # it needs no static build; searches still find it
     kv = KVector(np.linspace(0, 1, 100), allowance_threshold=0.5)
     assert kv.insert([0.5], [100]) is False
-    assert kv.insert([1.5], [101]) is True  # above y_max: static sort and build
-    assert kv.y_max == 1.5 and kv.nd == 0 and kv.n_static_builds == 2
+    assert kv.insert([1.5, -2.0], [101, 102]) is False
+    assert kv.nd == 3 and kv.n_static_builds == 1
+    assert kv.search(1.2, 2.0).tolist() == [101]
+    assert kv.search(-3.0, -1.0).tolist() == [102]
+    assert kv.search(0.49, 0.51).tolist() == [49, 50, 100]
+    kv.rebuild()
+    assert kv.y_max == 1.5 and kv.y_min == -2.0 and kv.nd == 0 and kv.n_static_builds == 2
     assert kv.allowance_threshold == 0.5
     kv0 = KVector(np.linspace(0, 1, 100), allowance_threshold=0.0)
     assert kv0.insert([0.5], [100]) is True  # A_THRESH = 0: always static

@@ -95,12 +95,18 @@ def test_dynamic_inserts_and_rebuild_counters():
         b = _workload(rng, 20)
         b[:, :] = np.clip(b, [0.5, 0.5, 0.2, 5, -90, -90], [19.5, 19.5, 2.8, 95, 90, 90])
         s.add(b, None, "prism")
-    # 100 rows into 2000: A = 0.05 < 0.1 and inside the extremes -> no rebuild
+    # 100 rows into 2000: inserts go to the dynamic parts and never count in A
     assert s.stats.static_rebuilds == base
     assert s.stats.dynamic_inserts["x"] == 100 and s.stats.dynamic_inserts["nd"] == 100
-    assert 0.04 < s.allowance()["x"] < 0.06
-    s.add(_workload(rng, 150), None, "prism")  # A would pass 0.1: static rebuild of each
-    assert all(s.stats.static_rebuilds[k] == base[k] + 1 for k in base)
+    assert all(a == 0 for k, a in s.allowance().items() if k != "nd")
+    # removals do count: 250 of ~2100 static entries pass A = 0.1, and the next insert into
+    # each 1-D index rebuilds it (the N-D index frees the slots, which later points reuse)
+    s.remove(s.ids()[:250])
+    assert all(0.12 < a < 0.13 for k, a in s.allowance().items() if k != "nd")
+    assert s.stats.static_rebuilds == base
+    b = np.clip(_workload(rng, 20), [0.5, 0.5, 0.2, 5, -90, -90], [19.5, 19.5, 2.8, 95, 90, 90])
+    s.add(b, None, "prism")
+    assert all(s.stats.static_rebuilds[k] == base[k] + (k != "nd") for k in base)
     assert all(a == 0 for a in s.allowance().values())
 
 
@@ -246,7 +252,9 @@ def test_deferred_upkeep_takes_a_batch_in_one_step_per_index():
         s.remove(s.ids()[200:202])
         for i in list(model)[200:202]:
             del model[i]
-    assert all(s.stats.static_rebuilds[k] == base[k] + 1 for k in base)
+    # the 1-D indices: 63 removals from ~600 static entries pass A = 0.1; the N-D index takes
+    # the moves into free slots of their cells (its A counts chained points only)
+    assert all(s.stats.static_rebuilds[k] == base[k] + (k != "nd") for k in base)
     check()
 
 
@@ -408,8 +416,9 @@ def test_values_at_the_build_extremes_stay_dynamic_with_float32_keys():
     assert s.stats.static_rebuilds == base
     assert s.search(edge[0], edge[0]).tolist() == [5000]
     above = v.max(axis=0) + 1.0
-    s.add(above[None], None, "prism")  # beyond y_max: each metric and the N-D index rebuild
-    assert all(s.stats.static_rebuilds[k] == base[k] + 1 for k in base)
+    s.add(above[None], None, "prism")  # beyond the grid's box: the N-D index rebuilds
+    # (a 1-D index puts it in its last level-0 bucket, which holds everything above y_max)
+    assert all(s.stats.static_rebuilds[k] == base[k] + (k == "nd") for k in base)
 
 
 def test_nearest_many_equals_nearest_per_query():
