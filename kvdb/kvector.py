@@ -18,9 +18,10 @@ Dynamic part (section IV.F), log-structured so that sustained inserts stay cheap
 inserted after the static build go first into *level-0 buckets* (the value range of the
 static build cut into equal buckets of a few dozen slots; an insert is an append to its
 bucket, no sort), which are flushed as one *sorted run* when a bucket fills (each bucket sorted
-on its own: they hold disjoint ranges). Runs are kept in decreasing size and the two newest
-are merged while the older is not larger (a binary counter, so an entry is merged
-O(log(n / run)) times); once the runs hold as many entries as the static part, everything is
+on its own: they hold disjoint ranges). At most ``_MAX_RUNS`` runs are kept; the two newest
+are merged while there are more, or while the older is less than half the newer (so sizes
+shrink geometrically towards the newest and an entry is merged O(log(n / run)) times);
+once the runs hold as many entries as the static part, everything is
 folded into a new static sort and build (eqs. 4.11-4.13 again), so the static part always
 holds at least half the entries. A search reads the static k-vector, each run (binary search)
 and the buckets overlapping the range. Deleted entries become tombstones (row ``-1``)
@@ -56,6 +57,7 @@ _F32MAX = float(np.finfo(np.float32).max)
 _L0_CAP = 32
 _L0_LOAD = 32
 _L0_MAX_BUCKETS = 16384
+_MAX_RUNS = 6  # sorted runs kept before the newest are merged
 _EMPTY_KEYS = {"float32": np.empty(0, np.float32), "float64": np.empty(0, np.float64)}
 _EMPTY_ROWS = np.empty(0, np.int32)
 
@@ -266,8 +268,12 @@ class KVector:
         if e1 > e0:
             self.doff = np.append(self.doff, e1)
         if cascade:
+            # tiered: runs of similar size stack up (each costs a search a binary search, but
+            # no merge) until there are _MAX_RUNS; the two newest merge while there are more,
+            # or while the older is under half the newer, so sizes grow geometrically
+            # downwards and an entry is merged O(log) times before the fold
             sizes = np.diff(self.doff)
-            while sizes.shape[0] >= 2 and sizes[-2] <= sizes[-1]:
+            while sizes.shape[0] >= 2 and (sizes.shape[0] > _MAX_RUNS or 2 * sizes[-2] < sizes[-1]):
                 self._merge_top()
                 sizes = np.diff(self.doff)
 

@@ -56,8 +56,10 @@ def test_kvector_runs_merge_geometrically_and_stay_exact(key_dtype):
         for g in gone:
             del vals[g]
         sizes = np.diff(kv.doff)
-        # runs in decreasing size, the dynamic runs never larger than the static part
-        assert np.all(sizes[:-1] > sizes[1:]) and sizes.sum() < kv.n_old
+        # at most 6 runs, each at least half the next newer one, and together smaller than
+        # the static part
+        assert sizes.shape[0] <= 6 and np.all(2 * sizes[:-1] >= sizes[1:])
+        assert sizes.sum() < kv.n_old
         assert len(kv) == len(vals)
         for _ in range(3):
             a, b = np.sort(rng.uniform(-20, 120, 2))
