@@ -2,7 +2,7 @@
 
 ``Store`` (the Object Set table and its 1-D and N-D k-vector indices), ``KVector``,
 ``NDIndex``, the operations of Figures IV.2-IV.4 in :mod:`cans.kvdb.ops`, SQLite durability
-(:meth:`Store.open`) and the shared-memory store in :mod:`cans.kvdb.shm`. Names are imported
+(:meth:`Store.open`) with its removal journal (:func:`read_removals`) and the shared-memory store in :mod:`cans.kvdb.shm`. Names are imported
 lazily so that ``import cans.kvdb`` stays light (the kernels load numba).
 """
 
@@ -13,6 +13,8 @@ import importlib
 __all__ = [
     "Buffer",
     "KVector",
+    "REMOVAL_REASONS",
+    "Removals",
     "NDIndex",
     "Rows",
     "SchemaError",
@@ -23,6 +25,8 @@ __all__ = [
     "StoreStats",
     "UnknownIdError",
     "UnknownMetricError",
+    "read_removals",
+    "unaccounted_ids",
 ]
 
 _WHERE = {
@@ -38,6 +42,10 @@ _WHERE = {
     "StoreStats": "cans.kvdb.store",
     "UnknownIdError": "cans.kvdb.errors",
     "UnknownMetricError": "cans.kvdb.errors",
+    "REMOVAL_REASONS": "cans.kvdb.persist",
+    "Removals": "cans.kvdb.persist",
+    "read_removals": "cans.kvdb.persist",
+    "unaccounted_ids": "cans.kvdb.persist",
 }
 
 

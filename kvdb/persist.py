@@ -5,6 +5,15 @@ Schema (one file per map, e.g. ``map.sqlite`` in a run folder)::
     features(id INTEGER PRIMARY KEY, kind TEXT CHECK (kind IN ('ellipsoid', 'prism')),
              "<metric>" REAL ..., "<metric>_sigma" REAL ..., n_obs INTEGER, last_seen REAL)
     cans_meta(key TEXT PRIMARY KEY, value TEXT)   -- schema_version, metrics (JSON), next_id
+    removals(id INTEGER PRIMARY KEY, reason TEXT, survivor INTEGER, stamp_s REAL, unix_s REAL)
+
+``removals`` is the journal of removed features (issue 15): every id that left ``features``
+by :meth:`Store.remove`, with the reason (``prune``, ``merge``, ``loop_merge`` or
+``removed``), the surviving feature of a merge (NULL otherwise), the caller's map time
+(``stamp_s``, NULL when not given) and the wall-clock time of the removal (``unix_s``). Its
+rows are written in the transaction that deletes the features, so for every committed state
+of the file ``ids ever committed = ids in features ∪ ids in removals`` (ids are never reused).
+A file written before the journal existed gets an empty table when it is opened for writing.
 
 One value column and one uncertainty column per metric, in the store's order. SQLite folds
 the case of column names, so when two metric names differ only by case (``b`` the axis and
@@ -23,6 +32,7 @@ from __future__ import annotations
 import json
 import sqlite3
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +41,132 @@ from cans.config.errors import InputError
 from cans.config.kvdb import KvdbConfig
 from cans.kvdb.errors import SchemaError, StoreError
 
-__all__ = ["SCHEMA_VERSION", "SqliteBackend", "column_names"]
+__all__ = [
+    "REMOVAL_REASONS",
+    "Removals",
+    "SCHEMA_VERSION",
+    "SqliteBackend",
+    "column_names",
+    "read_removals",
+    "unaccounted_ids",
+]
 
 SCHEMA_VERSION = 1
 _KINDS = ("ellipsoid", "prism")
+#: Reasons a removal is journaled with (``removed``: none given).
+REMOVAL_REASONS = ("prune", "merge", "loop_merge", "removed")
+_REMOVALS_DDL = (
+    "CREATE TABLE IF NOT EXISTS removals (id INTEGER PRIMARY KEY, "
+    "reason TEXT NOT NULL CHECK (reason IN ('prune', 'merge', 'loop_merge', 'removed')), "
+    "survivor INTEGER, stamp_s REAL, unix_s REAL NOT NULL)"
+)
+
+
+@dataclass(frozen=True)
+class Removals:
+    """The removal journal of a store file (see the module notes), ascending id.
+
+    Attributes
+    ----------
+    ids : numpy.ndarray
+        (k,) int64 removed feature ids.
+    reasons : tuple of str
+        One of :data:`REMOVAL_REASONS` per id.
+    survivors : numpy.ndarray
+        (k,) int64 id of the feature a merged one lives on in, -1 for other removals.
+    stamp_s : numpy.ndarray
+        (k,) float64 map time given with the removal, seconds (NaN: none).
+    unix_s : numpy.ndarray
+        (k,) float64 wall-clock time of the removal, seconds since the epoch.
+    """
+
+    ids: np.ndarray
+    reasons: tuple[str, ...]
+    survivors: np.ndarray
+    stamp_s: np.ndarray
+    unix_s: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+
+def _store_file(path: str | Path) -> Path:
+    p = Path(path)
+    return p / "map.sqlite" if p.is_dir() else p
+
+
+def _connect_ro(path: Path) -> sqlite3.Connection:
+    if not path.is_file():
+        raise StoreError(f"{path}: no such store file")
+    try:
+        return sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=10.0)
+    except sqlite3.Error as exc:
+        raise StoreError(f"{path}: cannot open as SQLite ({exc})") from None
+
+
+def read_removals(path: str | Path) -> Removals:
+    """The removal journal of the store file ``path`` (or of ``map.sqlite`` in a run folder).
+
+    Reads the last committed state (read-only; a running writer is not disturbed). A file
+    without the journal (written before it existed) gives an empty one.
+
+    Raises
+    ------
+    StoreError
+        No such file, or not a readable SQLite file.
+
+    Examples
+    --------
+    >>> r = read_removals(run_dir)  # doctest: +SKIP
+    >>> dict(zip(r.ids.tolist(), r.reasons))  # doctest: +SKIP
+    {17: 'prune', 21: 'merge'}
+    """
+    p = _store_file(path)
+    con = _connect_ro(p)
+    try:
+        have = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        rows = (
+            con.execute(
+                "SELECT id, reason, survivor, stamp_s, unix_s FROM removals ORDER BY id"
+            ).fetchall()
+            if "removals" in have
+            else []
+        )
+    except sqlite3.DatabaseError as exc:
+        raise StoreError(f"{p}: cannot read the removal journal ({exc})") from None
+    finally:
+        con.close()
+    n = len(rows)
+    return Removals(
+        ids=np.fromiter((r[0] for r in rows), dtype=np.int64, count=n),
+        reasons=tuple(r[1] for r in rows),
+        survivors=np.fromiter((-1 if r[2] is None else r[2] for r in rows), np.int64, count=n),
+        stamp_s=np.fromiter((np.nan if r[3] is None else r[3] for r in rows), float, count=n),
+        unix_s=np.fromiter((r[4] for r in rows), dtype=np.float64, count=n),
+    )
+
+
+def unaccounted_ids(path: str | Path, committed) -> np.ndarray:
+    """The ids of ``committed`` that are neither in the store file nor in its journal.
+
+    The check of issue 15: for a file that only ever lost features through
+    :meth:`Store.remove`, every id ever committed is present or journaled, so the result is
+    empty. ``committed``: ids known to have been committed (e.g. read from the file earlier).
+    Returns them ascending (int64).
+    """
+    ids = np.unique(np.asarray(committed, dtype=np.int64).reshape(-1))
+    p = _store_file(path)
+    con = _connect_ro(p)
+    try:
+        present = np.fromiter(
+            (r[0] for r in con.execute("SELECT id FROM features")), dtype=np.int64
+        )
+    except sqlite3.DatabaseError as exc:
+        raise StoreError(f"{p}: cannot read the features table ({exc})") from None
+    finally:
+        con.close()
+    gone = read_removals(p).ids
+    return ids[~np.isin(ids, present) & ~np.isin(ids, gone)]
 
 
 def column_names(metrics: Sequence[str]) -> tuple[list[str], list[str]]:
@@ -114,6 +246,9 @@ class SqliteBackend:
                 )
             backend = cls(path, con, metrics_file)
             backend._check_columns()
+            if "removals" not in tables:  # a file from before the journal
+                with backend._tx():
+                    con.execute(_REMOVALS_DDL)
             return backend
         except sqlite3.DatabaseError as exc:
             con.close()
@@ -148,6 +283,7 @@ class SqliteBackend:
                 f"{cols}, n_obs INTEGER NOT NULL, last_seen REAL NOT NULL)"
             )
             self.con.execute("CREATE TABLE cans_meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
+            self.con.execute(_REMOVALS_DDL)
             self.con.executemany(
                 "INSERT INTO cans_meta VALUES (?, ?)",
                 [
@@ -212,8 +348,16 @@ class SqliteBackend:
             "next_id": np.array([nxt], dtype=np.int64),
         }
 
-    def write(self, rows: dict[str, np.ndarray], deleted: np.ndarray, next_id: int) -> None:
-        """Upsert ``rows`` and delete ``deleted`` ids in one transaction."""
+    def write(
+        self,
+        rows: dict[str, np.ndarray],
+        deleted: np.ndarray,
+        next_id: int,
+        journal: list[tuple] | None = None,
+    ) -> None:
+        """Upsert ``rows``, delete ``deleted`` ids and journal the removals ``journal``
+        (``(id, reason, survivor or None, stamp_s or None, unix_s)`` tuples) in one
+        transaction."""
         ids = rows["ids"].tolist()
         kinds = [_KINDS[k] for k in rows["kinds"].tolist()]
         vals = rows["values"].tolist()
@@ -229,6 +373,10 @@ class SqliteBackend:
                 if deleted.size:
                     con.executemany(
                         "DELETE FROM features WHERE id = ?", [(int(i),) for i in deleted]
+                    )
+                if journal:
+                    con.executemany(
+                        "INSERT OR REPLACE INTO removals VALUES (?, ?, ?, ?, ?)", journal
                     )
                 if data:
                     con.executemany(self._insert, data)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import re
+import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -179,6 +180,7 @@ class Store:
         self._backend: Any = None
         self._dirty: list[np.ndarray] = []
         self._deleted: list[np.ndarray] = []
+        self._journal: list[tuple] = []  # removals since the last commit (see remove)
         # deferred index upkeep (:meth:`deferred`): nesting depth, the indexed values of the
         # rows changed or removed since it began (row -> (m,) values), the rows added
         self._defer = 0
@@ -250,9 +252,10 @@ class Store:
             "n_obs": self._n_obs[rows],
             "last_seen": self._last_seen[rows],
         }
-        self._backend.write(payload, deleted, self._next_id)
+        self._backend.write(payload, deleted, self._next_id, self._journal)
         self._dirty.clear()
         self._deleted.clear()
+        self._journal = []
         return int(rows.shape[0] + deleted.shape[0])
 
     def close(self) -> None:
@@ -856,11 +859,56 @@ class Store:
         if self._backend is not None:
             self._dirty.append(ids)
 
-    def remove(self, ids) -> None:
-        """Remove features ``ids`` (their ids are never given out again)."""
+    def remove(self, ids, *, reason: str = "removed", survivors=None, stamp_s=None) -> None:
+        """Remove features ``ids`` (their ids are never given out again).
+
+        In a store with a file every removal is journaled (table ``removals`` of
+        :mod:`cans.kvdb.persist`, written by the :meth:`commit` that deletes the rows, in the
+        same transaction), so that ids ever committed = ids present ∪ ids journaled;
+        :func:`cans.kvdb.read_removals` reads it back.
+
+        Parameters
+        ----------
+        ids : array_like of int, shape (n,)
+            Live feature ids.
+        reason : {"prune", "merge", "loop_merge", "removed"}
+            Why map upkeep removed them (``removed``: another reason).
+        survivors : array_like of int, shape (n,), optional
+            For a merge: the id each removed feature was merged into (-1: none).
+        stamp_s : float or array_like of float, shape (n,), optional
+            Map time of the removal, seconds (for example the frame's stamp).
+        """
+        from cans.kvdb.persist import REMOVAL_REASONS
+
         i = self._check_ids(ids)
+        n = i.shape[0]
+        if reason not in REMOVAL_REASONS:
+            raise InputError(f"reason: expected one of {list(REMOVAL_REASONS)}, got {reason!r}")
+        if survivors is None:
+            surv = np.full(n, -1, dtype=np.int64)
+        else:
+            surv = np.asarray(survivors)
+            if surv.ndim == 0:
+                surv = np.full(n, surv)
+            if surv.shape != (n,) or (n and surv.dtype.kind not in "iu"):
+                raise InputError(
+                    f"survivors: expected integer ids of shape ({n},), got {surv.dtype} {surv.shape}"
+                )
+            surv = surv.astype(np.int64)
+            if n and surv.min() < -1:
+                raise InputError(f"survivors: expected ids >= 0 or -1, got {int(surv.min())}")
+            if n and reason not in ("merge", "loop_merge") and (surv >= 0).any():
+                raise InputError(f"survivors: only a merge has survivors, got reason {reason!r}")
+        if stamp_s is None:
+            stamp = np.full(n, np.nan)
+        else:
+            stamp = np.broadcast_to(np.asarray(stamp_s, dtype=float), (n,))
+            if not np.isfinite(stamp).all():
+                raise InputError("stamp_s: expected finite times, seconds")
+        if n and (surv == i).any():
+            raise InputError("survivors: a feature cannot be merged into itself")
         rows = self._lookup_rows(i).astype(np.int32)
-        if i.shape[0] == 0:
+        if n == 0:
             return
         if self._defer:
             self._remember(rows)
@@ -874,6 +922,17 @@ class Store:
         self._n_alive -= i.shape[0]
         if self._backend is not None:
             self._deleted.append(i)
+            now = time.time()
+            self._journal.extend(
+                (
+                    idx,
+                    reason,
+                    None if sv < 0 else sv,
+                    None if st != st else st,
+                    now,
+                )
+                for idx, sv, st in zip(i.tolist(), surv.tolist(), stamp.tolist(), strict=True)
+            )
 
     def get(self, ids) -> Rows:
         """The table rows of features ``ids``, in the order given."""

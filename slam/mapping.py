@@ -101,6 +101,7 @@ def merge_duplicates(
     gone: set[int] = set()  # local positions removed
     changed: set[int] = set()  # local positions whose values changed (absorbers)
     new_sig: dict[int, np.ndarray] = {}
+    into: dict[int, int] = {}  # removed local position -> the one it was merged into
     merges = 0
     # strongest features first: they absorb the others
     for k in np.lexsort((ids, -nobs)).tolist():
@@ -130,6 +131,7 @@ def merge_duplicates(
             new_sig[k] = np.minimum(sigs[k], sigs[j])
             changed.add(k)
             gone.add(j)
+            into[j] = k
             merges += 1
             if log is not None:
                 log.append((int(ids[j]), int(ids[k])))
@@ -145,5 +147,6 @@ def merge_duplicates(
                     n_obs=nobs[keep].astype(np.int64),
                     last_seen=last[keep],
                 )
-            store.remove(ids[sorted(gone)])
+            g = sorted(gone)  # journaled in the store file with the id each lives on in
+            store.remove(ids[g], reason="merge", survivors=ids[[into[j] for j in g]])
     return merges

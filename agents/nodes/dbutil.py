@@ -168,7 +168,7 @@ class DbUtilAgent(Agent):
         rows = self.store.rows()
         stale = rows.ids[(rows.n_obs <= 1) & (rows.last_seen < now_s - horizon)]
         if len(stale):
-            self.store.remove(stale)
+            self.store.remove(stale, reason="prune", stamp_s=now_s)  # journaled in map.sqlite
             self.counters["pruned"] += len(stale)
         return len(stale)
 
