@@ -1222,3 +1222,101 @@ def open_bounds(lo, hi):
             cols[nb] = j
             nb += 1
     return los, his, cols, bad_q, bad_j
+
+
+# --------------------------------------------------------------------------------------------
+# the read-only view of a shared store (cans.kvdb.shm.StoreView): searches on memory another
+# process may be rewriting. Every index read from shared memory is clamped or checked before it
+# is used, so a torn read can only give a wrong answer (which the caller's seqlock check then
+# throws away), never a read outside the arrays.
+
+
+@njit(cache=True, inline="always")
+def _safe_bracket(ys, k, m, q, a, upper):
+    # kv_lower (upper=False: first ys >= a) / kv_upper (upper=True: first ys > a), with every
+    # position read from k clamped to [0, n]
+    n = ys.shape[0]
+    if n == 0:
+        return 0
+    t = (a - q) / m
+    if not t >= 1.0:
+        j = 1
+    elif t > n:
+        j = n
+    else:
+        j = int(np.ceil(t)) if upper else int(np.floor(t))
+    jl = j - 1 if j > 1 else 1
+    jh = j + 1 if j < n else n
+    lo = min(max(k[jl - 1], 0), n)
+    hi = min(max(k[jh - 1], 0), n)
+    if upper:
+        if lo > 0 and ys[lo - 1] > a:
+            lo = 0
+        if hi < n and not ys[hi] > a:
+            hi = n
+    else:
+        if lo > 0 and ys[lo - 1] >= a:
+            lo = 0
+        if hi < n and ys[hi] < a:
+            hi = n
+    if lo > hi:
+        lo, hi = 0, n
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if (ys[mid] > a) if upper else not (ys[mid] < a):
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+@njit(cache=True)
+def view_search_many(ys, rows, k, mq, values, ids, lo, hi, bounded):
+    """Box queries (q, m) on a published table and its static 1-D k-vectors (``ys rows k``
+    (m, n), ``mq`` (m, 2) the line of each): per query the bounded metric with the fewest
+    candidates by eqs. 4.1-4.4, then every candidate checked exactly on the bounded columns.
+    Returns the ids (each query's ascending) and per-query counts. Safe on torn memory."""
+    nq = lo.shape[0]
+    n = ids.shape[0]
+    counts = np.zeros(nq, dtype=np.int64)
+    out = np.empty(max(16, 4 * nq), dtype=np.int64)
+    n_out = 0
+    for qi in range(nq):
+        begin = n_out
+        if n == 0:
+            continue
+        best = -1
+        best_s = 0
+        best_e = n
+        for t in range(bounded.shape[0]):
+            j = bounded[t]
+            s = _safe_bracket(ys[j], k[j], mq[j, 0], mq[j, 1], lo[qi, j], False)
+            e = _safe_bracket(ys[j], k[j], mq[j, 0], mq[j, 1], hi[qi, j], True)
+            if best < 0 or e - s < best_e - best_s:
+                best, best_s, best_e = j, s, e
+        if best < 0:  # nothing bounded: every row
+            out = _grow(out, n_out + n)
+            for r in range(n):
+                out[n_out] = ids[r]
+                n_out += 1
+        elif best_e > best_s:
+            out = _grow(out, n_out + (best_e - best_s))
+            rr = rows[best]
+            for i in range(best_s, best_e):
+                r = rr[i]
+                if r < 0 or r >= n:
+                    continue
+                ok = True
+                for t in range(bounded.shape[0]):
+                    j = bounded[t]
+                    v = values[r, j]
+                    if not (v >= lo[qi, j] and v <= hi[qi, j]):
+                        ok = False
+                        break
+                if ok:
+                    out[n_out] = ids[r]
+                    n_out += 1
+        if n_out - begin > 1:
+            out[begin:n_out].sort()
+        counts[qi] = n_out - begin
+    return out[:n_out], counts

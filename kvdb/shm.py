@@ -43,12 +43,15 @@ from pathlib import Path
 import numpy as np
 
 from cans.config.errors import InputError
+from cans.config.validation import check_array
 from cans.kvdb.errors import StoreError
 
 __all__ = [
     "SharedStoreReader",
     "SharedStoreWriter",
     "Snapshot",
+    "StoreView",
+    "attach",
     "cleanup_agent",
     "cleanup_run",
     "list_segments",
@@ -110,7 +113,12 @@ def cleanup_run(run_id: str) -> list[str]:
     return [n for n in list_segments(run_id) if _unlink(n)]
 
 
-def _layout(n: int, m: int) -> tuple[dict[str, tuple[int, np.dtype, tuple[int, ...]]], int]:
+_TABLE = ("ids", "kinds", "n_obs", "last_seen", "values", "sigmas")
+
+
+def _layout(
+    n: int, m: int, indexed: bool = False
+) -> tuple[dict[str, tuple[int, np.dtype, tuple[int, ...]]], int]:
     spec = [
         ("ids", np.int64, (n,)),
         ("kinds", np.int8, (n,)),
@@ -119,6 +127,15 @@ def _layout(n: int, m: int) -> tuple[dict[str, tuple[int, np.dtype, tuple[int, .
         ("values", np.float64, (n, m)),
         ("sigmas", np.float64, (n, m)),
     ]
+    if indexed:
+        # the static 1-D k-vector of every metric over the published rows (for StoreView):
+        # sorted values, their row numbers, the k-vector, and the line (m, q) of each
+        spec += [
+            ("kv_ys", np.float64, (m, n)),
+            ("kv_rows", np.int32, (m, n)),
+            ("kv_k", np.int32, (m, n)),
+            ("kv_mq", np.float64, (m, 2)),
+        ]
     off = _HDR
     out = {}
     for name, dt, shape in spec:
@@ -211,15 +228,23 @@ class SharedStoreWriter:
             )
         return self.publish_arrays(store.to_arrays())
 
-    def publish_arrays(self, arrays: dict[str, np.ndarray]) -> int:
-        """Publish table arrays (``ids kinds n_obs last_seen values sigmas next_id``)."""
+    def publish_arrays(self, arrays: dict[str, np.ndarray], *, index: bool = True) -> int:
+        """Publish table arrays (``ids kinds n_obs last_seen values sigmas next_id``).
+
+        With ``index`` (default) the slot also holds a static k-vector of every metric over
+        the published rows, which :class:`StoreView` readers search in place (building it
+        costs about 0.3 ms per metric per 10^4 rows here, in the writer).
+        """
         n = int(np.asarray(arrays["ids"]).shape[0])
         m = len(self.metrics)
-        layout, need = _layout(n, m)
-        for key, (_, _dt, shape) in layout.items():
+        layout, need = _layout(n, m, index)
+        arrays = dict(arrays)
+        for key in _TABLE:
             a = np.asarray(arrays[key])
-            if a.shape != shape:
-                raise InputError(f"{key}: expected shape {shape}, got {a.shape}")
+            if a.shape != layout[key][2]:
+                raise InputError(f"{key}: expected shape {layout[key][2]}, got {a.shape}")
+        if index:
+            arrays.update(_static_index(np.asarray(arrays["values"], dtype=np.float64)))
         active = int(self._cw[3])
         i = 1 - active if self.generation else 0
         seg = self._slot(i, need)
@@ -230,6 +255,7 @@ class SharedStoreWriter:
         hv[3] = n
         hv[4] = m
         hv[5] = int(np.asarray(arrays.get("next_id", [0])).reshape(-1)[0])
+        hv[6] = 1 if index else 0
         for key, (off, dt, shape) in layout.items():
             dst = np.frombuffer(seg.buf, dtype=dt, count=int(np.prod(shape)), offset=off)
             dst[:] = np.asarray(arrays[key], dtype=dt).reshape(-1)
@@ -269,6 +295,23 @@ class SharedStoreWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _static_index(values: np.ndarray) -> dict[str, np.ndarray]:
+    """The static 1-D k-vector of every column of ``values`` (n, m), rows = table positions."""
+    from cans.kvdb.kvector import KVector
+
+    n, m = values.shape
+    rows = np.arange(n, dtype=np.int32)
+    ys = np.empty((m, n))
+    rs = np.empty((m, n), dtype=np.int32)
+    ks = np.empty((m, n), dtype=np.int32)
+    mq = np.empty((m, 2))
+    for j in range(m):
+        kv = KVector(values[:, j], rows, key_dtype=np.float64, _trusted=True)
+        ys[j], rs[j], ks[j] = kv.ys, kv.rows, kv.k
+        mq[j] = kv.m, kv.q
+    return {"kv_ys": ys, "kv_rows": rs, "kv_k": ks, "kv_mq": mq}
 
 
 def _attach(name: str) -> shared_memory.SharedMemory:
@@ -389,11 +432,12 @@ class SharedStoreReader:
         n = int(hv[3])
         m = int(hv[4])
         next_id = int(hv[5])
-        layout, need = _layout(n, m)
+        layout, need = _layout(n, m, bool(hv[6]))
         if m != len(self.metrics) or need > self._seg.size:
             return None
         out = {}
-        for key, (off, dt, shape) in layout.items():
+        for key in _TABLE:
+            off, dt, shape = layout[key]
             src = np.frombuffer(self._seg.buf, dtype=dt, count=int(np.prod(shape)), offset=off)
             out[key] = src.reshape(shape).copy()
             del src
@@ -426,3 +470,287 @@ class SharedStoreReader:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class StoreView:
+    """A read-only view of a shared store, searched in place (no copy of the table).
+
+    For a process of its own beside a running CANS on the same host: it attaches the
+    writer's segments by name and answers every call from the latest published generation,
+    reading the table and the static k-vectors the writer published with it (see
+    :meth:`SharedStoreWriter.publish_arrays`) directly in shared memory. Each call runs
+    between two reads of the slot's seqlock counter and is run again when the writer came
+    round to that slot meanwhile, so an answer is always that of one published generation
+    (:attr:`last_generation`), never of a torn mix; the compiled search never reads outside
+    the arrays, even on memory being rewritten. The writer never waits for a view.
+
+    Use :func:`attach` to make one.
+
+    Attributes
+    ----------
+    metrics : tuple of str
+        The metric names, in column order.
+    last_generation : int
+        Generation of the last answer (0 before the first call).
+    retries : int
+        Calls run again because the writer rewrote the slot meanwhile.
+    """
+
+    def __init__(self, run_id: str, agent: str = "dbutil", *, max_retries: int = 100000) -> None:
+        self._reader = SharedStoreReader(run_id, agent, max_retries=max_retries)
+        self.metrics = self._reader.metrics
+        self._col = {n: j for j, n in enumerate(self.metrics)}
+        self.max_retries = int(max_retries)
+        self.retries = 0
+        self.last_generation = 0
+        self._seg: shared_memory.SharedMemory | None = None
+        # (segment name, generation, views, slot header, slot counter, control counter)
+        self._cache: tuple | None = None
+
+    # ---------------------------------------------------------------- attach and validate
+    def _drop(self) -> None:
+        self._cache = None  # the views go first: a segment with exported buffers cannot close
+        if self._seg is not None:
+            self._seg.close()
+            self._seg = None
+
+    def _current(self):
+        """(views, header, counter) of the latest generation, or None to try again."""
+        c = self._cache
+        s1 = int(self._reader._cw[1])
+        if c is not None and s1 == c[5]:
+            # the control block is as when the cached views were made: same slot, same
+            # generation (the usual case; it saves decoding the block)
+            hv = c[3]
+            t1 = int(hv[1])
+            if t1 & 1 or int(hv[2]) != c[1]:
+                return None
+            return c[2], hv, t1
+        c = hv = None  # no reference to the old views may outlive _drop below
+        ctl = self._reader._control()
+        if ctl is None:
+            return None
+        gen, _, name = ctl
+        if gen == 0:
+            raise StoreError(f"shared store {self._reader.prefix!r}: nothing published yet")
+        if self._seg is None or self._seg.name != name:
+            self._drop()
+            try:
+                self._seg = _attach(name)
+            except FileNotFoundError:  # replaced by a bigger slot meanwhile
+                return None
+        self._cache = None
+        seg = self._seg
+        hv = np.frombuffer(seg.buf, dtype=np.uint64, count=8)
+        t1 = int(hv[1])
+        if t1 & 1 or int(hv[2]) != gen or int(hv[0]) != _MAGIC_SLOT:
+            return None
+        n, m, indexed = int(hv[3]), int(hv[4]), bool(hv[6])
+        if not indexed:
+            raise StoreError(
+                f"shared store {self._reader.prefix!r}: published without an index "
+                "(publish_arrays(..., index=False)); a StoreView needs one"
+            )
+        layout, need = _layout(n, m, True)
+        if m != len(self.metrics) or need > seg.size:
+            return None
+        views = {
+            key: np.frombuffer(seg.buf, dtype=dt, count=int(np.prod(shape)), offset=off).reshape(
+                shape
+            )
+            for key, (off, dt, shape) in layout.items()
+        }
+        if int(hv[1]) != t1:
+            return None
+        self._cache = (name, gen, views, hv, t1, s1)
+        return views, hv, t1
+
+    def _run(self, fn):
+        # fn(views) on a consistent generation: run, then check the slot was not rewritten
+        for _ in range(self.max_retries):
+            got = self._current()
+            if got is None:
+                self.retries += 1
+                continue
+            views, hv, t1 = got
+            out = fn(views)
+            ok = int(hv[1]) == t1
+            gen = int(hv[2])
+            # drop the views before the next try: a segment replaced meanwhile can only be
+            # closed once no array points into it
+            got = views = hv = None
+            if ok:
+                self.last_generation = gen
+                return out
+            self.retries += 1
+        raise StoreError(
+            f"shared store {self._reader.prefix!r}: no consistent answer after "
+            f"{self.max_retries} tries"
+        )
+
+    # ---------------------------------------------------------------- queries
+    @property
+    def generation(self) -> int:
+        """The latest published generation (0: none yet)."""
+        return self._reader.generation
+
+    def __len__(self) -> int:
+        return self._run(lambda v: int(v["ids"].shape[0]))
+
+    def _bounds(self, lo, hi, nq):
+        from cans.kvdb import _kernels as K
+
+        m = len(self.metrics)
+        shape = (m,) if nq == 0 else (None, m)
+        a, b = lo, hi
+        # float64 C-contiguous arrays of the right shape are used as they are (the common
+        # case); anything else goes through check_array
+        if not (
+            type(a) is np.ndarray
+            and type(b) is np.ndarray
+            and a.dtype == np.float64
+            and b.dtype == np.float64
+            and a.ndim == len(shape)
+            and a.shape == b.shape
+            and a.shape[-1] == m
+            and a.flags.c_contiguous
+            and b.flags.c_contiguous
+        ):
+            a = np.ascontiguousarray(check_array(lo, "lo", shape=shape))
+            b = np.ascontiguousarray(check_array(hi, "hi", shape=a.shape))
+        if nq == 0:
+            a, b = a[None], b[None]
+        los, his, bounded, qi, j = K.open_bounds(a, b)
+        if qi >= 0:
+            raise InputError(
+                f"lo > hi for metric {self.metrics[j]!r}: lo={los[qi, j]!r}, hi={his[qi, j]!r}"
+            )
+        return los, his, bounded
+
+    def _search(self, los, his, bounded):
+        from cans.kvdb import _kernels as K
+
+        def go(v):
+            return K.view_search_many(
+                v["kv_ys"], v["kv_rows"], v["kv_k"], v["kv_mq"], v["values"], v["ids"],
+                los, his, bounded,
+            )  # fmt: skip
+
+        return self._run(go)
+
+    def search(self, lo, hi) -> np.ndarray:
+        """Ids of every feature with ``lo <= value <= hi`` on every metric, ascending
+        (:meth:`cans.kvdb.Store.search`; NaN = unbounded side)."""
+        ids, _ = self._search(*self._bounds(lo, hi, 0))
+        return ids
+
+    def search_many(self, lo, hi) -> list[np.ndarray]:
+        """:meth:`search` for a batch of boxes (q, m), all from one generation."""
+        ids, counts = self._search(*self._bounds(lo, hi, None))
+        off = np.concatenate([[0], np.cumsum(counts)]).tolist()
+        return [ids[a:b] for a, b in zip(off[:-1], off[1:], strict=True)]
+
+    def search_ranges(self, ranges: dict) -> np.ndarray:
+        """:meth:`search` with bounds by metric name (``{"x": (0, 1)}``, None = open)."""
+        m = len(self.metrics)
+        lo = np.full(m, np.nan)
+        hi = np.full(m, np.nan)
+        for name, (a, b) in ranges.items():
+            if name not in self._col:
+                raise InputError(f"metric {name!r} is not in the store ({list(self.metrics)})")
+            lo[self._col[name]] = np.nan if a is None else float(a)
+            hi[self._col[name]] = np.nan if b is None else float(b)
+        return self.search(lo, hi)
+
+    def _positions(self, v, ids: np.ndarray) -> np.ndarray:
+        table = v["ids"]
+        pos = np.searchsorted(table, ids)
+        posc = np.minimum(pos, max(table.shape[0] - 1, 0))
+        ok = (pos < table.shape[0]) & (table[posc] == ids) if table.shape[0] else pos < 0
+        return np.where(ok, posc, -1)
+
+    def get(self, ids):
+        """The rows of features ``ids`` (copies of those rows only), in the order given, as
+        :class:`cans.kvdb.store.Rows`; an id not in the published table raises
+        :class:`~cans.kvdb.errors.UnknownIdError`."""
+        from cans.kvdb.errors import UnknownIdError
+        from cans.kvdb.store import _KIND_NAMES, Rows
+
+        i = np.asarray(ids)
+        if i.ndim == 0:
+            i = i.reshape(1)
+        if i.ndim != 1 or (i.size and i.dtype.kind not in "iu"):
+            raise InputError(f"ids: expected a 1-D integer array, got {i.dtype} {i.shape}")
+        i = i.astype(np.int64)
+
+        def go(v):
+            p = self._positions(v, i)
+            return p, (
+                v["kinds"][p],
+                v["values"][p],
+                v["sigmas"][p],
+                v["n_obs"][p],
+                v["last_seen"][p],
+            )
+
+        p, (kinds, vals, sigs, nobs, seen) = self._run(go)
+        if (p < 0).any():
+            bad = i[p < 0]
+            raise UnknownIdError(
+                f"ids: {bad.shape[0]} ids not in generation {self.last_generation}, "
+                f"e.g. {bad[:5].tolist()}"
+            )
+        return Rows(
+            ids=i.copy(),
+            kinds=tuple(_KIND_NAMES[np.clip(kinds, 0, 1)].tolist()),
+            values=vals,
+            sigmas=sigs,
+            n_obs=nobs,
+            last_seen=seen,
+        )
+
+    def nearest(self, values, weights, candidates) -> int:
+        """The candidate closest to ``values`` in weighted distance
+        (:meth:`cans.kvdb.Store.nearest`: NaN entries ignored, ties to the smallest id)."""
+        m = len(self.metrics)
+        x = check_array(values, "values", shape=(m,))
+        w = np.ones(m) if weights is None else check_array(weights, "weights", shape=(m,))
+        if (w < 0).any() or not np.isfinite(w).all():
+            raise InputError("weights: expected finite weights >= 0")
+        c = np.asarray(candidates, dtype=np.int64).reshape(-1)
+        if c.shape[0] == 0:
+            raise InputError("candidates: expected at least one id, got none")
+        rows = self.get(c)
+        use = ~np.isnan(x)
+        d = (rows.values[:, use] - x[use]) * w[use]
+        d2 = np.einsum("ij,ij->i", d, d)
+        return int(c[d2 == d2.min()].min())
+
+    def close(self) -> None:
+        """Detach (never unlinks: the writer owns the segments)."""
+        self._drop()
+        self._reader.close()
+
+    def __enter__(self) -> StoreView:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def attach(run_id: str, agent: str = "dbutil") -> StoreView:
+    """A read-only, zero-copy :class:`StoreView` of the store that ``agent`` of run
+    ``run_id`` publishes in shared memory (same host).
+
+    Raises
+    ------
+    StoreError
+        No such shared store (is CANS running? see :func:`list_segments`).
+
+    Examples
+    --------
+    >>> with attach("r0-run1") as view:  # doctest: +SKIP
+    ...     ids = view.search_ranges({"x": (0, 1), "y": (-1, 1)})
+    ...     rows = view.get(ids)
+    """
+    return StoreView(run_id, agent)
