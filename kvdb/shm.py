@@ -503,16 +503,31 @@ class StoreView:
         self.max_retries = int(max_retries)
         self.retries = 0
         self.last_generation = 0
-        self._seg: shared_memory.SharedMemory | None = None
+        # the slot segments attached, newest last: both slots of the double buffer stay
+        # attached, so a new generation costs new views but no new mapping
+        self._segs: dict[str, shared_memory.SharedMemory] = {}
         # (segment name, generation, views, slot header, slot counter, control counter)
         self._cache: tuple | None = None
 
     # ---------------------------------------------------------------- attach and validate
     def _drop(self) -> None:
         self._cache = None  # the views go first: a segment with exported buffers cannot close
-        if self._seg is not None:
-            self._seg.close()
-            self._seg = None
+        for seg in self._segs.values():
+            seg.close()
+        self._segs = {}
+
+    def _segment(self, name: str) -> shared_memory.SharedMemory | None:
+        seg = self._segs.get(name)
+        if seg is not None:
+            return seg
+        self._cache = None
+        while len(self._segs) >= 2:  # a slot that was replaced by a bigger one: let it go
+            self._segs.pop(next(iter(self._segs))).close()
+        try:
+            seg = self._segs[name] = _attach(name)
+        except FileNotFoundError:  # replaced by a bigger slot meanwhile
+            return None
+        return seg
 
     def _current(self):
         """(views, header, counter) of the latest generation, or None to try again."""
@@ -533,14 +548,10 @@ class StoreView:
         gen, _, name = ctl
         if gen == 0:
             raise StoreError(f"shared store {self._reader.prefix!r}: nothing published yet")
-        if self._seg is None or self._seg.name != name:
-            self._drop()
-            try:
-                self._seg = _attach(name)
-            except FileNotFoundError:  # replaced by a bigger slot meanwhile
-                return None
         self._cache = None
-        seg = self._seg
+        seg = self._segment(name)
+        if seg is None:
+            return None
         hv = np.frombuffer(seg.buf, dtype=np.uint64, count=8)
         t1 = int(hv[1])
         if t1 & 1 or int(hv[2]) != gen or int(hv[0]) != _MAGIC_SLOT:

@@ -660,13 +660,18 @@ def _side_by_side(n, q, subset, peers, peer_max_n, rng, repeat):
 def _single_calls(n, calls, rng):
     """Median and p99 microseconds of one ``Store.search`` call (not a batch) on a store of
     the 16 default metrics bounded on x y z only (the realtime range query), with the same
-    calls answered by the store's direct scan (``config.scan_work`` above ``n``) and by a
-    vectorised numpy scan of the three bounded columns. Every answer is checked against ``Store.brute_force``."""
+    calls answered by the store's direct scan (``config.scan_work`` above ``n``), by a
+    vectorised numpy scan of the three bounded columns and by a :class:`StoreView` of the
+    table published in shared memory (also with a new generation every 100 calls), beside
+    the copy and index build per generation of the older reader and the writer's publish.
+    Every answer is checked against ``Store.brute_force``."""
+    import os
     import time
 
     import numpy as np
 
     from cans.config.kvdb import KvdbConfig
+    from cans.kvdb.shm import SharedStoreReader, SharedStoreWriter, attach
     from cans.kvdb.store import Store
 
     cfg = KvdbConfig()
@@ -695,23 +700,59 @@ def _single_calls(n, calls, rng):
 
     fns = {name: s.search for name, s in stores.items()}
     fns["numpy scan of x y z"] = numpy_scan
+    # the same-host client (issue 15, item 2): a StoreView of the table this process publishes
+    # in shared memory, read in place; "publishing" also republishes every 100 calls (a new
+    # generation: the view attaches the other slot), the way dbutil's cycles would
+    run = f"bench{os.getpid()}-{n}"
+    writer = SharedStoreWriter(run, "dbutil", metrics)
+    writer.publish(stores["Store.search"])
+    view = attach(run)
+    fns["StoreView.search (shared memory)"] = view.search
+    fns["StoreView.search, writer publishing"] = view.search
     truth = [stores["Store.search"].brute_force(lo, hi) for lo, hi in boxes]
     out = {}
-    for name, fn in fns.items():
-        wrong = sum(
-            not np.array_equal(fn(lo, hi), t) for (lo, hi), t in zip(boxes, truth, strict=True)
-        )
-        ts = np.empty(calls)
-        for k in range(calls):
-            lo, hi = boxes[k % len(boxes)]
+    try:
+        for name, fn in fns.items():
+            wrong = sum(
+                not np.array_equal(fn(lo, hi), t) for (lo, hi), t in zip(boxes, truth, strict=True)
+            )
+            ts = np.empty(calls)
+            publishing = name.endswith("publishing")
+            for k in range(calls):
+                lo, hi = boxes[k % len(boxes)]
+                if publishing and k % 100 == 99:
+                    writer.publish(stores["Store.search"])
+                t0 = time.perf_counter()
+                fn(lo, hi)
+                ts[k] = time.perf_counter() - t0
+            out[name] = {
+                "median_us": float(np.median(ts) * 1e6),
+                "p99_us": float(np.percentile(ts, 99) * 1e6),
+                "mismatches": int(wrong),
+            }
+        # the reader of before: a private copy of the table and an index built per generation
+        reader = SharedStoreReader(run, "dbutil")
+        ts = np.empty(min(calls, 20))
+        for k in range(ts.shape[0]):
             t0 = time.perf_counter()
-            fn(lo, hi)
+            reader.read().store()
             ts[k] = time.perf_counter() - t0
-        out[name] = {
+        reader.close()
+        out["copy + index per generation (SharedStoreReader)"] = {
             "median_us": float(np.median(ts) * 1e6),
             "p99_us": float(np.percentile(ts, 99) * 1e6),
-            "mismatches": int(wrong),
+            "mismatches": 0,
         }
+        t0 = time.perf_counter()
+        writer.publish(stores["Store.search"])
+        out["writer: publish with the view's index"] = {
+            "median_us": (time.perf_counter() - t0) * 1e6,
+            "p99_us": float("nan"),
+            "mismatches": 0,
+        }
+    finally:
+        view.close()
+        writer.close()
     return out
 
 
