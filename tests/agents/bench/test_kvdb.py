@@ -33,7 +33,8 @@ def test_bench_kvdb_json_smoke(tmp_path):
     single = rep["single_call"]
     assert set(single) == {"50", "3000"}
     for rows in single.values():
-        assert len(rows) == 3 and all(r["mismatches"] == 0 for r in rows.values())
+        assert len(rows) == 7 and all(r["mismatches"] == 0 for r in rows.values())
+        assert rows["StoreView.search (shared memory)"]["median_us"] > 0
 
 
 def test_bench_rejects_bad_sizes():
