@@ -663,7 +663,8 @@ def nd_build(coords, rws, cell, n_cells, slack, svals_dtype):
     total = start[n_cells]
     fill = start[:n_cells].copy()
     srows = np.full(total, -1, dtype=np.int32)
-    svals = np.zeros((total, dim), dtype=svals_dtype)
+    # free slots' coordinates are never read (their row is -1): no need to zero them
+    svals = np.empty((total, dim), dtype=svals_dtype)
     for i in range(n):
         c = cell[i]
         s = fill[c]
