@@ -56,6 +56,7 @@ __all__ = [
     "cleanup_run",
     "list_segments",
     "segment_prefix",
+    "shared_stores",
 ]
 
 _MAGIC_CTL = 0x43414E53_4354_4C31  # "CANS" "CT" "L1"
@@ -765,3 +766,20 @@ def attach(run_id: str, agent: str = "dbutil") -> StoreView:
     ...     rows = view.get(ids)
     """
     return StoreView(run_id, agent)
+
+
+def shared_stores(agent: str = "dbutil") -> list[str]:
+    """Run ids of the shared stores that ``agent`` publishes on this host, sorted (from the
+    control blocks ``cans_<run>_<agent>_ctl`` in ``/dev/shm``)."""
+    segment_prefix("x", agent)
+    tail = f"_{agent}_ctl"
+    if not _SHM_DIR.is_dir():
+        return []
+    runs = []
+    for p in _SHM_DIR.iterdir():
+        name = p.name
+        if name.startswith("cans_") and name.endswith(tail):
+            run = name[len("cans_") : -len(tail)]
+            if _TOKEN.match(run):
+                runs.append(run)
+    return sorted(runs)

@@ -114,6 +114,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=int, default=1000, help="most features returned (1000)")
     p.add_argument("--timeout", type=float, default=2.0, metavar="S", help="seconds (2)")
     p.add_argument("--json", action="store_true", help='print {"features": [...]} as JSON')
+    p.add_argument(
+        "--local",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="RUN_ID",
+        help="read the map of a run on this host from shared memory (cans.kvdb.attach), not "
+        "over Zenoh; RUN_ID: which run (default: the only one running)",
+    )
     add_client_options(p)
     add_config_options(p)
     p.set_defaults(func=main)
@@ -121,7 +130,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``cans query``."""
-    import json
 
     from cans.agents.runtime.bus import BusError, Topic, key_expr
     from cans.agents.runtime.messages import MAX_QUERY_LIMIT, RangeQueryMsg
@@ -140,6 +148,9 @@ def main(args: argparse.Namespace) -> int:
         request = RangeQueryMsg(bounds=bounds, feature_kind=args.kind, limit=args.limit)
     except ValueError as exc:
         raise InputError(f"invalid query: {exc}") from None
+    if args.local is not None:
+        features, truncated = _local(args, bounds)
+        return _print(args, features, truncated)
     config = config_from_args(args)
     with client_bus(args, config, direct=Topic.QUERY) as bus:
         key = key_expr(bus.robot, Topic.QUERY)
@@ -159,6 +170,57 @@ def main(args: argparse.Namespace) -> int:
             raise InputError(f"the query agent refused the query: {rep.message.error}")
         features += rep.message.as_dicts()
         truncated |= rep.message.truncated
+    return _print(args, features, truncated)
+
+
+def _local(args: argparse.Namespace, bounds: dict) -> tuple[list[dict], bool]:
+    """The query answered from this host's shared store (``--local``): the features as the
+    query agent's reply gives them (``RangeReplyMsg.as_dicts``), and whether cut at --limit."""
+    import math
+
+    from cans.kvdb.errors import StoreError
+    from cans.kvdb.shm import attach, shared_stores
+
+    run = args.local
+    if not run:
+        runs = shared_stores()
+        if len(runs) != 1:
+            raise StoreError(
+                "--local: "
+                + (f"several runs share a map here ({', '.join(runs)}): name one" if runs else
+                   "no running map on this host (no cans_<run>_dbutil_ctl in /dev/shm)")
+            )  # fmt: skip
+        run = runs[0]
+    with attach(run) as view:
+        ids = view.search_ranges({k: tuple(v) for k, v in bounds.items()})
+        rows = view.get(ids)
+    metrics = list(view.metrics)
+    keep = [i for i in range(len(rows)) if args.kind is None or rows.kinds[i] == args.kind]
+    truncated = len(keep) > args.limit
+    col = {m: j for j, m in enumerate(metrics)}
+
+    def pick(i, names):
+        return [float(rows.values[i, col[n]]) if n in col else math.nan for n in names]
+
+    out = []
+    for i in keep[: args.limit]:
+        d = {
+            "id": int(rows.ids[i]),
+            "kind": rows.kinds[i],
+            "centroid": pick(i, ("x", "y", "z")),
+            "axes": pick(i, ("a", "b", "c")),
+            "quat_xyzw": pick(i, ("qx", "qy", "qz", "qw")),
+            "n_obs": int(rows.n_obs[i]),
+        }
+        for j, name in enumerate(metrics):
+            d[name] = float(rows.values[i, j])
+        out.append(d)
+    return out, truncated
+
+
+def _print(args: argparse.Namespace, features: list[dict], truncated: bool) -> int:
+    import json
+
     if args.json:
         print(json.dumps({"features": features, "truncated": truncated}))
         return 0
