@@ -20,7 +20,7 @@ import numpy as np
 
 from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
-from cans.agents.runtime.run_folder import append_merges, write_map_json
+from cans.agents.runtime.run_folder import append_jsonl, write_map_json
 from cans.kvdb.ops import Buffer, dbutil_cycle
 from cans.slam.mapping import carve_visited, merge_duplicates
 
@@ -166,9 +166,7 @@ class DbUtilAgent(Agent):
         commit)."""
         if self.context.out_dir is None or not records:
             return
-        with open(Path(self.context.out_dir) / name, "a", encoding="utf-8") as fh:
-            for rec in records:
-                fh.write(json.dumps(rec) + "\n")
+        append_jsonl(self.context.out_dir, name, records)
 
     def _log_merges(self, now_s: float, pairs: list[tuple[int, int]]) -> None:
         """Append the merges of this cycle to ``merges.jsonl`` in the run folder (one line each:
@@ -176,8 +174,9 @@ class DbUtilAgent(Agent):
         lives on in the one it was merged into."""
         if self.context.out_dir is None or not pairs:
             return
-        append_merges(
+        append_jsonl(
             self.context.out_dir,
+            "merges.jsonl",
             ({"stamp_s": round(now_s, 6), "removed": r, "into": i} for r, i in pairs),
         )
 
@@ -189,7 +188,7 @@ class DbUtilAgent(Agent):
         rows = self.store.rows()
         stale = rows.ids[(rows.n_obs <= 1) & (rows.last_seen < now_s - horizon)]
         if len(stale):
-            self.store.remove(stale)
+            self.store.remove(stale, reason="prune", stamp_s=now_s)  # journaled in map.sqlite
             self.counters["pruned"] += len(stale)
         return len(stale)
 

@@ -10,7 +10,8 @@
 ``timing.csv``      ``frame,stage,ms`` (:func:`write_timing_csv`)
 ``summary.json``    :func:`write_summary`, with the keys of :data:`SUMMARY_KEYS`
 ``features.jsonl``  the imaging features of every frame (``cans run --dump-features``)
-``merges.jsonl``    dbutil's merges of duplicate ellipsoids
+``merges.jsonl``    dbutil's merges of duplicate ellipsoids (:func:`append_jsonl`)
+``carves.jsonl``    dbutil's cuts of obstacles the camera passed through (:func:`append_jsonl`)
 ``agents.json``     in realtime, the supervisor's record of its agents (:func:`write_json_atomic`)
 ==================  ============================================================================
 
@@ -38,7 +39,7 @@ __all__ = [
     "SUMMARY_KEYS",
     "RunError",
     "TrajectoryWriter",
-    "append_merges",
+    "append_jsonl",
     "merge_timing_logs",
     "open_features_file",
     "prepare_run_dir",
@@ -59,6 +60,7 @@ OUTPUT_FILES = (
     "summary.json",
     "features.jsonl",
     "merges.jsonl",
+    "carves.jsonl",
     "agents.json",
 )
 
@@ -189,13 +191,21 @@ def open_features_file(out_dir: str | Path) -> IO[str]:
     return open(Path(out_dir) / "features.jsonl", "w", encoding="utf-8")
 
 
-def append_merges(out_dir: str | Path, merges: Iterable[dict[str, Any]]) -> None:
-    """Append records to ``DIR/merges.jsonl`` (one JSON object per line, keys in the records'
-    order)."""
-    lines = [json.dumps(m) for m in merges]
+def append_jsonl(out_dir: str | Path, name: str, records: Iterable[dict[str, Any]]) -> None:
+    """Append records to ``DIR/<name>`` (``merges.jsonl``, ``carves.jsonl``): one JSON object
+    per line, keys in the records' order; nothing is written for no records.
+
+    Raises
+    ------
+    ValueError
+        ``name`` is not one of :data:`OUTPUT_FILES` ending in ``.jsonl``.
+    """
+    if name not in OUTPUT_FILES or not name.endswith(".jsonl"):
+        raise ValueError(f"append_jsonl: {name!r} is not a JSON-lines run output")
+    lines = [json.dumps(m) for m in records]
     if not lines:
         return
-    with open(Path(out_dir) / "merges.jsonl", "a", encoding="utf-8") as fh:
+    with open(Path(out_dir) / name, "a", encoding="utf-8") as fh:
         fh.write("\n".join(lines) + "\n")
 
 
