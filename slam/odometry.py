@@ -198,6 +198,12 @@ class VisualOdometry:
         The prior's mean translation is the mean world-frame displacement of this many recent
         frames (1 = the last frame's: constant velocity; more frames keep one bad frame's error
         from being carried into the next).
+    descriptor_fallback : bool
+        When KLT tracking loses the frame (too few tracks or inliers, e.g. keyframe-only
+        sources with 10–20 cm and 5–17° between frames), match ORB descriptors between the
+        previous and the current frame and solve PnP RANSAC on the previous frame's depth
+        before giving up (``reference == "descriptor"``); the landmark map then restarts from
+        the current frame at the pose found.
     motion_prior_damping : float
         Scales that mean translation: 1 = as measured, 0 = no translation (a camera turned about its own centre, as in
         TUM fr1_rpy; wrong for a camera that travels, see ``docs/odometry.md``).
@@ -229,6 +235,7 @@ class VisualOdometry:
         motion_prior_deg: float = 0.0,
         motion_prior_damping: float = 1.0,
         motion_prior_frames: int = 8,
+        descriptor_fallback: bool = True,
     ) -> None:
         if not isinstance(intrinsics, Intrinsics):
             raise InputError(f"intrinsics: expected Intrinsics, got {type(intrinsics).__name__}")
@@ -303,6 +310,12 @@ class VisualOdometry:
         cv2.circle(disc, (r, r), r, 0, -1)
         dy, dx = np.nonzero(disc == 0)
         self._disc = (dy.astype(np.int32) - r, dx.astype(np.int32) - r)
+        self.descriptor_fallback = bool(descriptor_fallback)
+        # ORB on contrast-equalised images: the compressed, low-contrast keyframes of
+        # tum_fr3_cabinet give a median of 60 ratio-test matches with OpenCV's defaults and
+        # 100 with CLAHE and a FAST threshold of 7 (docs/odometry.md)
+        self._orb = cv2.ORB_create(2000, fastThreshold=7) if self.descriptor_fallback else None
+        self._clahe = cv2.createCLAHE(2.0, (8, 8))
         self.reset()
 
     # -- state ------------------------------------------------------------------------------
@@ -319,7 +332,9 @@ class VisualOdometry:
         self._wsum = np.zeros(0)  # accumulated inverse variances of the position estimates
         self._uv = np.zeros((0, 2), np.float32)  # landmark pixels in the previous frame
         self._started = False
+        self._prev_depth: np.ndarray | None = None  # previous frame's depth (fallback)
         self.ransac_frames = 0
+        self.descriptor_frames = 0  # frames recovered by the descriptor fallback
 
     @property
     def landmarks_world(self) -> np.ndarray:
@@ -446,8 +461,80 @@ class VisualOdometry:
         self._steps = []
         self._detect(grey, depth, self.T_world_curr, self.n_features)
         self._pyr = grey_pyr
+        self._prev_depth = depth
         self._T_world_kf = self.T_world_curr.copy()
         return OdometryResult(False, np.eye(4), np.eye(4), inl, n_match, "none", len(self._xyz))
+
+    def _lost(self, grey_pyr, depth, grey, n_match: int, inl: int, g: int) -> OdometryResult:
+        """KLT lost the frame: try the descriptor fallback, else :meth:`_fail`."""
+        if self.descriptor_fallback and self._pyr is not None and self._prev_depth is not None:
+            T_world = self._descriptor_pose(grey, depth, g)
+            if T_world is not None:
+                T_prev_curr = _inv(self.T_world_curr) @ T_world
+                self.T_world_curr = T_world
+                res = self._fail(grey_pyr, depth, grey, n_match, inl)  # map from this frame
+                # the constant-velocity guess for the next frame's tracks (no prior yet)
+                self._velocity = _repeat_motion(T_prev_curr, 1.0 / g)
+                self.descriptor_frames += 1
+                return OdometryResult(
+                    True, np.eye(4), T_prev_curr, res.inliers, n_match, "descriptor",
+                    len(self._xyz),
+                )  # fmt: skip
+        return self._fail(grey_pyr, depth, grey, n_match, inl)
+
+    def _descriptor_pose(self, grey: np.ndarray, depth: np.ndarray, g: int) -> np.ndarray | None:
+        """(4, 4) world pose of the current frame from ORB matches against the previous frame
+        (its depth gives the 3-D points), or None."""
+        kp0, d0 = self._orb.detectAndCompute(self._clahe.apply(self._pyr), None)
+        kp1, d1 = self._orb.detectAndCompute(self._clahe.apply(grey), None)
+        if d0 is None or d1 is None or len(kp0) < self.min_inliers or len(kp1) < self.min_inliers:
+            return None
+        pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(d0, d1, k=2)
+        good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
+        if len(good) < self.min_inliers:
+            return None
+        uv0 = np.array([kp0[m.queryIdx].pt for m in good], np.float64)
+        uv1 = np.array([kp1[m.trainIdx].pt for m in good], np.float64)
+        z0 = self._depth_at(self._prev_depth, uv0, check_edges=True)
+        has = np.isfinite(z0)
+        if has.sum() < self.min_inliers:
+            return None
+        T_wp = self.T_world_curr
+        Xc = self._backproject(uv0[has], z0[has])
+        X = Xc @ T_wp[:3, :3].T + T_wp[:3, 3]
+        uv = uv1[has]
+        cv2.setRNGSeed(12345)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            X, uv, self.K, None, iterationsCount=4 * self.ransac_iterations,
+            reprojectionError=2.0 * self.reproj, confidence=0.999, flags=cv2.SOLVEPNP_EPNP,
+        )  # fmt: skip
+        if not ok or inl is None or len(inl) < self.min_inliers:
+            return None
+        inl = inl.ravel()
+        T_cw = np.eye(4)
+        T_cw[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T_cw[:3, 3] = tvec.ravel()
+        zm = self._depth_at(depth, uv, check_edges=False)
+        w_r, w_t, self._w_prior_r, self._w_prior_t = self._w_prior_r, self._w_prior_t, 0.0, 0.0
+        try:  # no motion prior: the motion is what KLT could not follow
+            T_cw = self._refine(T_cw, X[inl], uv[inl], zm[inl], np.eye(4))
+            proj, zc = self._project(T_cw, X)
+            err = np.linalg.norm(proj - uv, axis=1)
+            inl = np.flatnonzero((err < self.reproj) & (zc > 0))
+            if len(inl) < self.min_inliers:
+                return None
+            T_cw = self._refine(T_cw, X[inl], uv[inl], zm[inl], np.eye(4))
+        finally:
+            self._w_prior_r, self._w_prior_t = w_r, w_t
+        T_world = _inv(T_cw)
+        T_prev_curr = _inv(T_wp) @ T_world
+        if (
+            not np.all(np.isfinite(T_world))
+            or _angle_rad(T_prev_curr[:3, :3]) > self.max_rotation * g
+            or np.linalg.norm(T_prev_curr[:3, 3]) > self.max_translation * g
+        ):
+            return None
+        return T_world
 
     # -- public -----------------------------------------------------------------------------
     def step(self, rgb: np.ndarray, depth_m: np.ndarray, frames: int = 1) -> OdometryResult:
@@ -522,7 +609,7 @@ class VisualOdometry:
         T_world_prev = self.T_world_curr
         m = len(self._xyz)
         if m < self.min_inliers or self._pyr is None:
-            return self._fail(pyr, depth, grey, 0, 0)
+            return self._lost(pyr, depth, grey, 0, 0, g)
         # constant-velocity prediction, landmarks projected as the flow's starting point
         T_world_pred = T_world_prev @ _repeat_motion(self._velocity, g)
         T_cw_pred = _inv(T_world_pred)
@@ -558,7 +645,7 @@ class VisualOdometry:
         idx = np.flatnonzero(tracked)
         n_match = len(idx)
         if n_match < self.min_inliers:
-            return self._fail(pyr, depth, grey, n_match, 0)
+            return self._lost(pyr, depth, grey, n_match, 0, g)
         X = self._xyz[idx]
         uv = nxt[idx]
         zm = self._depth_at(depth, uv, check_edges=False)
@@ -581,7 +668,8 @@ class VisualOdometry:
                 flags=cv2.SOLVEPNP_EPNP,
             )
             if not ok or inl is None or len(inl) < self.min_inliers:
-                return self._fail(pyr, depth, grey, n_match, 0 if inl is None else len(inl))
+                n_inl = 0 if inl is None else len(inl)
+                return self._lost(pyr, depth, grey, n_match, n_inl, g)
             inl = inl.ravel()
             T_cw = np.eye(4)
             T_cw[:3, :3] = cv2.Rodrigues(rvec)[0]
@@ -592,7 +680,7 @@ class VisualOdometry:
         err = np.linalg.norm(proj - uv, axis=1)
         inl = np.flatnonzero((err < self.reproj) & (zc > 0))
         if len(inl) < self.min_inliers:
-            return self._fail(pyr, depth, grey, n_match, len(inl))
+            return self._lost(pyr, depth, grey, n_match, len(inl), g)
         T_cw = self._refine(T_cw, X[inl], uv[inl], zm[inl], T_world_prior)
         T_world = _inv(T_cw)
         T_prev_curr = _inv(T_world_prev) @ T_world
@@ -601,7 +689,7 @@ class VisualOdometry:
             or _angle_rad(T_prev_curr[:3, :3]) > self.max_rotation * g
             or np.linalg.norm(T_prev_curr[:3, 3]) > self.max_translation * g
         ):
-            return self._fail(pyr, depth, grey, n_match, len(inl))
+            return self._lost(pyr, depth, grey, n_match, len(inl), g)
         # keep the inlier landmarks, fuse their depth measurements
         keep = idx[inl]
         uv_in = uv[inl]
@@ -624,6 +712,7 @@ class VisualOdometry:
             self._detect(grey, depth, T_world, self.n_features - len(self._xyz))
             self._T_world_kf = T_world.copy()
         self._pyr = pyr
+        self._prev_depth = depth
         self._velocity = _repeat_motion(T_prev_curr, 1.0 / g)  # per frame period
         self._velocity_known = True
         step = T_world[:3, 3] - T_world_prev[:3, 3]

@@ -37,6 +37,7 @@ from scipy.spatial.transform import Rotation
 from cans.config.errors import InputError
 from cans.config.slam import SlamConfig
 from cans.config.validation import check_array
+from cans.slam.covariance import CovarianceGuard
 
 __all__ = [
     "PoseUKF",
@@ -160,6 +161,11 @@ def _state_residual(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out[6:9] = _log(_exp(a[6:9]) @ _exp(b[6:9]).T)
     return out
 
+
+#: Largest standard deviation kept for the attitude error and the angular rate (see
+#: ``PoseUKF._bound_spread``): 1 rad, and 3 rad/s (170 °/s, beyond a hand-held camera's turns).
+MAX_ATTITUDE_SIGMA_RAD = 1.0
+MAX_RATE_SIGMA_RPS = 3.0
 
 _MOTION_CODES = {"cv": 0, "gyro": 1, "odometry": 2}
 _EYE4 = np.eye(4)
@@ -400,6 +406,12 @@ class PoseUKF:
         x[_P] = T0[:3, 3]
         self._ukf.x = x
         self._ukf.P = np.diag([1e-6] * 3 + [1e-4] * 3 + [1e-6] * 3 + [1e-2] * 3)
+        #: repairs an indefinite P and resets a non-finite one (counters ``repairs``, ``resets``)
+        self.guard = CovarianceGuard(self._ukf.P.copy(), name="PoseUKF")
+        #: motion input of the last predict: "odometry", "gyro" or "constant_velocity"
+        self.last_motion = "none"
+        #: predicts after which the attitude or rate variance was capped
+        self.spread_bounded = 0
         self.stamp_s = float(stamp_s)
         self._new_ref = self.R_ref
         self._motion: tuple[str, np.ndarray | None] = ("cv", None)
@@ -447,13 +459,16 @@ class PoseUKF:
         if T_prev_curr is not None:
             u = check_array(T_prev_curr, "T_prev_curr", shape=(4, 4), finite=True)
             self._motion = ("odometry", u)
+            self.last_motion = "odometry"
             mean_dR = Rotation.from_quat(_quat_from_matrix(np.ascontiguousarray(u[:3, :3])))
         elif gyro_rps is not None:
             w = check_array(gyro_rps, "gyro_rps", shape=(3,), finite=True)
             self._motion = ("gyro", w)
+            self.last_motion = "gyro"
             mean_dR = Rotation.from_rotvec(w * max(dt, 0.0))
         else:
             self._motion = ("cv", None)
+            self.last_motion = "constant_velocity"
             mean_dR = Rotation.from_rotvec(self._ukf.x[_W] * max(dt, 0.0))
         if dt <= 0:
             return  # out-of-order or repeated time: nothing to propagate
@@ -472,10 +487,38 @@ class PoseUKF:
             self._odo_rate,
         )
         self._ukf.Q = self._Q(dt)
-        self._ukf.predict(dt=dt, UT=_state_transform)
+        self._guard("predict (before)")
+        x0, P0, R0 = self._ukf.x.copy(), self._ukf.P.copy(), self.R_ref
+        self._ukf.predict(dt=dt, UT=self._ut)
         self.R_ref = self._new_ref
         self.stamp_s = t
+        if not np.all(np.isfinite(self._ukf.x)):
+            self._restore(x0, P0, R0, "predict")
         self._reset_attitude()
+        self._bound_spread()
+
+    def _ut(self, sigmas, Wm, Wc, noise_cov=None, mean_fn=None, residual_fn=None):
+        # the predicted covariance is checked here, before filterpy draws the next sigma
+        # points from it inside predict()
+        x, P = _state_transform(sigmas, Wm, Wc, noise_cov, mean_fn, residual_fn)
+        P, _ = self.guard.check(P, f"t={self.stamp_s:.3f} s, predict")
+        return x, P
+
+    def _bound_spread(self) -> None:
+        # A long prediction without a motion input (odometry lost for seconds, keyframe-only
+        # sources) lets the rate and attitude variances grow past what a rotation vector can
+        # carry (σ·dt of radians): the sigma points then wrap around π and the unscented
+        # covariance turns indefinite. Scaling a row and column by the same positive factor
+        # keeps P positive definite and the correlations unchanged.
+        P = self._ukf.P
+        d = np.sqrt(np.maximum(np.diag(P), 0.0))
+        cap = np.full(DIM_X, np.inf)
+        cap[_TH] = MAX_ATTITUDE_SIGMA_RAD
+        cap[_W] = MAX_RATE_SIGMA_RPS
+        s = np.where(d > cap, cap / np.maximum(d, 1e-300), 1.0)
+        if np.any(s < 1.0):
+            self._ukf.P = P * s[:, None] * s[None, :]
+            self.spread_bounded += 1
 
     # -- observations ----------------------------------------------------------------------
     def _obs_R(self, k: int, sigmas: np.ndarray | None) -> np.ndarray:
@@ -496,6 +539,7 @@ class PoseUKF:
         ``gate_probability`` with 3 degrees of freedom rejects the match.
         """
         z, m, sig = self._check_obs(obs_camera_m, map_world_m, obs_sigma_m)
+        self._guard("innovations")
         sigmas = self._ukf.points_fn.sigma_points(self._ukf.x, self._ukf.P)
         R_ref = self.R_ref.as_matrix()
         d2 = np.empty(len(z))
@@ -537,6 +581,8 @@ class PoseUKF:
         z, m, sig = self._check_obs(obs_camera_m, map_world_m, obs_sigma_m)
         if len(z) == 0:
             return
+        self._guard("update (before)")
+        x0, P0, R0 = self._ukf.x.copy(), self._ukf.P.copy(), self.R_ref
         # sigma points of the current state (also after an earlier update in the same step)
         self._ukf.sigmas_f = self._ukf.points_fn.sigma_points(self._ukf.x, self._ukf.P)
         self._ukf.update(
@@ -546,8 +592,21 @@ class PoseUKF:
             map_world=m,
             R_ref=self.R_ref.as_matrix(),
         )
-        self._ukf.P = 0.5 * (self._ukf.P + self._ukf.P.T)
+        if not np.all(np.isfinite(self._ukf.x)):
+            self._restore(x0, P0, R0, "update")
         self._reset_attitude()
+        self._guard("update")
+
+    def _guard(self, where: str) -> None:
+        P, action = self.guard.check(self._ukf.P, f"t={self.stamp_s:.3f} s, {where}")
+        self._ukf.P = P  # symmetrised even when nothing else was needed
+
+    def _restore(self, x0: np.ndarray, P0: np.ndarray, R0, where: str) -> None:
+        # a non-finite state cannot be repaired: keep the state before the step and reset P
+        self._ukf.x = x0
+        self._ukf.P = np.full_like(P0, np.nan)  # makes the guard reset it (counted, logged)
+        self.R_ref = R0
+        self._guard(where + ": non-finite state, step dropped")
 
     @staticmethod
     def _check_obs(z, m, sig):

@@ -256,3 +256,31 @@ def test_frame_gap_between_recording_indices():
     assert frame_gap(3, 4) == 1 and frame_gap(3, 6) == 3
     assert frame_gap(6, 6) == 1 and frame_gap(6, 2) == 1  # not after the previous one
     assert frame_gap(0, 10**9) == MAX_FRAME_GAP
+
+
+def test_descriptor_fallback_bridges_a_jump_klt_cannot_follow():
+    # pairs of frames 6 apart on the loop (≈ 0.22 m and 8° of motion): with a one-level 7-px
+    # Lucas–Kanade window the tracks are lost, and ORB matching against the previous frame
+    # must recover the motion (checked against the ground truth); without the fallback the
+    # step fails
+    src = SyntheticSource(1, width=320, height=240, frames=300)
+    weak = {"klt_window_px": 7, "klt_levels": 0}
+    recovered = 0
+    for k in (0, 30, 60, 90):
+        a, b = src.frame(k), src.frame(k + 6)
+        true_rel = np.linalg.inv(a.T_world_camera_gt) @ b.T_world_camera_gt
+        on = VisualOdometry(a.intrinsics, **weak)
+        off = VisualOdometry(a.intrinsics, descriptor_fallback=False, **weak)
+        for vo in (on, off):
+            assert vo.step(a.rgb, a.depth_m).ok
+        r_on, r_off = on.step(b.rgb, b.depth_m), off.step(b.rgb, b.depth_m)
+        if r_on.reference == "descriptor":
+            recovered += 1
+            assert not (r_off.ok and r_off.reference != "none")
+            err_t = np.linalg.norm(r_on.T_prev_curr[:3, 3] - true_rel[:3, 3])
+            dR = r_on.T_prev_curr[:3, :3].T @ true_rel[:3, :3]
+            err_r = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+            assert err_t < 0.01 and err_r < 0.5, (k, err_t, err_r)
+            # tracking continues from the recovered pose
+            assert np.allclose(on.T_world_curr, r_on.T_prev_curr)
+    assert recovered >= 2  # measured: 2 of the 4 pairs go through the fallback
