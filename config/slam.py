@@ -60,6 +60,72 @@ class SlamConfig(Section):
         "centroids (a camera sees an object's near side) costs more than it corrects (ATE "
         "0.64 cm without, 3.4-6.6 cm with; docs/slam.md)",
     )
+    imu_fusion: bool = Field(
+        False,
+        description="Where the source has a gyro, the IMU drives the prediction and the visual "
+        "odometry is a relative-pose measurement (slam/imu.py, InertialUKF); else the "
+        "odometry is the process input (PoseUKF). Measured in docs/slam.md ('IMU in the filter')",
+    )
+    imu_use_accelerometer: bool = Field(
+        True,
+        description="With imu_fusion: integrate the accelerometer (camera-frame specific force); "
+        "false = constant velocity between odometry updates",
+    )
+    imu_gyro_noise_density: float = Field(
+        1.7e-4,
+        gt=0,
+        description="Gyro white noise, rad/s/sqrt(Hz) (2x the MPU-6050 datasheet's 8.7e-5)",
+    )
+    imu_accel_noise_density: float = Field(
+        7.8e-3,
+        gt=0,
+        description="Accelerometer white noise, m/s^2/sqrt(Hz) (2x the MPU-6050's 3.9e-3)",
+    )
+    imu_gyro_bias_walk: float = Field(
+        1e-5, ge=0, description="Gyro bias random walk, rad/s/sqrt(s)"
+    )
+    imu_accel_bias_walk: float = Field(
+        1e-4, ge=0, description="Accelerometer bias random walk, m/s^2/sqrt(s)"
+    )
+    imu_gyro_bias_sigma_rps: float = Field(
+        0.01, gt=0, description="Initial gyro bias standard deviation per axis, rad/s"
+    )
+    imu_accel_bias_sigma_mps2: float = Field(
+        0.1, gt=0, description="Initial accelerometer bias standard deviation per axis, m/s^2"
+    )
+    imu_initial_tilt_sigma_rad: float = Field(
+        0.05,
+        gt=0,
+        description="Initial roll/pitch standard deviation (the world is levelled with the first "
+        "accelerometer samples, which a moving camera biases), rad",
+    )
+    imu_initial_speed_sigma_mps: float = Field(
+        1.0, gt=0, description="Initial velocity standard deviation per axis, m/s"
+    )
+    imu_no_accel_sigma_mps2: float = Field(
+        2.0,
+        gt=0,
+        description="Without accelerometer samples: white acceleration assumed, m/s^2/sqrt(Hz)",
+    )
+    odometry_covariance_scale: float = Field(
+        1.0,
+        gt=0,
+        description="With imu_fusion: the odometry increment's covariance is this times the "
+        "inverse of its Gauss-Newton information (which treats the landmarks as exact)",
+    )
+    odometry_sigma_floor_m: float = Field(
+        2e-4, ge=0, description="Added to the odometry increment's translation sigma, m"
+    )
+    odometry_sigma_floor_rad: float = Field(
+        2e-4, ge=0, description="Added to the odometry increment's rotation sigma, rad"
+    )
+    odometry_gate_probability: float = Field(
+        0.9999,
+        gt=0,
+        lt=1,
+        description="With imu_fusion: chi-square probability (6 dof) of the gate that rejects "
+        "an odometry increment disagreeing with the IMU prediction",
+    )
     max_update_features: int = Field(
         30, ge=1, le=1000, description="At most this many matched ellipsoids per UKF update"
     )

@@ -56,6 +56,7 @@ def refine_pose(
     T_prior: np.ndarray,
     w_prior_r: float,
     w_prior_t: float,
+    info: np.ndarray,
 ) -> np.ndarray:
     """Refine the world-to-camera pose ``T_cw`` (4, 4).
 
@@ -65,6 +66,10 @@ def refine_pose(
     (z(T X) − zm) · wz; Huber weight per point on the norm of its residual triple. A motion
     prior adds the rotation vector and the translation of ``T · T_prior`` (``T_prior`` is the
     inverse of the predicted pose, so this is the deviation from it, current camera frame) times ``w_prior_r`` and ``w_prior_t``.
+
+    ``info`` (6, 6) receives the Gauss–Newton information ``Jᵀ W J`` of the point residuals
+    alone (no prior) at the last linearisation, in the left perturbation ``(ω, v)`` of
+    ``T_cw``: the inverse is the pose covariance when the residuals are unit-variance.
     """
     T = T_cw.copy()
     n = X.shape[0]
@@ -108,6 +113,9 @@ def refine_pose(
                     A[r, c] += w * (Ju[r] * Ju[c] + Jv[r] * Jv[c] + Jz[r] * Jz[c])
         if bad:
             break
+        for r in range(6):
+            for c in range(6):
+                info[r, c] = A[r, c] if c >= r else A[c, r]
         if w_prior_r > 0 or w_prior_t > 0:
             D = T @ T_prior
             # rotation part: small-angle vector of D's rotation, Jacobian ~ identity

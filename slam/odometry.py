@@ -48,7 +48,13 @@ from cans.config.errors import InputError
 from cans.imaging.frames import Intrinsics, check_depth_image, check_rgb_image
 from cans.slam._odometry_kernels import depth_at, refine_pose
 
-__all__ = ["MAX_FRAME_GAP", "OdometryResult", "VisualOdometry", "frame_gap"]
+__all__ = [
+    "MAX_FRAME_GAP",
+    "OdometryResult",
+    "VisualOdometry",
+    "frame_gap",
+    "relative_pose_covariance",
+]
 
 #: Huber threshold on a point's normalised residual norm (1.345 σ of a 1-D residual, widened
 #: for the 2–3 residuals of a point).
@@ -78,6 +84,11 @@ class OdometryResult:
         without usable depth, or a failure).
     landmarks : int
         Landmarks in the map after this step.
+    information : numpy.ndarray or None
+        (6, 6) Gauss–Newton information of the final refinement's point residuals (no motion
+        prior), left perturbation ``(ω, v)`` of the world-to-camera pose, residuals in units
+        of ``pixel_sigma_px`` and σ_z; None when not ok. :func:`relative_pose_covariance`
+        turns it into the covariance of ``T_prev_curr``.
     """
 
     ok: bool
@@ -87,6 +98,7 @@ class OdometryResult:
     matches: int
     reference: str
     landmarks: int = 0
+    information: np.ndarray | None = None
 
 
 #: Largest ``frames`` a step accepts (frame periods since the previous frame).
@@ -100,6 +112,41 @@ def frame_gap(prev_index: int | None, index: int) -> int:
     if prev_index is None or index <= prev_index:
         return 1
     return min(int(index - prev_index), MAX_FRAME_GAP)
+
+
+def relative_pose_covariance(
+    T_prev_curr: np.ndarray, information: np.ndarray, *, floor: float = 1e-12
+) -> np.ndarray:
+    """(6, 6) covariance of an odometry increment from its Gauss–Newton information.
+
+    Parameters
+    ----------
+    T_prev_curr : numpy.ndarray
+        (4, 4) the increment (current camera in the previous camera's frame).
+    information : numpy.ndarray
+        (6, 6) :attr:`OdometryResult.information`: left perturbation ``(ω, v)`` of the current
+        world-to-camera pose ``T_cw ← Exp(δ) T_cw``.
+    floor : float
+        Added to the diagonal of the information before inverting it.
+
+    Returns
+    -------
+    numpy.ndarray
+        (6, 6) covariance of ``[t, φ]``: the translation ``T_prev_curr[:3, 3]`` (metres,
+        previous camera frame) and the left rotation error ``φ`` with ``R = exp(φ) R̂``
+        (radians). With ``T_cw`` perturbed by ``δ``, ``T_prev_curr`` moves to
+        ``T_prev_curr · Exp(−δ)``: to first order ``t → t − R δv`` and ``R → exp(−R δω) R``,
+        so both blocks are rotated by ``R = T_prev_curr[:3, :3]``. The previous pose is taken
+        as exact (the landmarks it placed are).
+    """
+    A = np.asarray(information, dtype=np.float64) + floor * np.eye(6)
+    S = np.linalg.inv(0.5 * (A + A.T))  # (ω, v) order
+    R = np.asarray(T_prev_curr, dtype=np.float64)[:3, :3]
+    J = np.zeros((6, 6))
+    J[:3, 3:] = R  # t from v
+    J[3:, :3] = R  # φ from ω
+    C = J @ S @ J.T
+    return 0.5 * (C + C.T)
 
 
 def _check_frames(frames: Any) -> int:
@@ -332,6 +379,7 @@ class VisualOdometry:
         self._wsum = np.zeros(0)  # accumulated inverse variances of the position estimates
         self._uv = np.zeros((0, 2), np.float32)  # landmark pixels in the previous frame
         self._started = False
+        self._info = np.zeros((6, 6))  # of the last refinement (see OdometryResult.information)
         self._prev_depth: np.ndarray | None = None  # previous frame's depth (fallback)
         self.ransac_frames = 0
         self.descriptor_frames = 0  # frames recovered by the descriptor fallback
@@ -429,6 +477,7 @@ class VisualOdometry:
         has_z = np.isfinite(zm) & (self.depth_weight > 0)
         zs = np.where(has_z, zm, 1.0)
         wz = np.where(has_z, np.sqrt(self.depth_weight) / self._sigma_z(zs), 0.0)
+        info = np.zeros((6, 6))
         try:
             out = refine_pose(
                 np.ascontiguousarray(T_cw, dtype=np.float64),
@@ -446,9 +495,11 @@ class VisualOdometry:
                 np.ascontiguousarray(T_world_pred, dtype=np.float64),
                 self._w_prior_r * self._prior_scale if self._velocity_known else 0.0,
                 self._w_prior_t * self._prior_scale if self._velocity_known else 0.0,
+                info,
             )
         except (np.linalg.LinAlgError, ZeroDivisionError):
             return T_cw
+        self._info = info
         return out if np.all(np.isfinite(out)) else T_cw
 
     def _fail(self, grey_pyr, depth, grey, n_match: int, inl: int) -> OdometryResult:
@@ -470,6 +521,7 @@ class VisualOdometry:
         if self.descriptor_fallback and self._pyr is not None and self._prev_depth is not None:
             T_world = self._descriptor_pose(grey, depth, g)
             if T_world is not None:
+                info = self._info.copy()
                 T_prev_curr = _inv(self.T_world_curr) @ T_world
                 self.T_world_curr = T_world
                 res = self._fail(grey_pyr, depth, grey, n_match, inl)  # map from this frame
@@ -478,7 +530,7 @@ class VisualOdometry:
                 self.descriptor_frames += 1
                 return OdometryResult(
                     True, np.eye(4), T_prev_curr, res.inliers, n_match, "descriptor",
-                    len(self._xyz),
+                    len(self._xyz), info,
                 )  # fmt: skip
         return self._fail(grey_pyr, depth, grey, n_match, inl)
 
@@ -721,5 +773,6 @@ class VisualOdometry:
         self.T_world_curr = T_world
         T_kf_curr = _inv(self._T_world_kf) @ T_world
         return OdometryResult(
-            True, T_kf_curr, T_prev_curr, len(inl), n_match, "keyframe", len(self._xyz)
-        )
+            True, T_kf_curr, T_prev_curr, len(inl), n_match, "keyframe", len(self._xyz),
+            self._info.copy(),
+        )  # fmt: skip
