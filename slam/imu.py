@@ -302,6 +302,44 @@ def _z_mean(sigmas: np.ndarray, Wm: np.ndarray) -> np.ndarray:
     return z
 
 
+@njit(cache=True)
+def _z_ut_kernel(H, Wm, Wc):
+    """Mean (rotation mean for the rotation part) and covariance of the (k, 6) predicted
+    measurements: filterpy's unscented transform with :func:`_z_residual`, compiled."""
+    k = H.shape[0]
+    z = np.zeros(6)
+    for i in range(k):
+        z += Wm[i] * H[i]
+    z[3:6] = _rotation_mean(np.ascontiguousarray(H[:, 3:6]), Wm, 5)
+    S = np.zeros((6, 6))
+    for i in range(k):
+        d = _z_residual(H[i].copy(), z)
+        for a in range(6):
+            for b in range(6):
+                S[a, b] += Wc[i] * d[a] * d[b]
+    return z, S
+
+
+def _z_ut(sigmas, Wm, Wc, noise_cov=None, mean_fn=None, residual_fn=None):
+    z, S = _z_ut_kernel(np.ascontiguousarray(sigmas, dtype=np.float64), Wm, Wc)
+    if noise_cov is not None:
+        S = S + noise_cov
+    return z, S
+
+
+@njit(cache=True)
+def _cross_kernel(x, zp, sig_x, sig_z, Wc):
+    n = x.shape[0]
+    Pxz = np.zeros((n, 6))
+    for i in range(sig_x.shape[0]):
+        dx = _residual(sig_x[i].copy(), x)
+        dz = _z_residual(sig_z[i].copy(), zp)
+        for a in range(n):
+            for b in range(6):
+                Pxz[a, b] += Wc[i] * dx[a] * dz[b]
+    return Pxz
+
+
 class _Filter(UnscentedKalmanFilter):
     """filterpy's UKF; the process model runs over all sigma points in one compiled call."""
 
@@ -310,6 +348,16 @@ class _Filter(UnscentedKalmanFilter):
     def compute_process_sigmas(self, dt, fx=None, **fx_args):
         sigmas = self.points_fn.sigma_points(self.x, self.P)
         self.sigmas_f = _propagate_all(sigmas, *self.fx_batch)
+
+    def cross_variance(self, x, z, sigmas_f, sigmas_h):
+        # filterpy's loop (residual_x and residual_z per sigma point) in one compiled call
+        return _cross_kernel(
+            np.asarray(x, dtype=np.float64),
+            np.asarray(z, dtype=np.float64),
+            np.ascontiguousarray(sigmas_f, dtype=np.float64),
+            np.ascontiguousarray(sigmas_h, dtype=np.float64),
+            self.Wc,
+        )
 
 
 class InertialUKF:
@@ -523,9 +571,7 @@ class InertialUKF:
         u = self._ukf
         sig = u.points_fn.sigma_points(u.x, u.P)
         H = _hx_all(sig, self.R_ref, self.Rc_ref)
-        zp = _z_mean(H, u.Wm)
-        dz = np.array([_z_residual(h, zp) for h in H])
-        S = (u.Wc[:, None] * dz).T @ dz + Rm
+        zp, S = _z_ut(H, u.Wm, u.Wc, Rm)
         y = _z_residual(z, zp)
         try:
             nis = float(y @ np.linalg.solve(S, y))
@@ -537,7 +583,7 @@ class InertialUKF:
             return False
         u.sigmas_f = sig
         R_ref, Rc_ref = self.R_ref, self.Rc_ref
-        u.update(z, R=Rm, hx=lambda s: _hx_relative(s, R_ref, Rc_ref))
+        u.update(z, R=Rm, UT=_z_ut, hx=lambda s: _hx_relative(s, R_ref, Rc_ref))
         if not np.all(np.isfinite(u.x)):
             u.x = u.x_prior.copy()
             u.P = np.full((DIM_X, DIM_X), np.nan)
