@@ -2,6 +2,16 @@
 matched map features, publishes ``slam/state`` and puts the observed features, globalised with
 the corrected pose, into ``kvdb/buffer``.
 
+With ``slam.imu_fusion`` and a source whose IMU has a gyro, the filter is
+:class:`~cans.slam.imu.InertialUKF` instead: the IMU samples since the last frame predict, the
+odometry increment updates through its chi-square gate, and the pose is cloned for the next
+increment (map-centroid updates are then not applied). Every frame gets a row in
+``slam_status.csv`` (:data:`STATUS_COLUMNS`): the motion input (``odometry``, ``gyro``,
+``constant_velocity``, ``imu``, ``imu_gap``), the odometry's outcome (``keyframe`` = KLT,
+``descriptor`` = the ORB fallback, ``gated``, ``failed``), its inliers, the increment's
+normalised innovation squared, and whether the covariance was ``repaired`` or ``reset``;
+``summary.json``'s ``slam`` entry counts them (:meth:`SlamAgent.run_summary`).
+
 Per frame (lockstep order, DESIGN.md): on a new ``sensor/rgbd`` frame it runs visual odometry
 and predicts the UKF to the frame time, publishing the predicted state (which the match agent
 uses); on that frame's ``match/matches`` it gates the pairs with the filter's innovations,
@@ -26,10 +36,14 @@ from cans.agents.runtime.bus import Bus, Topic
 from cans.agents.runtime.messages import BufferEntry, BufferEntryMsg, FeaturesMsg, SlamStateMsg
 from cans.config.errors import InputError
 from cans.slam.association import centroid_gate, globalise_values
+from cans.slam.imu import InertialUKF, level_from_accelerometer
 from cans.slam.odometry import VisualOdometry, frame_gap
 from cans.slam.ukf import PoseUKF, SlamState, quat_from_matrix
 
-__all__ = ["SlamAgent", "buffer_message", "initial_pose"]
+#: Columns of ``slam_status.csv``, one row per processed frame (see :meth:`SlamAgent._status`).
+STATUS_COLUMNS = ("frame", "stamp_s", "motion", "odometry", "inliers", "nis", "covariance")
+
+__all__ = ["STATUS_COLUMNS", "SlamAgent", "buffer_message", "initial_pose"]
 
 #: Camera optical axes (x right, y down, z forward) expressed in a z-up world looking along +x.
 _R_WORLD_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -152,7 +166,7 @@ class SlamAgent(Agent):
 
     def __init__(self, bus: Bus, context: RunContext) -> None:
         super().__init__(bus, context)
-        self.ukf: PoseUKF | None = None
+        self.ukf: PoseUKF | InertialUKF | None = None
         self.vo: VisualOdometry | None = None
         self._vo_frame: int | None = None  # frame_index of the last frame given to the odometry
         self._features: dict[int, FeaturesMsg] = {}
@@ -162,6 +176,8 @@ class SlamAgent(Agent):
         self._traj = None
         self._resume: tuple[float, np.ndarray] | None = None
         self._last_gyro = None
+        self._status_file = None
+        self._frame_status: dict | None = None  # of the frame being processed
 
     def setup(self) -> None:
         self.frames = self.mailbox(Topic.RGBD)
@@ -174,6 +190,11 @@ class SlamAgent(Agent):
             if self.context.extras.get("resume_trajectory", True):
                 self._resume = _last_pose(path)
             self._traj = open(path, "a", encoding="utf-8")
+            spath = Path(out) / "slam_status.csv"
+            new = not spath.exists() or spath.stat().st_size == 0
+            self._status_file = open(spath, "a", encoding="utf-8")
+            if new:
+                self._status_file.write(",".join(STATUS_COLUMNS) + "\n")
 
     def warm_up(self) -> None:
         """Step a twin on a private bus through two synthetic frames
@@ -199,45 +220,87 @@ class SlamAgent(Agent):
         w = w[np.all(np.isfinite(w), axis=1)]
         return w.mean(axis=0) if len(w) else None
 
+    def _make_filter(self, imu: list[np.ndarray], stamp_s: float) -> None:
+        cfg = self.config.slam
+        rows = np.vstack(imu) if imu else np.zeros((0, 7))
+        has_gyro = bool(len(rows)) and bool(np.isfinite(rows[:, 1:4]).all(axis=1).any())
+        has_acc = bool(len(rows)) and bool(np.isfinite(rows[:, 4:7]).all(axis=1).any())
+        inertial = cfg.imu_fusion and has_gyro and cfg.motion in ("auto", "imu")
+        if self._resume is not None:
+            T0 = self._resume[1]
+            self.counters["resumed"] += 1
+        elif inertial and has_acc and cfg.imu_use_accelerometer:
+            T0 = level_from_accelerometer(rows)  # the accelerometer needs a levelled world
+        else:
+            T0 = initial_pose(cfg.initial_attitude, rows if len(rows) else None)
+        if inertial:
+            use_acc = has_acc and cfg.imu_use_accelerometer
+            self.ukf = InertialUKF(cfg, T0, stamp_s, use_accelerometer=use_acc)
+            self.counters["filter_inertial"] = 1
+        else:
+            self.ukf = PoseUKF(cfg, T0, stamp_s)
+
     def _predict(self, msg) -> None:
         # the message's arrays as they are: its schema checked dtypes, shapes and that the
         # depth is finite and >= 0 (an RGBDFrame would scan and clean the depth image again)
         stamp_s = float(msg.stamp_s)
         imu = [m.samples for m in self.imu.drain()]
-        gyro = self._gyro_mean(imu)
-        if self.ukf is None:
-            if self._resume is not None:
-                T0 = self._resume[1]
-                self.counters["resumed"] += 1
-            else:
-                T0 = initial_pose(
-                    self.config.slam.initial_attitude, np.vstack(imu) if imu else None
-                )
-            self.ukf = PoseUKF(self.config.slam, T0, stamp_s)
+        first = self.ukf is None
+        if first:
+            self._make_filter(imu, stamp_s)
             self.vo = VisualOdometry(
                 msg.intrinsics.to_intrinsics(),
                 motion_prior_m=self.config.slam.odometry_motion_prior_m,
             )
+        ukf = self.ukf
+        repairs0 = ukf.guard.repairs + ukf.guard.resets
+        st = {"motion": "none", "odometry": "none", "inliers": 0, "nis": float("nan")}
+        inertial = isinstance(ukf, InertialUKF)
+        if inertial and not first:
+            ukf.predict_imu(stamp_s, np.vstack(imu) if imu else None)
+            st["motion"] = ukf.last_motion
+            self.counters["predict_" + ukf.last_motion] += 1
         motion = self.config.slam.motion
-        T_inc = None
-        if motion in ("auto", "odometry"):
+        res = None
+        if motion in ("auto", "odometry") or inertial:
             # frame periods since the last frame it tracked (> 1 when frames were skipped)
             gap = frame_gap(self._vo_frame, msg.frame_index)
             self._vo_frame = msg.frame_index
             res = self.vo.step_clean(msg.rgb, msg.depth_m, frames=gap)
+            st["inliers"] = int(res.inliers)
             if res.ok and res.reference != "none":
-                T_inc = res.T_prev_curr
+                st["odometry"] = res.reference  # "keyframe" (KLT) or "descriptor" (fallback)
+                if res.reference == "descriptor":
+                    self.counters["odometry_descriptor"] += 1
             else:
+                st["odometry"] = "failed"
                 self.counters["odometry_failures"] += 1
-        if T_inc is not None:
-            self.ukf.predict(stamp_s, T_prev_curr=T_inc)
-            self.counters["predict_odometry"] += 1
-        elif gyro is not None and motion in ("auto", "imu"):
-            self.ukf.predict(stamp_s, gyro_rps=gyro)
-            self.counters["predict_gyro"] += 1
+        good = res is not None and st["odometry"] not in ("failed", "none")
+        if inertial:
+            if good and not first:
+                if ukf.update_odometry(res.T_prev_curr, res.information):
+                    self.counters["odometry_updates"] += 1
+                else:
+                    st["odometry"] = "gated"
+                    self.counters["odometry_gated"] += 1
+                st["nis"] = ukf.last_nis
+            ukf.clone()
         else:
-            self.ukf.predict(stamp_s)
-            self.counters["predict_constant_velocity"] += 1
+            gyro = self._gyro_mean(imu)
+            if good:
+                ukf.predict(stamp_s, T_prev_curr=res.T_prev_curr)
+            elif gyro is not None and motion in ("auto", "imu"):
+                ukf.predict(stamp_s, gyro_rps=gyro)
+            else:
+                ukf.predict(stamp_s)
+            st["motion"] = ukf.last_motion
+            self.counters["predict_" + ukf.last_motion] += 1
+        if ukf.guard.repairs + ukf.guard.resets > repairs0:
+            st["covariance"] = "repaired" if ukf.guard.resets == 0 else "reset"
+        self.counters["covariance_repairs"] = ukf.guard.repairs
+        self.counters["covariance_resets"] = ukf.guard.resets
+        st.setdefault("covariance", "ok")
+        self._frame_status = {"frame": int(msg.frame_index), "stamp_s": stamp_s, **st}
         self._publish_state()
 
     # -- update -------------------------------------------------------------------------
@@ -251,7 +314,8 @@ class SlamAgent(Agent):
         cam = feature_arrays(fm, metrics)
         pairs = m.pairs
         accepted = np.zeros(len(pairs), bool)
-        if len(pairs) and store is not None and self.config.slam.update_map_features:
+        map_updates = self.config.slam.update_map_features and isinstance(self.ukf, PoseUKF)
+        if len(pairs) and store is not None and map_updates:
             rows = store.get(pairs[:, 1])
             cols = [metrics.index(c) for c in ("x", "y", "z")]
             maps = rows.values[:, cols]
@@ -346,6 +410,13 @@ class SlamAgent(Agent):
         if self._traj is not None:
             self._traj.write(_tum_line(st.stamp_s, st.T_world_camera))
             self._traj.flush()
+        fs = self._frame_status
+        if self._status_file is not None and fs is not None and fs["frame"] == frame_index:
+            self._status_file.write(
+                f"{fs['frame']},{fs['stamp_s']:.6f},{fs['motion']},{fs['odometry']},"
+                f"{fs['inliers']},{fs['nis']:.4g},{fs['covariance']}\n"
+            )
+            self._status_file.flush()
         self._pending = None
 
     def step(self, now_s: float) -> bool:
@@ -379,3 +450,24 @@ class SlamAgent(Agent):
         if self._traj is not None:
             self._traj.close()
             self._traj = None
+        if self._status_file is not None:
+            self._status_file.close()
+            self._status_file = None
+
+    def run_summary(self) -> dict:
+        """The run's SLAM figures for ``summary.json`` (filter kind, odometry outcomes, gate
+        rejections, covariance repairs and resets, IMU rows set aside)."""
+        c = self.counters
+        out = {
+            "filter": "inertial" if isinstance(self.ukf, InertialUKF) else "odometry",
+            "odometry_failures": int(c["odometry_failures"]),
+            "odometry_descriptor": int(c["odometry_descriptor"]),
+            "odometry_gated": int(c["odometry_gated"]),
+            "covariance_repairs": int(c["covariance_repairs"]),
+            "covariance_resets": int(c["covariance_resets"]),
+        }
+        if isinstance(self.ukf, InertialUKF):
+            out["imu_rows_set_aside"] = self.ukf.imu_counts.as_dict()
+            out["gyro_bias_rps"] = [round(float(v), 6) for v in self.ukf.gyro_bias_rps]
+            out["accel_bias_mps2"] = [round(float(v), 5) for v in self.ukf.accel_bias_mps2]
+        return out

@@ -60,6 +60,7 @@ OUTPUT_FILES = (
     "features.jsonl",
     "merges.jsonl",
     "agents.json",
+    "slam_status.csv",
 )
 
 
@@ -269,6 +270,7 @@ def run_lockstep(
         },
         "dropped_messages": bus.drop_summary(),
         "agents": {a.name: a.stats() for a in agents},
+        "slam": slam.run_summary(),
         "store": {
             "static_rebuilds": int(store.stats.total_static_rebuilds),
             "dynamic_inserts": int(store.stats.total_dynamic_inserts),

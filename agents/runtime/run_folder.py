@@ -57,6 +57,7 @@ OUTPUT_FILES = (
     "features.jsonl",
     "merges.jsonl",
     "agents.json",
+    "slam_status.csv",
 )
 
 #: Keys every ``summary.json`` holds, lockstep or realtime (each runtime adds its own beside):
