@@ -108,10 +108,13 @@ class SlamConfig(Section):
         description="Without accelerometer samples: white acceleration assumed, m/s^2/sqrt(Hz)",
     )
     odometry_covariance_scale: float = Field(
-        1.0,
+        30.0,
         gt=0,
         description="With imu_fusion: the odometry increment's covariance is this times the "
-        "inverse of its Gauss-Newton information (which treats the landmarks as exact)",
+        "inverse of its Gauss-Newton information. That inverse is consistent frame by frame "
+        "(NEES/dof 0.6 on synthetic:3) but the increments' errors are correlated over frames "
+        "(landmarks carry them); 30 was the best of 1, 10, 30, 100, 300 on synthetic:3 and 4 "
+        "(docs/slam.md)",
     )
     odometry_sigma_floor_m: float = Field(
         2e-4, ge=0, description="Added to the odometry increment's translation sigma, m"
