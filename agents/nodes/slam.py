@@ -262,7 +262,7 @@ class SlamAgent(Agent):
             self.counters["predict_" + ukf.last_motion] += 1
         motion = self.config.slam.motion
         res = None
-        if motion in ("auto", "odometry") or inertial:
+        if motion in ("auto", "odometry"):  # (inertial with motion = "imu": IMU alone)
             # frame periods since the last frame it tracked (> 1 when frames were skipped)
             gap = frame_gap(self._vo_frame, msg.frame_index)
             self._vo_frame = msg.frame_index
