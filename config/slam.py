@@ -18,6 +18,12 @@ class SlamConfig(Section):
         "auto",
         description="Motion input: IMU, visual odometry, constant velocity, or the best available",
     )
+    constant_velocity_time_constant_s: float = Field(
+        0.0,
+        ge=0,
+        description="Without odometry or gyro, the velocity and rate decay toward zero with "
+        "this time constant, seconds (0 = constant velocity; docs/slam.md)",
+    )
     odometry_motion_prior_m: float = Field(
         0.0007,
         ge=0,

@@ -519,24 +519,27 @@ class VisualOdometry:
     def _lost(self, grey_pyr, depth, grey, n_match: int, inl: int, g: int) -> OdometryResult:
         """KLT lost the frame: try the descriptor fallback, else :meth:`_fail`."""
         if self.descriptor_fallback and self._pyr is not None and self._prev_depth is not None:
-            T_world = self._descriptor_pose(grey, depth, g)
-            if T_world is not None:
+            found = self._descriptor_pose(grey, depth, g)
+            if found is not None:
+                T_world, n_desc = found
                 info = self._info.copy()
                 T_prev_curr = _inv(self.T_world_curr) @ T_world
                 self.T_world_curr = T_world
-                res = self._fail(grey_pyr, depth, grey, n_match, inl)  # map from this frame
+                self._fail(grey_pyr, depth, grey, n_match, inl)  # map from this frame
                 # the constant-velocity guess for the next frame's tracks (no prior yet)
                 self._velocity = _repeat_motion(T_prev_curr, 1.0 / g)
                 self.descriptor_frames += 1
                 return OdometryResult(
-                    True, np.eye(4), T_prev_curr, res.inliers, n_match, "descriptor",
+                    True, np.eye(4), T_prev_curr, n_desc, n_match, "descriptor",
                     len(self._xyz), info,
                 )  # fmt: skip
         return self._fail(grey_pyr, depth, grey, n_match, inl)
 
-    def _descriptor_pose(self, grey: np.ndarray, depth: np.ndarray, g: int) -> np.ndarray | None:
+    def _descriptor_pose(
+        self, grey: np.ndarray, depth: np.ndarray, g: int
+    ) -> tuple[np.ndarray, int] | None:
         """(4, 4) world pose of the current frame from ORB matches against the previous frame
-        (its depth gives the 3-D points), or None."""
+        (its depth gives the 3-D points) and its inlier count, or None."""
         kp0, d0 = self._orb.detectAndCompute(self._clahe.apply(self._pyr), None)
         kp1, d1 = self._orb.detectAndCompute(self._clahe.apply(grey), None)
         if d0 is None or d1 is None or len(kp0) < self.min_inliers or len(kp1) < self.min_inliers:
@@ -586,7 +589,7 @@ class VisualOdometry:
             or np.linalg.norm(T_prev_curr[:3, 3]) > self.max_translation * g
         ):
             return None
-        return T_world
+        return T_world, len(inl)
 
     # -- public -----------------------------------------------------------------------------
     def step(self, rgb: np.ndarray, depth_m: np.ndarray, frames: int = 1) -> OdometryResult:

@@ -182,10 +182,12 @@ def _fx_kernel(
     new_ref: np.ndarray,
     odo_rate: np.ndarray,
     dt: float,
+    tau: float,
 ) -> np.ndarray:
     """The process model of one sigma point (see :meth:`PoseUKF._fx`): ``code`` 2 odometry
     (``T_inc`` the increment, ``odo_rate`` its rotation vector), 1 gyro (rate ``w_in``),
-    0 constant velocity and rate; the attitude error is taken about ``new_ref``."""
+    0 constant velocity and rate, decaying with time constant ``tau`` (0 = none); the
+    attitude error is taken about ``new_ref``."""
     out = s.copy()
     R_s = _exp(s[6:9]) @ R_ref
     if code == 2:
@@ -195,12 +197,28 @@ def _fx_kernel(
         out[9:12] = odo_rate / dt
         R_new = R_s @ np.ascontiguousarray(T_inc[:3, :3])
     else:
+        # v(t) = v e^(−t/τ): the displacement is v τ (1 − e^(−dt/τ)) = v dt · frac
+        keep, frac = _decay(dt, tau)
         w = w_in.copy() if code == 1 else s[9:12].copy()
-        out[0:3] = s[0:3] + s[3:6] * dt
-        out[9:12] = w
-        R_new = R_s @ _exp(w * dt)
+        out[0:3] = s[0:3] + s[3:6] * (dt * frac)
+        out[3:6] = s[3:6] * keep
+        if code == 1:
+            out[9:12] = w
+            R_new = R_s @ _exp(w * dt)
+        else:
+            out[9:12] = w * keep
+            R_new = R_s @ _exp(w * (dt * frac))
     out[6:9] = _log(R_new @ new_ref.T)
     return out
+
+
+@njit(cache=True)
+def _decay(dt: float, tau: float) -> tuple[float, float]:
+    """(e^(−dt/τ), τ (1 − e^(−dt/τ)) / dt); (1, 1) for τ = 0 (no decay)."""
+    if tau <= 0.0 or dt <= 0.0:
+        return 1.0, 1.0
+    keep = np.exp(-dt / tau)
+    return keep, tau * (1.0 - keep) / dt
 
 
 def state_add(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
@@ -289,10 +307,10 @@ class _PoseFilter(UnscentedKalmanFilter):
 
 
 @njit(cache=True)
-def _fx_all(sigmas, code, T_inc, w_in, R_ref, new_ref, odo_rate, dt):
+def _fx_all(sigmas, code, T_inc, w_in, R_ref, new_ref, odo_rate, tau, dt):
     out = np.empty_like(sigmas)
     for i in range(sigmas.shape[0]):
-        out[i] = _fx_kernel(sigmas[i].copy(), code, T_inc, w_in, R_ref, new_ref, odo_rate, dt)
+        out[i] = _fx_kernel(sigmas[i].copy(), code, T_inc, w_in, R_ref, new_ref, odo_rate, dt, tau)
     return out
 
 
@@ -416,6 +434,7 @@ class PoseUKF:
         self._new_ref = self.R_ref
         self._motion: tuple[str, np.ndarray | None] = ("cv", None)
         self._odo_rate = np.zeros(3)
+        self._tau = float(self.config.constant_velocity_time_constant_s)
 
     # -- process model ---------------------------------------------------------------------
     def _fx(self, s: np.ndarray, dt: float) -> np.ndarray:
@@ -424,8 +443,9 @@ class PoseUKF:
         T_inc = u if kind == "odometry" else _EYE4
         w_in = u if kind == "gyro" else _ZERO3
         return _fx_kernel(
-            s, code, T_inc, w_in, self._R_ref_m, self._new_ref_m, self._odo_rate, float(dt)
-        )
+            s, code, T_inc, w_in, self._R_ref_m, self._new_ref_m, self._odo_rate, float(dt),
+            self._tau,
+        )  # fmt: skip
 
     def _Q(self, dt: float) -> np.ndarray:
         c = self.config
@@ -469,7 +489,8 @@ class PoseUKF:
         else:
             self._motion = ("cv", None)
             self.last_motion = "constant_velocity"
-            mean_dR = Rotation.from_rotvec(self._ukf.x[_W] * max(dt, 0.0))
+            _, frac = _decay(max(dt, 0.0), self._tau)
+            mean_dR = Rotation.from_rotvec(self._ukf.x[_W] * (max(dt, 0.0) * frac))
         if dt <= 0:
             return  # out-of-order or repeated time: nothing to propagate
         self._new_ref = Rotation.from_rotvec(self._ukf.x[_TH]) * self.R_ref * mean_dR
@@ -485,6 +506,7 @@ class PoseUKF:
             self._R_ref_m,
             self._new_ref_m,
             self._odo_rate,
+            self._tau,
         )
         self._ukf.Q = self._Q(dt)
         self._guard("predict (before)")

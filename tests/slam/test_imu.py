@@ -12,7 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cans.config import InputError, SlamConfig
-from cans.imaging.synthetic import SyntheticSource
+from cans.imaging.sources.synthetic import SyntheticSource
 from cans.slam.covariance import is_positive_definite
 from cans.slam.imu import ImuCheck, InertialUKF, check_imu_samples, level_from_accelerometer
 
