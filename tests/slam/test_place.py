@@ -112,3 +112,41 @@ def test_deterministic_and_small_inputs():
         recognise_place(index, qc, qa[:3], qk)
     strict = PlaceParams(min_inliers=50)
     assert recognise_place(index, qc, qa, qk, strict) is None
+
+
+def test_relocalise_frames_of_a_run_folder(tmp_path):
+    """The harness on a fake run folder: map.json ellipsoids and features.jsonl frames that are
+    views of them from known poses (the references)."""
+    import json
+
+    from cans.slam.place_eval import map_index, relocalise_frames
+
+    rng = np.random.default_rng(11)
+    c, a, k = _map(rng)
+    feats = [
+        {"id": i, "kind": "ellipsoid", "centroid": c[i].tolist(), "axes": a[i].tolist(),
+         "means": {"L": k[i, 0], "u": k[i, 1], "v": k[i, 2]}}
+        for i in range(len(c))
+    ]  # fmt: skip
+    feats.append({"id": 99, "kind": "prism", "centroid": [0, 0, 0], "axes": [1, 1, 1],
+                  "means": {"L": 0, "u": 0, "v": 0}})  # fmt: skip
+    (tmp_path / "map.json").write_text(json.dumps({"features": feats}))
+    refs, lines = [], []
+    for _ in range(6):
+        T = _random_T(rng)
+        qc, qa, qk, _ = _view(rng, c, a, k, T, n_spurious=1, sigma_m=0.005)
+        refs.append(T)
+        fr = [
+            {"kind": "ellipsoid", "centroid": qc[i].tolist(), "axes": qa[i].tolist(),
+             "metrics": {"L": qk[i, 0], "u": qk[i, 1], "v": qk[i, 2]}}
+            for i in range(len(qc))
+        ]  # fmt: skip
+        lines.append(json.dumps({"stamp": float(len(lines)), "features": fr}))
+    lines.append(json.dumps({"stamp": 9.0, "features": []}))  # a frame with nothing to place
+    refs.append(np.eye(4))
+    (tmp_path / "features.jsonl").write_text("\n".join(lines) + "\n")
+    index = map_index(tmp_path)
+    assert len(index) == len(c)  # prisms are not indexed
+    out = relocalise_frames(index, tmp_path, step=1, reference=np.array(refs))
+    assert out["queried"] == 6 and out["placed"] == 6
+    assert out["beyond_20cm"] == 0 and out["position_error_max_m"] < 0.05
