@@ -135,6 +135,18 @@ class SlamConfig(Section):
         description="With imu_fusion: chi-square probability (6 dof) of the gate that rejects "
         "an odometry increment disagreeing with the IMU prediction",
     )
+    relocalise_on_resume: bool = Field(
+        True,
+        description="A run that starts on a stored map (--resume) places its first frames in "
+        "that map by place recognition (slam/place.py) before it writes to the map; the "
+        "trajectory lines held meanwhile are moved into the map's frame",
+    )
+    relocalise_within_frames: int = Field(
+        30,
+        ge=1,
+        description="Frames (with features) to try relocalising; then the run says so and goes "
+        "on in a new frame from its initial pose (never a guessed pose in the old map's)",
+    )
     max_update_features: int = Field(
         30, ge=1, le=1000, description="At most this many matched ellipsoids per UKF update"
     )

@@ -611,6 +611,27 @@ class InertialUKF:
         P[_THC, _THC] += np.eye(3) * 1e-12
         u.P, _ = self.guard.check(P, f"t={self.stamp_s:.3f} s, clone")
 
+    def move_world(self, C: np.ndarray) -> None:
+        """Re-express the state in another world: ``T_new_world = C · T_world`` for the (4, 4)
+        rigid ``C`` (relocalisation): pose, velocity, clone and gravity move with ``C``, their
+        covariance blocks rotate with it; the camera-frame biases are unchanged."""
+        M = check_array(C, "C", shape=(4, 4), finite=True)
+        R = M[:3, :3]
+        self._fold()
+        x = self._ukf.x.copy()
+        self.R_ref = R @ self.R_ref
+        self.Rc_ref = R @ self.Rc_ref
+        x[_P] = R @ x[_P] + M[:3, 3]
+        x[_PC] = R @ x[_PC] + M[:3, 3]
+        x[_V] = R @ x[_V]
+        x[_G] = R @ x[_G]
+        J = np.eye(DIM_X)
+        for b in (_P, _V, _TH, _PC, _THC, _G):
+            J[b, b] = R
+        self._ukf.x = x
+        P = J @ self._ukf.P @ J.T
+        self._ukf.P, _ = self.guard.check(P, f"t={self.stamp_s:.3f} s, move_world")
+
     # -- read-out -----------------------------------------------------------------------
     @property
     def state(self) -> SlamState:

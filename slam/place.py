@@ -40,7 +40,49 @@ from cans.config.errors import InputError
 from cans.config.validation import check_array
 from cans.kvdb.kvector import KVector
 
-__all__ = ["PlaceIndex", "PlaceMatch", "PlaceParams", "recognise_place", "rigid_fit"]
+__all__ = [
+    "PLACE_METRICS",
+    "PlaceIndex",
+    "PlaceMatch",
+    "PlaceParams",
+    "place_arrays",
+    "recognise_place",
+    "rigid_fit",
+]
+
+#: Store metrics a place is recognised by: centroid, semi-axes, CIE L u v colour means.
+PLACE_METRICS = ("x", "y", "z", "a", "b", "c", "L", "u", "v")
+
+
+def place_arrays(kinds, values: np.ndarray, metrics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ellipsoids of metric rows as ``(centroids, axes, colours)`` for :class:`PlaceIndex`
+    or :func:`recognise_place`.
+
+    Parameters
+    ----------
+    kinds : sequence of str
+        ``"ellipsoid"`` / ``"prism"`` per row (prisms are left out: not unique, thesis III.A.4).
+    values : numpy.ndarray
+        (n, m) metric values in the order of ``metrics`` (a store's rows, or a frame's features).
+    metrics : sequence of str
+        Must contain :data:`PLACE_METRICS`.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        (k, 3) each, the ellipsoid rows whose nine place metrics are finite.
+    """
+    names = list(metrics)
+    missing = [n for n in PLACE_METRICS if n not in names]
+    if missing:
+        raise InputError(f"metrics: place recognition needs {missing}, not in {names}")
+    V = check_array(values, "values", shape=(len(kinds), len(names)))
+    cols = [names.index(n) for n in PLACE_METRICS]
+    sel = np.array([k == "ellipsoid" for k in kinds], bool) & np.all(
+        np.isfinite(V[:, cols]), axis=1
+    )
+    X = V[sel][:, cols]
+    return X[:, 0:3].copy(), X[:, 3:6].copy(), X[:, 6:9].copy()
 
 
 @dataclass(frozen=True)

@@ -644,6 +644,24 @@ class PoseUKF:
         x[_TH] = 0.0
         self._ukf.x = x
 
+    def move_world(self, C: np.ndarray) -> None:
+        """Re-express the state in another world: ``T_new_world = C · T_world`` for the (4, 4)
+        rigid ``C`` (relocalisation). Position, velocity and attitude move with ``C``, their
+        covariance blocks rotate with it; the camera-frame rate is unchanged."""
+        M = check_array(C, "C", shape=(4, 4), finite=True)
+        R = M[:3, :3]
+        x = self._ukf.x.copy()
+        self.R_ref = Rotation.from_matrix(R) * Rotation.from_rotvec(x[_TH]) * self.R_ref
+        x[_TH] = 0.0
+        x[_P] = R @ x[_P] + M[:3, 3]
+        x[_V] = R @ x[_V]
+        J = np.eye(DIM_X)
+        for b in (_P, _V, _TH):
+            J[b, b] = R
+        self._ukf.x = x
+        self._ukf.P = J @ self._ukf.P @ J.T
+        self._guard("move_world")
+
     # -- read-out ---------------------------------------------------------------------------
     @property
     def state(self) -> SlamState:

@@ -25,6 +25,7 @@ globalised with the pose recorded for their frame. A restarted agent resumes fro
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +39,10 @@ from cans.config.errors import InputError
 from cans.slam.association import centroid_gate, globalise_values
 from cans.slam.imu import InertialUKF, level_from_accelerometer
 from cans.slam.odometry import VisualOdometry, frame_gap
+from cans.slam.place import PlaceIndex, place_arrays, recognise_place
 from cans.slam.ukf import PoseUKF, SlamState, quat_from_matrix
+
+_log = logging.getLogger(__name__)
 
 #: Columns of ``slam_status.csv``, one row per processed frame (see :meth:`SlamAgent._status`).
 STATUS_COLUMNS = ("frame", "stamp_s", "motion", "odometry", "inliers", "nis", "covariance")
@@ -178,6 +182,8 @@ class SlamAgent(Agent):
         self._last_gyro = None
         self._status_file = None
         self._frame_status: dict | None = None  # of the frame being processed
+        # relocalisation on a stored map: {"index", "tried", "held"} while searching
+        self._reloc: dict | None = None
 
     def setup(self) -> None:
         self.frames = self.mailbox(Topic.RGBD)
@@ -248,6 +254,7 @@ class SlamAgent(Agent):
         first = self.ukf is None
         if first:
             self._make_filter(imu, stamp_s)
+            self._start_relocalisation()
             self.vo = VisualOdometry(
                 msg.intrinsics.to_intrinsics(),
                 motion_prior_m=self.config.slam.odometry_motion_prior_m,
@@ -303,6 +310,75 @@ class SlamAgent(Agent):
         self._frame_status = {"frame": int(msg.frame_index), "stamp_s": stamp_s, **st}
         self._publish_state()
 
+    # -- relocalisation on a stored map -------------------------------------------------
+    def _start_relocalisation(self) -> None:
+        store = self.context.store
+        if (
+            not self.config.slam.relocalise_on_resume
+            or self._resume is not None  # a restarted agent knows its pose
+            or store is None
+            or len(store) == 0
+        ):
+            return
+        rows = store.rows()
+        try:
+            c, a, k = place_arrays(rows.kinds, rows.values, store.metrics)
+        except InputError as exc:
+            _log.warning("relocalisation impossible: %s", exc)
+            self.counters["relocalisation_impossible"] += 1
+            return
+        if len(c) < 3:
+            _log.warning(
+                "the stored map has %d ellipsoids, too few to relocalise: this run starts a "
+                "new frame at its initial pose",
+                len(c),
+            )
+            self.counters["relocalisation_impossible"] += 1
+            return
+        self._reloc = {"index": PlaceIndex(c, a, k), "tried": 0, "held": []}
+
+    def _relocalise(self, cam, metrics) -> None:
+        """Try to place this frame in the stored map; on success move the filter's world."""
+        r = self._reloc
+        qc, qa, qk = place_arrays(cam.kinds, cam.values, metrics)
+        if len(qc) < 3:
+            return  # nothing to place by: does not count as a try
+        r["tried"] += 1
+        match = recognise_place(r["index"], qc, qa, qk)
+        if match is not None:
+            C = match.T_map_query @ np.linalg.inv(self.ukf.state.T_world_camera)
+            self.ukf.move_world(C)
+            self._flush_held(C)
+            self.counters["relocalised"] = 1
+            self.counters["relocalised_after_tries"] = r["tried"]
+            _log.info(
+                "relocalised in the stored map after %d frame(s): %d ellipsoids matched, "
+                "RMS %.3f m",
+                r["tried"],
+                match.inliers,
+                match.rms_m,
+            )
+            self._reloc = None
+        elif r["tried"] >= self.config.slam.relocalise_within_frames:
+            _log.warning(
+                "no relocalisation in the stored map within %d frames: this run goes on in a "
+                "new frame from its initial pose",
+                r["tried"],
+            )
+            self.counters["relocalisation_failed"] = 1
+            self._flush_held(None)
+            self._reloc = None
+
+    def _flush_held(self, C: np.ndarray | None) -> None:
+        for stamp_s, T in self._reloc["held"]:
+            self._write_pose(stamp_s, T if C is None else C @ T)
+        self._reloc["held"] = []
+
+    def _write_pose(self, stamp_s: float, T: np.ndarray) -> None:
+        if self._traj is not None:
+            self._traj.write(_tum_line(stamp_s, T))
+            self._traj.flush()
+
     # -- update -------------------------------------------------------------------------
     def _update(self, m) -> None:
         fm = self._features.pop(m.frame_index, None)
@@ -312,6 +388,13 @@ class SlamAgent(Agent):
         store = self.context.store
         metrics = list(store.metrics) if store is not None else list(self.config.kvdb.metrics)
         cam = feature_arrays(fm, metrics)
+        if self._reloc is not None:
+            # until the frame is placed in the stored map, nothing is written to the map
+            self._relocalise(cam, metrics)
+            self.counters["frames_before_relocalisation"] += 1
+            self._publish_state()
+            self._record(m.frame_index)
+            return
         pairs = m.pairs
         accepted = np.zeros(len(pairs), bool)
         map_updates = self.config.slam.update_map_features and isinstance(self.ukf, PoseUKF)
@@ -407,9 +490,10 @@ class SlamAgent(Agent):
         if len(self._poses) > 64:
             for k in sorted(self._poses)[:-64]:
                 del self._poses[k]
-        if self._traj is not None:
-            self._traj.write(_tum_line(st.stamp_s, st.T_world_camera))
-            self._traj.flush()
+        if self._reloc is not None:
+            self._reloc["held"].append((st.stamp_s, st.T_world_camera))
+        else:
+            self._write_pose(st.stamp_s, st.T_world_camera)
         fs = self._frame_status
         if self._status_file is not None and fs is not None and fs["frame"] == frame_index:
             self._status_file.write(
@@ -447,6 +531,14 @@ class SlamAgent(Agent):
     def finish(self) -> None:
         if self._pending is not None and self.ukf is not None:
             self._record(self._pending[0])
+        if self._reloc is not None:  # the run ended while still searching
+            _log.warning(
+                "no relocalisation in the stored map before the run ended (%d frames tried)",
+                self._reloc["tried"],
+            )
+            self.counters["relocalisation_failed"] = 1
+            self._flush_held(None)
+            self._reloc = None
         if self._traj is not None:
             self._traj.close()
             self._traj = None
@@ -465,6 +557,9 @@ class SlamAgent(Agent):
             "odometry_gated": int(c["odometry_gated"]),
             "covariance_repairs": int(c["covariance_repairs"]),
             "covariance_resets": int(c["covariance_resets"]),
+            "relocalised": int(c["relocalised"]),
+            "relocalised_after_tries": int(c["relocalised_after_tries"]),
+            "relocalisation_failed": int(c["relocalisation_failed"]),
         }
         if isinstance(self.ukf, InertialUKF):
             out["imu_rows_set_aside"] = self.ukf.imu_counts.as_dict()

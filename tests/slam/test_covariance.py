@@ -86,3 +86,35 @@ def test_a_non_finite_covariance_is_reset_and_the_step_continues():
     f.predict(0.2)
     assert f.guard.resets == 1 and is_positive_definite(f.P)
     assert np.all(np.isfinite(f.x))
+
+
+def test_move_world_re_expresses_the_pose_and_keeps_the_uncertainty_shape():
+    from cans.slam.imu import InertialUKF
+
+    C = np.eye(4)
+    C[:3, :3] = Rotation.from_euler("zyx", [0.7, -0.2, 0.1]).as_matrix()
+    C[:3, 3] = [1.0, -2.0, 0.5]
+    rng = np.random.default_rng(1)
+    for f in (PoseUKF(SlamConfig()), InertialUKF(SlamConfig())):
+        for k in range(1, 6):  # some motion and uncertainty first
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_rotvec(rng.normal(scale=0.05, size=3)).as_matrix()
+            T[:3, 3] = rng.normal(scale=0.02, size=3)
+            if isinstance(f, PoseUKF):
+                f.predict(k / 30, T_prev_curr=T)
+            else:
+                f.predict_imu(k / 30, None)
+                f.update_odometry(T, np.diag([1e6] * 6))
+                f.clone()
+        before = f.state
+        f.move_world(C)
+        after = f.state
+        assert np.allclose(after.T_world_camera, C @ before.T_world_camera, atol=1e-9)
+        assert np.allclose(after.velocity_mps, C[:3, :3] @ before.velocity_mps, atol=1e-9)
+        # the position covariance turns with the world: same eigenvalues
+        assert np.allclose(
+            np.linalg.eigvalsh(after.covariance[:3, :3]),
+            np.linalg.eigvalsh(before.covariance[:3, :3]),
+            rtol=1e-6,
+        )
+        assert is_positive_definite(f.P)
