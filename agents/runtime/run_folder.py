@@ -12,6 +12,8 @@
 ``features.jsonl``  the imaging features of every frame (``cans run --dump-features``)
 ``merges.jsonl``    dbutil's merges of duplicate ellipsoids (:func:`append_jsonl`)
 ``carves.jsonl``    dbutil's cuts of obstacles the camera passed through (:func:`append_jsonl`)
+``slam_status.csv`` one row per processed frame: motion input, odometry outcome, gate
+                    (:class:`CsvAppender`, the slam agent's)
 ``agents.json``     in realtime, the supervisor's record of its agents (:func:`write_json_atomic`)
 ==================  ============================================================================
 
@@ -38,6 +40,7 @@ __all__ = [
     "OUTPUT_FILES",
     "SUMMARY_KEYS",
     "RunError",
+    "CsvAppender",
     "TrajectoryWriter",
     "append_jsonl",
     "merge_timing_logs",
@@ -62,6 +65,7 @@ OUTPUT_FILES = (
     "merges.jsonl",
     "carves.jsonl",
     "agents.json",
+    "slam_status.csv",
 )
 
 #: Keys every ``summary.json`` holds, lockstep or realtime (each runtime adds its own beside):
@@ -224,6 +228,46 @@ def write_summary(out_dir: str | Path, summary: dict[str, Any]) -> Path:
     path = Path(out_dir) / "summary.json"
     write_json_atomic(path, summary, indent=1)
     return path
+
+
+class CsvAppender:
+    """A CSV run output appended one row at a time and flushed at once (``slam_status.csv``).
+
+    The header is written when the file is new or empty, so a restarted writer continues the
+    same table.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        The run folder.
+    name : str
+        One of :data:`OUTPUT_FILES` ending in ``.csv`` (not ``timing.csv``, written whole).
+    columns : sequence of str
+        The header.
+    """
+
+    def __init__(self, out_dir: str | Path, name: str, columns: Iterable[str]) -> None:
+        if name not in OUTPUT_FILES or not name.endswith(".csv") or name == "timing.csv":
+            raise ValueError(f"CsvAppender: {name!r} is not a row-appended CSV run output")
+        self.path = Path(out_dir) / name
+        self.columns = tuple(columns)
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        self._fh: IO[str] | None = open(self.path, "a", encoding="utf-8")
+        if new:
+            self._fh.write(",".join(self.columns) + "\n")
+
+    def write_row(self, text: str) -> None:
+        """Append one row, already formatted (no newline); flushed."""
+        if self._fh is None:
+            raise ValueError(f"{self.path}: the writer is closed")
+        self._fh.write(text + "\n")
+        self._fh.flush()
+
+    def close(self) -> None:
+        """Close the file (idempotent)."""
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
 
 
 class TrajectoryWriter:

@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cans.agents.nodes.slam import initial_pose
 from cans.agents.runtime.lockstep import run_lockstep
 from cans.config import DataError, load_config
 from cans.imaging.frames import Source
 from cans.imaging.sources.synthetic import SyntheticSource
 from cans.kvdb.store import Store
 from cans.slam.evaluation import Trajectory, evaluate_trajectories, read_tum_trajectory
+from cans.slam.frontend import initial_pose
 
 W, H, N = 160, 120, 6
 

@@ -7,9 +7,9 @@ import json
 import numpy as np
 
 from cans.agents.nodes.dbutil import DbUtilAgent
-from cans.agents.nodes.slam import buffer_message
 from cans.agents.runtime.agent import RunContext
 from cans.agents.runtime.bus import InProcessBus, Topic
+from cans.agents.runtime.convert import buffer_message
 from cans.agents.runtime.messages import SlamStateMsg
 from cans.config import load_config
 from cans.kvdb.store import Store
