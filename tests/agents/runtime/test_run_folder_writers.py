@@ -12,7 +12,7 @@ from cans.agents.runtime.run_folder import (
     SUMMARY_KEYS,
     RunError,
     TrajectoryWriter,
-    append_merges,
+    append_jsonl,
     prepare_run_dir,
     write_summary,
     write_timing_csv,
@@ -86,9 +86,11 @@ def test_summary_needs_the_common_keys_and_timing_has_its_header(tmp_path):
     assert (tmp_path / "timing.csv").read_text().splitlines() == [
         "frame,stage,ms", "0,imaging,1.235", "0,total,2.000",
     ]  # fmt: skip
-    append_merges(tmp_path, [{"stamp_s": 1.0, "removed": 4, "into": 2}])
-    append_merges(tmp_path, [])
-    append_merges(tmp_path, iter([{"stamp_s": 2.0, "removed": 5, "into": 2}]))
+    append_jsonl(tmp_path, "merges.jsonl", [{"stamp_s": 1.0, "removed": 4, "into": 2}])
+    append_jsonl(tmp_path, "merges.jsonl", [])
+    append_jsonl(tmp_path, "merges.jsonl", iter([{"stamp_s": 2.0, "removed": 5, "into": 2}]))
+    with pytest.raises(ValueError, match="not a JSON-lines run output"):
+        append_jsonl(tmp_path, "../escape.jsonl", [{"a": 1}])
     lines = (tmp_path / "merges.jsonl").read_text().splitlines()
     assert [json.loads(x)["removed"] for x in lines] == [4, 5]
 
