@@ -168,3 +168,48 @@ def test_run_over_a_bag_then_view_it(capsys, tmp_path: Path, shared_data: Path) 
     code, out, err = _run(capsys, "view", str(run), "--viz", f"save:{tmp_path / 'r.rrd'}")
     assert code == 0, err
     assert "3 poses" in out and (tmp_path / "r.rrd").stat().st_size > 0
+
+
+def _frames_320(n: int):
+    from cans.imaging.frames import Intrinsics, RGBDFrame
+
+    intr = Intrinsics(260.0, 260.0, 160.0, 120.0, 320, 240)
+    return [
+        RGBDFrame(
+            index=k,
+            stamp_s=1.0 + k / 30,
+            rgb=np.full((240, 320, 3), k, np.uint8),
+            depth_m=np.full((240, 320), 1.0 + k / 10, np.float32),
+            intrinsics=intr,
+        )  # fmt: skip
+        for k in range(n)
+    ]
+
+
+def test_inspect_a_truncated_bag_says_where_it_stopped(capsys, tmp_path: Path) -> None:
+    from cans.imaging.sources.bag import write_bag
+
+    bag = tmp_path / "cut.bag"
+    write_bag(_frames_320(20), bag)
+    size = bag.stat().st_size
+    with bag.open("r+b") as fh:
+        fh.truncate(size // 2)
+    code, out, err = _run(capsys, "sources", "inspect", f"bag:{bag}")
+    assert code == 0, err
+    frames = int(out.split("frames            ")[1].split()[0])
+    assert 0 < frames < 20
+    assert f"stopped early     {bag}: damaged or truncated at byte" in out
+    assert f"of {size // 2}" in out
+
+
+def test_a_damaged_db3_is_one_line(capsys, tmp_path: Path) -> None:
+    from cans.imaging.sources.bag import write_bag
+
+    bag = tmp_path / "d"
+    write_bag(_frames_320(6), bag, storage="sqlite3")
+    db = next(bag.glob("*.db3"))
+    with db.open("r+b") as fh:
+        fh.truncate(db.stat().st_size // 2)
+    code, _, err = _run(capsys, "sources", "inspect", f"bag:{bag}")
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "cannot read as a ROS bag" in err and "malformed" in err
