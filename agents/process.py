@@ -2,9 +2,7 @@
 
 The runner lives in :mod:`cans.agents.runtime.process`."""
 
-import sys
-
-from cans.agents.runtime.process import main
+from cans.agents.runtime.process import exit_process, main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

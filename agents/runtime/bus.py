@@ -990,6 +990,7 @@ def zenoh_config(
     *,
     listen: Sequence[str] | None = None,
     connect: Sequence[str] | None = None,
+    shared_memory: bool = True,
 ) -> Any:
     """Build the ``zenoh.Config`` of a CANS session. The only place Zenoh configs are made.
 
@@ -1004,6 +1005,13 @@ def zenoh_config(
         ``[]``); defaults when omitted.
     listen, connect : sequence of str, optional
         Endpoints replacing those of ``bus_config`` (``[]`` for a session that only connects).
+    shared_memory : bool
+        Zenoh's shared-memory transport (``transport/shared_memory/enabled``): payloads over
+        3 KB to a process on the same host go through ``/dev/shm``. On for the agents and
+        their router (a 2.15 MB frame hop takes 1.5 ms with it and 12.8 ms without, measured
+        under load); off for sessions that only exchange small messages or live briefly (the
+        supervisor's own, ``cans query``, ``cans subscribe``), which then create and map no
+        segment at all (:mod:`cans.agents.runtime.segments`).
 
     Returns
     -------
@@ -1041,6 +1049,7 @@ def zenoh_config(
     c.insert_json5("scouting/gossip/enabled", "false")
     c.insert_json5("listen/endpoints", json.dumps(endpoints["listen"]))
     c.insert_json5("connect/endpoints", json.dumps(endpoints["connect"]))
+    c.insert_json5("transport/shared_memory/enabled", "true" if shared_memory else "false")
     return c
 
 
@@ -1097,6 +1106,8 @@ class ZenohBus(Bus):
         Override the endpoints of ``config`` (see :func:`zenoh_config`).
     codec : Codec, optional
         Message codec; defaults to :mod:`cans.agents.runtime.messages`.
+    shared_memory : bool
+        Zenoh's shared-memory transport (see :func:`zenoh_config`).
 
     Notes
     -----
@@ -1120,6 +1131,7 @@ class ZenohBus(Bus):
         listen: Sequence[str] | None = None,
         connect: Sequence[str] | None = None,
         codec: Codec | None = None,
+        shared_memory: bool = True,
     ) -> None:
         super().__init__(config, codec=codec)
         import zenoh
@@ -1129,7 +1141,9 @@ class ZenohBus(Bus):
         self._publishers: dict[str, Any] = {}
         self._handles: list[Subscription] = []
         self._lock = threading.Lock()
-        zconf = zenoh_config(self.config, listen=listen, connect=connect)
+        zconf = zenoh_config(
+            self.config, listen=listen, connect=connect, shared_memory=shared_memory
+        )
         self.listen = list(self.config.listen if listen is None else listen)
         self.connect = list(self.config.connect if connect is None else connect)
         try:

@@ -61,6 +61,7 @@ __all__ = [
     "agent_bus_config",
     "build_parser",
     "enable_stack_dumps",
+    "exit_process",
     "main",
 ]
 
@@ -476,6 +477,10 @@ class AgentRunner:
                     wait = min(spec.idle_s, self._next_health - time.monotonic())
                     self.wake.wait(max(0.0, wait))
             self.state = "stopping"
+            if spec.nice:
+                # a stop is not the place to yield: at nice 19 beside two busy processes the
+                # query agent got about 1 % of a core and did not stop within 10 s
+                _unnice(agent.name)
             self._drain()
             agent.finish()
             self._publish_store()
@@ -628,6 +633,17 @@ def set_niceness(nice: int, pid: int | None = None) -> None:
         pass
 
 
+def _unnice(name: str) -> None:
+    """Back to niceness 0 (every thread and the autogroup) when the process may raise its
+    priority again (root, or ``RLIMIT_NICE``); otherwise it stops at its niceness."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, 0)
+    except OSError:
+        _log.info("agent %s: stays niced while stopping (not permitted)", name)
+        return
+    set_niceness(0, pid=os.getpid())
+
+
 def run_agent(
     config: Any,
     name: str,
@@ -771,5 +787,26 @@ def _warm_spare(cls: type, bus: Any, context: Any, kwargs: dict[str, Any]) -> No
     _log.info("spare of %s: warm-up %.1f ms", cls.__name__, (time.perf_counter() - t0) * 1e3)
 
 
+def exit_process(code: int) -> None:
+    """End the agent process with ``code`` now, without the interpreter's finalisation.
+
+    Everything the agent had to do is done when :func:`main` returns: the store and the
+    health report are published, the token withdrawn, the sessions closed, the log written.
+    What the finalisation would still do is collect the whole heap (NumPy, Numba, the
+    store) and run the destructors of the Zenoh objects. On a loaded machine that is where
+    stops hung: the query agent's stack dump said ``Garbage-collecting`` with no Python frame,
+    and it was SIGKILLed after ``stop_timeout_s``. A Zenoh callback thread that wants the GIL
+    while the collector drops a Zenoh object can also deadlock there, and no Python thread
+    (the exit watchdog included) runs during the finalisation. So the logs are flushed and the
+    process ends with ``os._exit``.
+    """
+    try:
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+    finally:
+        os._exit(int(code))
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    exit_process(main())

@@ -83,6 +83,28 @@ _log = logging.getLogger(__name__)
 
 #: Seconds between the SIGUSR1 that makes a hung agent write its stacks and its SIGKILL.
 STACK_DUMP_WAIT_S = 0.25
+#: Longest wait for the run's router to open its session, s (imports included, loaded host).
+ROUTER_START_TIMEOUT_S = 60.0
+#: Seconds between two looks at the Zenoh segments the run's processes map (the lease).
+SEGMENT_RECORD_PERIOD_S = 2.0
+
+
+def _read_line(stream: Any, timeout_s: float) -> str:
+    """One line of a child's stdout within ``timeout_s`` ("" on timeout or end of file)."""
+    import select
+
+    buf = b""
+    deadline = time.monotonic() + timeout_s
+    fd = stream.fileno()
+    while not buf.endswith(b"\n"):
+        left = deadline - time.monotonic()
+        if left <= 0 or not select.select([fd], [], [], left)[0]:
+            break
+        chunk = os.read(fd, 1)
+        if not chunk:
+            break
+        buf += chunk
+    return buf.decode("utf-8", "replace").strip()
 
 
 def new_run_id() -> str:
@@ -127,6 +149,9 @@ class AgentProc:
     token_lost_at: float | None = None
     next_start_at: float | None = None
     restart_s: float | None = None
+    #: When the ordered stop sent SIGTERM (monotonic s), and how long the exit then took, s.
+    stop_asked_at: float | None = None
+    stop_s: float | None = None
     exits: int = 0
     killing: bool = False
     kill_at: float | None = None  # when the SIGKILL that follows a stack-dump request is due
@@ -148,6 +173,7 @@ class AgentProc:
             "state": self.state,
             "last_exit": self.last_exit,
             "restart_s": None if self.restart_s is None else round(self.restart_s, 4),
+            "stop_s": None if self.stop_s is None else round(self.stop_s, 4),
             "spare_pid": None if self.spare is None else self.spare.pid,
         }
 
@@ -256,6 +282,18 @@ class Supervisor:
         self._imaged = _Arrivals()  # imaging/features messages seen
         self._t0 = 0.0
         self.bus: Any = None
+        self.router: subprocess.Popen | None = None
+        self._lease: Any = None
+        self._next_record = 0.0
+        #: What the run did in /dev/shm (``summary.json``: ``shared_memory``).
+        self.shm_report: dict[str, Any] = {
+            "dead_runs_cleaned": 0,
+            "zenoh_segments": [],
+            "removed": 0,
+            "in_use": [],
+            "refused": [],
+            "left": [],
+        }
         self.reason = ""
 
     # -- files ---------------------------------------------------------------------------------
@@ -302,9 +340,12 @@ class Supervisor:
         self.wake.set()
 
     def _on_state(self, _key: str, msg: Any) -> None:
+        stamp = getattr(msg, "stamp_s", None)
+        if not isinstance(stamp, float):
+            return  # another kind of message on slam/state: garbage, not a state
         with self._lock:
             self._states.note(time.monotonic())
-            self._last_stamp = float(msg.stamp_s)
+            self._last_stamp = stamp
 
     def _on_features(self, _key: str, _msg: Any) -> None:
         with self._lock:
@@ -559,18 +600,144 @@ class Supervisor:
         return changed, deadline
 
     # -- the run -------------------------------------------------------------------------------
+    def _start_router(self) -> None:
+        """Start the run's Zenoh router (:mod:`cans.agents.runtime.router`) and wait for it to
+        listen.
+
+        Raises
+        ------
+        BusError
+            It could not open its session (its one-line reason), or did not answer within
+            :data:`ROUTER_START_TIMEOUT_S`.
+        """
+        from cans.agents.runtime.bus import BusError
+
+        cmd = [self.python, "-m", "cans.agents.runtime.router"]
+        for ep in self.launch.zenoh.listen:
+            cmd += ["--listen", ep]
+        for ep in self.launch.zenoh.connect:
+            cmd += ["--connect", ep]
+        logs = self.out_dir / "logs"
+        logs.mkdir(exist_ok=True)
+        with open(logs / "router.log", "ab") as log:
+            proc = subprocess.Popen(
+                cmd,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=log,
+                env={**os.environ, **self.env},
+                start_new_session=True,
+            )
+        self.router = proc
+        line = _read_line(proc.stdout, ROUTER_START_TIMEOUT_S)
+        if not line.startswith("ready"):
+            self._stop_router()
+            what = line[len("error ") :] if line.startswith("error ") else "no answer"
+            raise BusError(
+                f"cannot open the run's Zenoh router (listen {list(self.launch.zenoh.listen)}, "
+                f"connect {list(self.launch.zenoh.connect)}): {what}"
+            )
+
+    def _stop_router(self) -> None:
+        """End the router: EOF on its stdin, then SIGTERM, then SIGKILL (reaped)."""
+        proc, self.router = self.router, None
+        if proc is None:
+            return
+        try:
+            proc.stdin.close()
+        except OSError:
+            pass
+        for sig in (None, signal.SIGTERM, signal.SIGKILL):
+            if sig is not None:
+                try:
+                    os.killpg(proc.pid, sig)
+                except ProcessLookupError:
+                    pass
+            try:
+                proc.wait(2.0)
+                break
+            except subprocess.TimeoutExpired:
+                continue
+        if proc.stdout is not None:
+            proc.stdout.close()
+
     def _open_bus(self) -> Any:
+        """The supervisor's own session: a client of the run's router, without shared memory
+        (it only takes small messages, and so maps no segment, see
+        :mod:`cans.agents.runtime.router`)."""
         from cans.agents.runtime.bus import ZenohBus
         from cans.config.bus import BusConfig
 
+        self._start_router()
         cfg = BusConfig(
             robot=self.config.bus.robot,
-            mode="router",
-            listen=list(self.launch.zenoh.listen),
-            connect=list(self.launch.zenoh.connect),
+            mode="client",
+            listen=[],
+            connect=list(self.launch.zenoh.listen),
             max_message_bytes=self.config.bus.max_message_bytes,
         )
-        return ZenohBus(cfg)
+        return ZenohBus(cfg, shared_memory=False)
+
+    # -- shared memory ---------------------------------------------------------------------------
+    def _record_segments(self, now: float) -> None:
+        """Note in the lease the Zenoh segments the run's processes map (every
+        :data:`SEGMENT_RECORD_PERIOD_S`, and when asked with ``now = inf``)."""
+        if self._lease is None or now < self._next_record:
+            return
+        from cans.agents.runtime.segments import zenoh_segments_of
+
+        self._next_record = time.monotonic() + SEGMENT_RECORD_PERIOD_S
+        pids = [None if self.router is None else self.router.pid]
+        for a in self.agents.values():
+            pids += [a.pid, None if a.spare is None else a.spare.pid]
+        self._lease.record(zenoh_segments_of(pids))
+
+    def _clean_dead_runs(self, when: str) -> None:
+        """Remove what killed runs of this robot left in ``/dev/shm``; one line per run."""
+        from cans.agents.runtime.segments import clean_dead_runs
+
+        for r in clean_dead_runs(self.config.bus.robot):
+            self.shm_report["dead_runs_cleaned"] += 1
+            self.shm_report["removed"] += len(r["removed"])
+            _log.warning(
+                "%s: removed %d files from /dev/shm left by run %s of robot %s, whose "
+                "supervisor (pid %s, %s) is gone%s",
+                when,
+                len(r["removed"]),
+                r["run_id"],
+                self.config.bus.robot,
+                r["pid"],
+                r["out_dir"],
+                f"; {len(r['in_use'])} still in use, left for later" if r["in_use"] else "",
+            )
+
+    def _release_segments(self) -> None:
+        """At the end, every process of the run gone: remove the run's own segments, then
+        those of dead runs still in use at the start, and give up the lease."""
+        lease, self._lease = self._lease, None
+        report = None
+        if lease is not None:
+            self.shm_report["zenoh_segments"] = sorted(lease.zenoh)
+            report = lease.remove_segments()
+            self.shm_report["removed"] += len(report.removed)
+            self.shm_report["in_use"] += report.in_use
+            self.shm_report["refused"] += report.refused
+            if report.in_use or report.refused:
+                _log.warning(
+                    "shared memory of this run left in /dev/shm: %s in use by another "
+                    "process, %s not removable",
+                    report.in_use,
+                    report.refused,
+                )
+        self._clean_dead_runs("at the end")
+        from cans.kvdb import shm
+
+        try:
+            self.shm_report["left"] = shm.list_segments(self.run_id)
+        except InputError:
+            pass
+        if lease is not None:
+            lease.release(keep=bool(report is not None and report.in_use))
 
     def _install_signals(self) -> dict[int, Any]:
         if threading.current_thread() is not threading.main_thread():
@@ -612,6 +779,10 @@ class Supervisor:
         self._t0 = time.monotonic()
         killed = False
         try:
+            from cans.agents.runtime.segments import Lease
+
+            self._clean_dead_runs("at the start")
+            self._lease = Lease(self.run_id, self.config.bus.robot, self.out_dir)
             self.bus = self._open_bus()
             self.bus.subscribe_liveliness(self._on_token)
             self.bus.subscribe("health/*", self._on_health)
@@ -627,6 +798,8 @@ class Supervisor:
                 c2, deadline = self._check(now)
                 if changed or c2:
                     self.write_agents_json()
+                    self._next_record = 0.0  # a process came or went: look at once
+                self._record_segments(now)
                 if self.finished_source.is_set():
                     self.reason = self.reason or "end of source"
                     break
@@ -654,9 +827,14 @@ class Supervisor:
                         a.proc.wait(self.launch.kill_timeout_s)
                     except subprocess.TimeoutExpired:
                         _log.error("%s (pid %d) did not die", a.name, a.proc.pid)
-            self._cleanup_segments(None)
             if self.bus is not None:
+                self.write_agents_json()
                 self.bus.close()
+            self._next_record = 0.0
+            self._record_segments(0.0)  # the router maps whatever went through it
+            self._stop_router()
+            self._cleanup_segments(None)
+            self._release_segments()
             self.write_agents_json()
         self.write_outputs()
         failed = any(a.state == "failed" for a in self.agents.values())
@@ -678,6 +856,7 @@ class Supervisor:
                     a.state = "stopped"
                 elif a.running():
                     a.state = "stopping"
+                    a.stop_asked_at = time.monotonic()
                     self._signal(a, signal.SIGTERM)
             self.write_agents_json()
             for a in procs:
@@ -685,6 +864,8 @@ class Supervisor:
                     continue
                 try:
                     a.proc.wait(a.spec.stop_timeout_s)
+                    if a.stop_asked_at is not None:  # an upper bound in a group: reaped in turn
+                        a.stop_s = time.monotonic() - a.stop_asked_at
                 except subprocess.TimeoutExpired:
                     _log.error(
                         "%s did not stop within %.1f s: killed (its stacks: its log)",
@@ -737,6 +918,7 @@ class Supervisor:
             "dropped_messages": dropped,
             "frames_skipped_by_sensor": skipped,
             "supervisor_bus_dropped": self.bus.drop_summary() if self.bus is not None else {},
+            "shared_memory": self.shm_report,
             "agents": {
                 n: {**a.as_json(), "restart_delays_s": a.delays, "health": a.health}
                 for n, a in self.agents.items()

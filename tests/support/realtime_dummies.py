@@ -65,6 +65,28 @@ class Ticker(_Logged):
         return True
 
 
+class BigTicker(_Logged):
+    """Publishes 1000 IMU rows (56 KB, over Zenoh's 3 KB shared-memory threshold) on
+    ``sensor/imu`` on every step: the run then holds Zenoh segments (use with trigger = "rate")."""
+
+    name = "bigticker"
+    outputs = (Topic.IMU,)
+
+    def __init__(self, bus, context) -> None:
+        super().__init__(bus, context)
+        self.n = 0
+
+    def step(self, now_s: float) -> bool:
+        from cans.agents.runtime.messages import ImuMsg
+
+        self.n += 1
+        samples = np.zeros((1000, 7))
+        samples[:, 0] = self.n + np.arange(1000) * 1e-4
+        self.bus.publish(Topic.IMU, ImuMsg(samples=samples))
+        self.counters["published"] += 1
+        return True
+
+
 class Echo(_Logged):
     """Counts goals (event-driven); logs the count at finish."""
 

@@ -79,7 +79,11 @@ class Watcher:
 
     def __init__(self, endpoint: str, robot: str = "r0") -> None:
         self.endpoint = endpoint
-        self.bus = ZenohBus(BusConfig(robot=robot, mode="router", listen=[endpoint], connect=[]))
+        # no shared memory: the test process must not hold the run's segments (segments.py)
+        self.bus = ZenohBus(
+            BusConfig(robot=robot, mode="router", listen=[endpoint], connect=[]),
+            shared_memory=False,
+        )
         self.cond = threading.Condition()
         self.tokens: dict[str, bool] = {}
         self.token_log: list[tuple[str, bool, float]] = []

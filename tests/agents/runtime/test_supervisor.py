@@ -268,7 +268,8 @@ def test_garbage_on_every_topic_is_counted_and_no_agent_dies(tmp_path, endpoint,
     from cans.config.bus import BusConfig
 
     own = tomllib.loads((out / "config.toml").read_text())["launch"]["agents"]["query"]["listen"]
-    with ZenohBus(BusConfig(mode="client", listen=[], connect=own)) as direct:
+    direct_cfg = BusConfig(mode="client", listen=[], connect=own)
+    with ZenohBus(direct_cfg, shared_memory=False) as direct:
         assert direct.wait_for_queryable("kvdb/query", 10)
         for raw in (b"\xc1", b"\x92\x01"):
             (r,) = direct.get_bytes("kvdb/query", raw, timeout_s=5)
