@@ -408,3 +408,35 @@ def test_a_query_flood_is_shed_and_every_query_gets_an_answer(tmp_path, endpoint
     sup = w.wait_supervisor(lambda c: True)
     assert all(sup[f"{n}.restarts"] == 0 for n in agents), launch_log(out)
     assert stop(proc) == 0, launch_log(out)
+
+
+def test_every_agent_stops_within_2_s_beside_two_cpu_hogs(tmp_path, endpoint, watcher):
+    """Issue 15, item 4: the query agent (at its default nice 19) used to hang in the
+    interpreter's final garbage collection on a loaded machine and was killed after 10 s."""
+    import subprocess
+    import sys
+
+    agents = {
+        "bigticker": dummy("BigTicker", trigger="rate", rate_hz=20.0),
+        "omnivore": dummy("Omnivore"),
+        "mapwriter": dummy("MapWriter", store="write", trigger="rate", rate_hz=20.0),
+        "query": {"store": "read"},
+    }
+    hogs = [
+        subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
+        for _ in range(2)
+    ]
+    try:
+        proc, out = _run(tmp_path, endpoint, agents, watcher, keep_defaults=("query",))
+        watcher.wait_alive(*agents, timeout=90)
+        for a in agents:  # the spares too: the stop must not race their start
+            watcher.wait_alive(f"{a}-standby", timeout=90)
+        assert stop(proc, timeout=60) == 0, launch_log(out)[-3000:]
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait(5)
+    summary = json.loads((out / "summary.json").read_text())
+    stops = {n: a["stop_s"] for n, a in summary["agents"].items()}
+    assert all(a["state"] == "stopped" for a in summary["agents"].values()), summary["agents"]
+    assert all(s is not None and s <= 2.0 for s in stops.values()), stops
