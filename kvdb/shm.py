@@ -381,6 +381,10 @@ class SharedStoreReader:
         if gen == 0:
             raise StoreError(f"shared store {self.prefix!r}: nothing published yet")
         if not self._use(name):
+            if not (_SHM_DIR / (self.prefix + "_ctl")).exists():
+                # the writer closed (its slots and control block unlinked): retrying cannot
+                # succeed, and 100 000 failed attaches held a stopping reader for seconds
+                raise StoreError(f"shared store {self.prefix!r}: its writer is gone")
             return None
         hv = self._segv
         t1 = int(hv[1])
