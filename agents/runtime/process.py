@@ -302,6 +302,8 @@ class AgentRunner:
         self._next_health = 0.0
         #: Wall time of the agent's warm-up (``warm_up_ms`` in its health counters), ms.
         self.warm_up_ms = 0.0
+        #: Monotonic times of the stop: asked, drained, finished, closed (:meth:`stop_report`).
+        self._stop_t: list[float | None] = [None, None, None, None, None]
 
     # -- health ------------------------------------------------------------------------------
     def counters(self) -> dict[str, int]:
@@ -477,21 +479,39 @@ class AgentRunner:
                     wait = min(spec.idle_s, self._next_health - time.monotonic())
                     self.wake.wait(max(0.0, wait))
             self.state = "stopping"
+            self._stop_t[0] = time.monotonic()
             if spec.nice:
                 # a stop is not the place to yield: at nice 19 beside two busy processes the
                 # query agent got about 1 % of a core and did not stop within 10 s
                 _unnice(agent.name)
             self._drain()
+            self._stop_t[1] = time.monotonic()
             agent.finish()
             self._publish_store()
             self.state = "stopped"
             self.publish_health()
         finally:
+            self._stop_t[2] = time.monotonic()
             if self._token is not None:
                 self._token.close()
             agent.close()
+            self._stop_t[4] = time.monotonic()
             self._close_store()
+        self._stop_t[3] = time.monotonic()
         return 0
+
+    def stop_report(self) -> str:
+        """How the stop's time went: drain, finish, close (s), for the log."""
+        t = self._stop_t
+        if t[0] is None or t[3] is None:
+            return "no stop"
+        drain = (t[1] or t[0]) - t[0]
+        finish = (t[2] or t[0]) - (t[1] or t[0])
+        closing = (t[4] or t[2]) - t[2]
+        return (
+            f"drain {drain:.2f} s, finish {finish:.2f} s, agent.close {closing:.2f} s, "
+            f"store close {t[3] - (t[4] or t[2]):.2f} s"
+        )
 
     def _drain(self) -> None:
         """Keep stepping while input keeps arriving within ``drain_s``, for at most
@@ -740,10 +760,22 @@ def run_agent(
             code = runner.run()
         finally:
             timer.close()
+        t_close = time.monotonic()
         # the work is done and reported: closing the session and the interpreter's exit
         # must not hold the stop (SIGKILL after stop_timeout_s would count as a failure)
         _exit_watchdog(name, min(5.0, spec.stop_timeout_s / 2), code)
-        return code
+    asked = runner._stop_t[0]
+    if asked is not None:
+        total = time.monotonic() - asked
+        log = _log.warning if total > 1.0 else _log.info
+        log(
+            "agent %s: stopped in %.2f s (%s, session %.2f s)",
+            name,
+            total,
+            runner.stop_report(),
+            time.monotonic() - t_close,
+        )
+    return code
 
 
 def _exit_watchdog(name: str, seconds: float, code: int) -> None:
