@@ -23,7 +23,13 @@ SIGKILLs the victim and measures:
   of the same stamp (slam's prediction after its visual odometry; in realtime the matches of a
   frame mostly come after slam moved on, docs/decisions.md), both as seen by the watcher (p50,
   p90, max over the frames slam processed); ``frame_to_features_ms`` the same to imaging's
-  features of that frame (the map's path).
+  features of that frame (the map's path);
+- ``shm_left``: what the run left in ``/dev/shm`` once it ended and its load and probe were
+  killed (its store segments ``cans_<run>_*``, its lease ``cans-lease_<run>``, the Zenoh
+  segments its processes mapped, as recorded in ``summary.json``), after the clean-up a next
+  start does; it must be empty. ``shm_held_by_harness`` are the segments the harness's own
+  watcher still maps; they are removed when the harness ends, and a segment still there then
+  makes it exit 1 (:mod:`cans.agents.runtime.segments`).
 
 With ``--garbage`` a run gets random, truncated and wrong-kind payloads on every topic and
 malformed queries while it goes on: no agent may restart, and the drops show in every agent's
@@ -368,6 +374,7 @@ def fault_run(
         k: query[k] for k in ("queries", "query_overloaded", "query_errors") if k in query
     }
     report["states"] = {n: a["state"] for n, a in agents.items()}
+    report["shm_left"], report["shm_held_by_harness"] = _shm_check(summary, base.bus.robot)
     if victim is not None:
         report["supervisor_restart_s"] = agents.get(victim, {}).get("restart_s")
     report["restarts"] = {n: a["restarts"] for n, a in agents.items() if a["restarts"]}
@@ -388,6 +395,44 @@ def fault_run(
         report["median_gap_s"] = round(sorted(gaps)[len(gaps) // 2], 4)
         report["non_increasing"] = sum(g <= 0 for g in gaps)
     return report
+
+
+#: Zenoh segment names of every run so far, removed by :func:`_release_harness_segments`.
+_RUN_SEGMENTS: set[str] = set()
+
+
+def _shm_check(summary: dict[str, Any], robot: str) -> tuple[list[str], list[str]]:
+    """What the run left in ``/dev/shm`` once it ended and its helpers (load, probe) were
+    killed: its store segments, its lease and the Zenoh segments it recorded
+    (``summary.json``: ``shared_memory``), after the clean-up a next start would do. Segments
+    this harness's own watcher still holds are returned apart: they go at the harness's end."""
+    from cans.agents.runtime import segments
+    from cans.kvdb import shm
+
+    run_id = summary.get("run_id")
+    if not run_id:
+        return ["(no summary: the run's segments are unknown)"], []
+    segments.clean_dead_runs(robot)  # a lease kept because the load still held a segment
+    recorded = set(summary.get("shared_memory", {}).get("zenoh_segments", []))
+    _RUN_SEGMENTS.update(recorded)
+    held = segments.holders(recorded)
+    mine = sorted(n for n, who in held.items() if who == {os.getpid()})
+    left = sorted(n for n in held if n not in mine)
+    left += shm.list_segments(run_id)
+    if (segments.SHM_DIR / segments.lease_name(run_id)).exists():
+        left.append(segments.lease_name(run_id))
+    return left, mine
+
+
+def _release_harness_segments(robot: str) -> list[str]:
+    """At the harness's end: the runs' segments its own watcher held (nothing else will use
+    Zenoh in this process), then what a dead run of the robot still left."""
+    from cans.agents.runtime import segments
+
+    report = segments.remove_held_only_by(_RUN_SEGMENTS, [os.getpid()])
+    segments.clean_dead_runs(robot)
+    _RUN_SEGMENTS.clear()
+    return report.in_use + report.refused
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -441,8 +486,19 @@ def main(args: argparse.Namespace) -> int:
         results.append(r)
         if not args.json:
             print(json.dumps(r), flush=True)
+    from cans.config import load_config
+
+    still = _release_harness_segments(load_config(args.config, overrides).bus.robot)
     if args.json:
         print(json.dumps(results, indent=2))
+    leaks = [r["victim"] or "garbage" for r in results if r.get("shm_left")]
+    if leaks or still:
+        print(
+            f"shared memory left in /dev/shm after: {leaks or 'none'}; still held at the "
+            f"harness's end: {still or 'none'}",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

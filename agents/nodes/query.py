@@ -92,15 +92,32 @@ def _columns(store: Any, names: tuple[str, ...], values: np.ndarray, fill: list[
     return out
 
 
+def _unit_quaternions(q: np.ndarray) -> np.ndarray:
+    """``q`` (n, 4) scaled to unit length in place; NaN rows where the norm is 0 or not finite.
+
+    The store's ``qx qy qz qw`` are running means of the observed quaternions (dbutil's
+    updates and merges average them), so they are not unit length: in a real map 174 of 346
+    were more than 1 % off. ``quat_xyzw`` of a reply is a rotation, so it is normalised here;
+    ``values`` keeps the stored metrics as they are.
+    """
+    norm = np.sqrt(np.einsum("ij,ij->i", q, q))
+    ok = np.isfinite(norm) & (norm > 1e-12)
+    q[ok] /= norm[ok, None]
+    q[~ok] = math.nan
+    return q
+
+
 def _geometry(store: Any, take: Any, vals: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Centroid, axes and quaternion columns of the rows ``vals`` (see :func:`_layout`)."""
+    """Centroid, axes and (unit) quaternion columns of the rows ``vals`` (:func:`_layout`)."""
     if take is not None:  # the usual metrics: one copy each
-        return tuple(np.ascontiguousarray(vals[:, t]) for t in take)
+        cen, axe = (np.ascontiguousarray(vals[:, t]) for t in take[:2])
+        qua = np.array(vals[:, take[2]], dtype=np.float64)  # a copy: normalised in place
+        return cen, axe, _unit_quaternions(qua)
     nan = math.nan
     return (
         _columns(store, CENTROID, vals, [nan] * 3),
         _columns(store, AXES, vals, [nan] * 3),
-        _columns(store, QUAT_XYZW, vals, [0.0, 0.0, 0.0, 1.0]),
+        _unit_quaternions(_columns(store, QUAT_XYZW, vals, [0.0, 0.0, 0.0, 1.0])),
     )
 
 
@@ -312,6 +329,9 @@ class QueryAgent(Agent):
         try:
             self._direct = ZenohBus(cfg)
             self._direct.declare_queryable(Topic.QUERY, self._handle, admit=self._admit)
+            # a client connected here sees no other agent: the token tells it the robot name
+            # (a liveliness query on cans/*/alive/*) and that the query agent is up
+            self._direct.declare_token(self.name)
         except BusError as exc:
             if self._direct is not None:
                 self._direct.close()

@@ -567,24 +567,25 @@ class Bus(ABC):
         return data
 
     def _decode(self, key: str, data: bytes, where: str) -> tuple[bool, Any]:
-        """Decode ``data``; on failure count it under ``where`` and return ``(False, None)``."""
+        """Decode ``data``: ``(True, message)``, or on failure, counted under ``where``,
+        ``(False, why)`` with ``why`` the decoder's own words (``"<kind>: <message>"``, the
+        text of a ``malformed request`` error reply)."""
         if len(data) > self.config.max_message_bytes:
-            self._count(
-                key,
-                f"{where}oversized",
-                f"{len(data)} bytes > max_message_bytes {self.config.max_message_bytes}",
-            )
-            return False, None
+            why = f"{len(data)} bytes > max_message_bytes {self.config.max_message_bytes}"
+            self._count(key, f"{where}oversized", why)
+            return False, f"oversized: {why}"
         try:
             return True, self._codec.decode(data)
         except self._codec.DecodeError as exc:
             kind = getattr(exc, "kind", None) or type(exc).__name__
-            self._count(key, f"{where}decode:{kind}", str(exc) or type(exc).__name__)
+            why = str(exc) or type(exc).__name__
+            self._count(key, f"{where}decode:{kind}", why)
+            return False, f"{kind}: {why}"
         except Exception as exc:  # the codec promises DecodeError only; never let others escape
             self._count(
                 key, f"{where}decode:unexpected-{type(exc).__name__}", str(exc), exc_info=True
             )
-        return False, None
+            return False, f"unexpected: {type(exc).__name__}"
 
     # -- the contract ------------------------------------------------------------------------
 
@@ -708,6 +709,12 @@ def _parse_liveliness_key(key: str) -> tuple[str, str] | None:
     if len(parts) == 4 and parts[0] == KEY_PREFIX and parts[2] == _ALIVE:
         return parts[1], parts[3]
     return None
+
+
+def _malformed(why: str) -> str:
+    """The text of the error reply to a request that does not decode: ``malformed request
+    (<DecodeError kind>): <the decoder's message>``, at most 1000 characters."""
+    return f"malformed request ({why})"[:1000] if not why.startswith("malformed") else why
 
 
 def _check_handlers(handler: object, admit: object) -> None:
@@ -838,7 +845,7 @@ class InProcessBus(Bus):
         if payload is not None:
             ok, request = self._decode(query_key, payload, "request:")
             if not ok:
-                return Reply(query_key, error="malformed request: it does not decode")
+                return Reply(query_key, error=_malformed(request))
         try:
             answer = handler(query_key, request)
         except CansError as exc:
@@ -1138,6 +1145,7 @@ class ZenohBus(Bus):
 
         self._z = zenoh
         self._encoding = zenoh.Encoding("application/msgpack")
+        self._text = zenoh.Encoding("text/plain;charset=utf-8")  # error replies
         self._publishers: dict[str, Any] = {}
         self._handles: list[Subscription] = []
         self._lock = threading.Lock()
@@ -1227,7 +1235,9 @@ class ZenohBus(Bus):
 
         def refuse(query: Any, refusal: Any) -> None:
             if reply_ke is None:
-                query.reply_err(b"the queryable's key expression is not concrete")
+                query.reply_err(
+                    b"the queryable's key expression is not concrete", encoding=self._text
+                )
                 return
             if not refusals or refusals[0][0] is not refusal:
                 refusals[:] = [(refusal, self._encode(refusal))]
@@ -1246,7 +1256,9 @@ class ZenohBus(Bus):
                 except Exception as exc:  # never raise into Zenoh's thread
                     self._count(key, f"callback:{type(exc).__name__}", str(exc), exc_info=True)
                     try:
-                        query.reply_err(f"internal error: {type(exc).__name__}".encode())
+                        query.reply_err(
+                            f"internal error: {type(exc).__name__}".encode(), encoding=self._text
+                        )
                     except self._z.ZError:
                         pass
 
@@ -1260,18 +1272,18 @@ class ZenohBus(Bus):
         if payload is not None:
             ok, request = self._decode(key, payload.to_bytes(), "request:")
             if not ok:
-                query.reply_err(b"malformed request: it does not decode")
+                query.reply_err(_malformed(request).encode(), encoding=self._text)
                 return
         try:
             answer = handler(key, request)
         except CansError as exc:
             self._count(key, f"rejected:{type(exc).__name__}", str(exc))
-            query.reply_err(f"{type(exc).__name__}: {exc}".encode())
+            query.reply_err(f"{type(exc).__name__}: {exc}".encode(), encoding=self._text)
             return
         if answer is None:
             return
         if isinstance(reply_key, str) and not _is_concrete(reply_key):
-            query.reply_err(b"the queryable's key expression is not concrete")
+            query.reply_err(b"the queryable's key expression is not concrete", encoding=self._text)
             return
         query.reply(reply_key, self._encode(answer), encoding=self._encoding)
 

@@ -47,6 +47,7 @@ __all__ = [
     "clean_dead_runs",
     "holders",
     "lease_name",
+    "remove_held_only_by",
     "remove_unheld",
     "zenoh_segments_of",
 ]
@@ -181,6 +182,28 @@ def remove_unheld(names: Any, *, shm_dir: Path = SHM_DIR) -> SweepReport:
         elif outcome == "in_use":
             report.in_use.append(name)
         elif outcome == "refused":
+            report.refused.append(name)
+    return report
+
+
+def remove_held_only_by(names: Any, pids: Any, *, shm_dir: Path = SHM_DIR) -> SweepReport:
+    """Remove the Zenoh segments ``names`` that no process holds but those of ``pids``.
+
+    For a process that is done with Zenoh for good (the fault harness at its end): its own
+    mappings stay valid after the unlink, and nobody else needs the names.
+    """
+    mine = {int(p) for p in pids}
+    report = SweepReport()
+    for name, who in sorted(holders(names, shm_dir=shm_dir).items()):
+        if who - mine:
+            report.in_use.append(name)
+            continue
+        try:
+            os.unlink(Path(shm_dir) / name)
+            report.removed.append(name)
+        except FileNotFoundError:
+            pass
+        except OSError:
             report.refused.append(name)
     return report
 
