@@ -312,7 +312,13 @@ def fault_run(
             pid = int(sup.counters[f"{victim}.pid"])
             confirmed, tentative = _confirmed_ids(out / "map.sqlite")
             t_kill = time.monotonic()
-            os.kill(pid, signal.SIGKILL)
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:  # the health report came late: the run is over
+                raise TimeoutError(
+                    f"{victim} (pid {pid}) had exited before the kill: the sensor's position "
+                    "reached the watcher too late; give the run more --frames"
+                ) from None
             report["killed_pid"] = pid
             report["kill_frame"] = sensor_frames()
             up = watch.wait(

@@ -86,7 +86,8 @@ def client_bus(args: argparse.Namespace, config: Any, *, direct: str | None = No
         max_message_bytes=config.bus.max_message_bytes,
     )
     try:
-        return ZenohBus(cfg)
+        # a one-shot client: no shared memory, so it leaves no segment in /dev/shm
+        return ZenohBus(cfg, shared_memory=False)
     except BusError as exc:
         raise BusError(
             f"cannot reach a CANS run at {connect} (is `cans launch` running there?): {exc}"

@@ -1017,8 +1017,8 @@ def zenoh_config(
         3 KB to a process on the same host go through ``/dev/shm``. On for the agents and
         their router (a 2.15 MB frame hop takes 1.5 ms with it and 12.8 ms without, measured
         under load); off for sessions that only exchange small messages or live briefly (the
-        supervisor's own, ``cans query``, ``cans subscribe``), which then create and map no
-        segment at all (:mod:`cans.agents.runtime.segments`).
+        supervisor's own, ``cans query``), which then create and map no segment at all
+        (:mod:`cans.agents.runtime.segments`).
 
     Returns
     -------
