@@ -517,6 +517,13 @@ def test_the_agent_answers_on_its_own_endpoint_and_cans_query_goes_there_first(c
             assert routed.wait_for_queryable(Topic.QUERY, 10)
             assert ids(direct.get(Topic.QUERY, q, timeout_s=5)) == [want]  # one hop
             assert ids(routed.get(Topic.QUERY, q, timeout_s=5)) == [want]  # through the router
+            # a client connected only there finds the robot name in the agent's token
+            tokens = [
+                str(r.ok.key_expr)
+                for r in direct.session.liveliness().get("cans/*/alive/*", timeout=5)
+                if r.ok is not None
+            ]
+            assert tokens == ["cans/r0/alive/query"]
             # a second agent cannot take the endpoint: a warning, router only
             b = agent_on(b_bus)
             assert b.counters["direct_endpoint_failed"] == 1
