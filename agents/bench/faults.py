@@ -425,8 +425,8 @@ def _shm_check(summary: dict[str, Any], robot: str) -> tuple[list[str], list[str
     mine = sorted(n for n, who in held.items() if who == {os.getpid()})
     left = sorted(n for n in held if n not in mine)
     left += shm.list_segments(run_id)
-    if (segments.SHM_DIR / segments.lease_name(run_id)).exists():
-        left.append(segments.lease_name(run_id))
+    if (segments.SHM_DIR / segments.lease_name(run_id)).exists() and not mine:
+        left.append(segments.lease_name(run_id))  # (kept on purpose for the ones we hold)
     return left, mine
 
 
