@@ -121,7 +121,8 @@ def _query(i: int) -> Any:
     from cans.agents.runtime.messages import RangeQueryMsg
 
     c = (i % 17) * 0.5 - 4.0
-    return RangeQueryMsg(bounds={"x": [c, c + 1.0], "y": [-1.0, 1.0]}, limit=100)
+    # about 2 % of the store (40 features of 2000, 400 of 20 000); the limit never cuts it
+    return RangeQueryMsg(bounds={"x": [c, c + 1.0], "y": [-1.0, 1.0]}, limit=100_000)
 
 
 def _zconf(listen: Sequence[str], connect: Sequence[str], *, mode: str = "peer", shm: bool = True):
