@@ -101,9 +101,11 @@ def _unit_quaternions(q: np.ndarray) -> np.ndarray:
     ``values`` keeps the stored metrics as they are.
     """
     norm = np.sqrt(np.einsum("ij,ij->i", q, q))
-    ok = np.isfinite(norm) & (norm > 1e-12)
-    q[ok] /= norm[ok, None]
-    q[~ok] = math.nan
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q /= norm[:, None]
+    bad = ~((norm > 1e-12) & (norm < math.inf))  # NaN compares False: bad too
+    if bad.any():  # rare: skip the masked write (most of the cost) when every row is fine
+        q[bad] = math.nan
     return q
 
 
