@@ -484,9 +484,22 @@ class _Peer:
         """Tell a peer started with :func:`_ready_go_stop` to stop; its JSON result."""
         self.proc.stdin.write("stop\n")
         self.proc.stdin.flush()
-        return json.loads(self.result())
+        out = json.loads(self.result())
+        self._note_segments()
+        return out
+
+    def _note_segments(self) -> None:
+        """Remember the Zenoh segments the peer maps (while it still lives)."""
+        from cans.agents.runtime.segments import zenoh_segments_of
+
+        self.__dict__.setdefault("segments", set()).update(zenoh_segments_of([self.proc.pid]))
 
     def close(self) -> None:
+        """End the peer, then remove the Zenoh segments it mapped that no process holds any
+        more (Zenoh leaves them even after a clean exit). Those this process maps stay until
+        it exits: some of them may be its own, which a later peer still needs."""
+        if self.proc.poll() is None:
+            self._note_segments()
         try:
             if self.proc.stdin and not self.proc.stdin.closed:
                 self.proc.stdin.close()
@@ -499,6 +512,9 @@ class _Peer:
             self.proc.wait(5)
         if self.proc.stdout:
             self.proc.stdout.close()
+        from cans.agents.runtime.segments import remove_unheld
+
+        remove_unheld(self.__dict__.get("segments", ()))
 
 
 # --------------------------------------------------------------------------------------------
