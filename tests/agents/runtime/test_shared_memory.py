@@ -191,3 +191,27 @@ def test_a_sigkilled_agent_and_a_sigint_stop_leave_nothing(tmp_path, endpoint):
     assert report["in_use"] == [] and report["left"] == [], report
     assert [n for n in report["zenoh_segments"] if (SHM / n).exists()] == []
     assert shm.list_segments(run) == [] and not (SHM / segments.lease_name(run)).exists()
+
+
+def test_a_taken_router_port_is_a_clear_error_and_leaves_nothing(tmp_path):
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        sock.listen()
+        endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+        robot = "shm" + os.urandom(3).hex()
+        data = manifest({"idle": dummy("Idle")}, endpoint)
+        data["bus"] = {"robot": robot}
+        cfg = write_config(tmp_path / "cans.toml", data)
+        run = "d" + os.urandom(3).hex()
+        proc = start_launch(cfg, tmp_path / "run", "--run-id", run)
+        try:
+            assert proc.wait(90) == 2
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+    log = launch_log(tmp_path / "run")
+    assert "cannot open the run's Zenoh router" in log and endpoint in log, log[-2000:]
+    assert "Traceback" not in log
+    assert not (SHM / segments.lease_name(run)).exists() and shm.list_segments(run) == []
