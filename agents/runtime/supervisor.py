@@ -859,14 +859,11 @@ class Supervisor:
                     a.stop_asked_at = time.monotonic()
                     self._signal(a, signal.SIGTERM)
             self.write_agents_json()
+            self._await_group([a for a in procs if a.proc is not None and a.state != "stopped"])
             for a in procs:
                 if a.proc is None or a.state == "stopped":
                     continue
-                try:
-                    a.proc.wait(a.spec.stop_timeout_s)
-                    if a.stop_asked_at is not None:  # an upper bound in a group: reaped in turn
-                        a.stop_s = time.monotonic() - a.stop_asked_at
-                except subprocess.TimeoutExpired:
+                if a.proc.poll() is None:
                     _log.error(
                         "%s did not stop within %.1f s: killed (its stacks: its log)",
                         a.name,
@@ -882,6 +879,24 @@ class Supervisor:
             self._handle_events(time.monotonic())  # final health reports
             self.write_agents_json()
         return killed
+
+    def _await_group(self, procs: list[AgentProc]) -> None:
+        """Wait until every agent of a stop group has exited or passed its ``stop_timeout_s``,
+        noting each one's ``stop_s`` when its exit is seen (SIGCHLD wakes the wait), so that
+        the time of one agent is not that of a slower one waited for before it."""
+        pending = list(procs)
+        while pending:
+            now = time.monotonic()
+            for a in list(pending):
+                asked = a.stop_asked_at if a.stop_asked_at is not None else now
+                if a.proc.poll() is not None:
+                    a.stop_s = now - asked
+                    pending.remove(a)
+                elif now - asked >= a.spec.stop_timeout_s:
+                    pending.remove(a)  # the caller kills it
+            if pending:
+                self.wake.clear()
+                self.wake.wait(0.01)
 
     def write_outputs(self) -> None:
         """``map.json`` (when dbutil left none behind) and ``summary.json``."""
