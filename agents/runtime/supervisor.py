@@ -1,8 +1,11 @@
 """The supervisor of the realtime runtime: agents as OS processes, watched, restarted, stopped.
 
-:func:`run_realtime` (``cans launch``, ``cans run --mode realtime``) opens a Zenoh *router*
-session on the manifest's ``launch.zenoh.listen`` endpoints, writes the effective configuration
-to ``DIR/config.toml``, and starts every enabled agent of the manifest as its own process
+:func:`run_realtime` (``cans launch``, ``cans run --mode realtime``) removes what dead runs of
+the same robot left in ``/dev/shm`` (one log line per run), takes the run's lease there
+(:mod:`cans.agents.runtime.segments`), starts the run's Zenoh *router* as a child process on the
+manifest's ``launch.zenoh.listen`` endpoints (:mod:`cans.agents.runtime.router`) and connects
+to it as a client without shared memory, writes the effective configuration to
+``DIR/config.toml``, and starts every enabled agent of the manifest as its own process
 (``python -m cans.agents.runtime.process``, a new session and process group, output in
 ``DIR/logs/<agent>.log``); each agent connects to the router as a client.
 
@@ -35,8 +38,10 @@ Stopping. On SIGINT/SIGTERM, or when ``launch.finish_agent`` (the sensor) report
 state ``finished`` (end of a recorded source), the agents of ``launch.stop_order`` are stopped
 one after the other -- SIGTERM, the agent drains its inputs and calls ``finish`` (dbutil flushes
 the buffer and commits), exit awaited up to ``stop_timeout_s`` -- and then all others together;
-stragglers get SIGUSR1 (their stacks in their logs) and are killed. Finally every segment of the run is removed
-(:func:`cans.kvdb.shm.cleanup_run`) and ``summary.json`` is written (frames = ``slam/state``
+stragglers get SIGUSR1 (their stacks in their logs) and are killed. Finally the router is
+stopped, every segment of the run is removed (the store's, :func:`cans.kvdb.shm.cleanup_run`,
+and Zenoh's that no process holds any more), the lease is given up, and ``summary.json`` is
+written (frames = ``slam/state``
 messages seen, rates, restarts, the agents' last health counters and drops); the agents write
 the rest of the run's files themselves (slam ``trajectory.tum``, dbutil ``map.sqlite`` and
 ``map.json``; the supervisor writes ``map.json`` from ``map.sqlite`` if dbutil could not).
