@@ -704,7 +704,10 @@ class Supervisor:
         for r in clean_dead_runs(self.config.bus.robot):
             self.shm_report["dead_runs_cleaned"] += 1
             self.shm_report["removed"] += len(r["removed"])
-            _log.warning(
+            # one line when something went; a dead run whose segments another process still
+            # holds (a harness, a subscriber) is retried at every start and end, quietly
+            say = _log.warning if r["removed"] or r["refused"] else _log.info
+            say(
                 "%s: removed %d files from /dev/shm left by run %s of robot %s, whose "
                 "supervisor (pid %s, %s) is gone%s",
                 when,
