@@ -13,8 +13,15 @@ reference counts), several times the work of checking a candidate.
 
 from __future__ import annotations
 
+import importlib
+
 import numpy as np
-from numba import njit
+
+# numba's cache of an installed cans goes outside site-packages (issue 15, item 8): set up
+# before numba is imported, as that module's docstring explains
+importlib.import_module("cans.config.numba_cache")
+
+from numba import njit  # noqa: E402
 
 # --------------------------------------------------------------------------------------------
 # sorting (the "sort" operation) and the k-vector ("build")

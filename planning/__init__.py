@@ -6,6 +6,9 @@ obstacle source (``brute_force_source`` in memory, ``StoreSource`` over a kvdb s
 ``load_map`` reads a ``map.json`` or ``map.sqlite``.
 """
 
+# numba's cache of an installed cans goes outside site-packages (issue 15, item 8), set up
+# before any kernel module is imported
+import cans.config.numba_cache  # noqa: F401
 from cans.planning.astro import Trajectory, bfgs, plan, planning_config
 from cans.planning.basis import LegendreBasis
 from cans.planning.mapfile import load_map
