@@ -1328,3 +1328,52 @@ def view_search_many(ys, rows, k, mq, values, ids, lo, hi, bounded):
             out[begin:n_out].sort()
         counts[qi] = n_out - begin
     return out[:n_out], counts
+
+
+@njit(cache=True, nogil=True)
+def kv_fold(ys, rows, dys, drows, doff):
+    """Every live (key, row) of the static part and of every sorted run ``dys[doff[i]:
+    doff[i + 1]]``, sorted by key: one k-way merge (the fold of a 1-D index; ties: the
+    static part first, then the runs in order). Keys keep the dtype of ``ys``."""
+    n_runs = doff.shape[0] - 1
+    k = n_runs + 1
+    pos = np.empty(k, dtype=np.int64)
+    end = np.empty(k, dtype=np.int64)
+    pos[0] = 0
+    end[0] = ys.shape[0]
+    for u in range(n_runs):
+        pos[u + 1] = doff[u]
+        end[u + 1] = doff[u + 1]
+    live = 0
+    for i in range(ys.shape[0]):
+        if rows[i] >= 0:
+            live += 1
+    for i in range(doff[0], doff[n_runs]):
+        if drows[i] >= 0:
+            live += 1
+    v = np.empty(live, dtype=ys.dtype)
+    r = np.empty(live, dtype=np.int32)
+    w = 0
+    while w < live:
+        best = -1
+        bk = ys[0] if ys.shape[0] else dys[0]
+        for s in range(k):
+            # skip tombstones at the head of source s
+            if s == 0:
+                while pos[0] < end[0] and rows[pos[0]] < 0:
+                    pos[0] += 1
+                if pos[0] < end[0] and (best < 0 or ys[pos[0]] < bk):
+                    best = 0
+                    bk = ys[pos[0]]
+            else:
+                while pos[s] < end[s] and drows[pos[s]] < 0:
+                    pos[s] += 1
+                if pos[s] < end[s] and (best < 0 or dys[pos[s]] < bk):
+                    best = s
+                    bk = dys[pos[s]]
+        p = pos[best]
+        v[w] = bk
+        r[w] = rows[p] if best == 0 else drows[p]
+        pos[best] = p + 1
+        w += 1
+    return v, r

@@ -238,12 +238,11 @@ class KVector:
         self._build(v, r, presorted=True)
 
     def _collect(self) -> tuple[np.ndarray, np.ndarray]:
-        # every live (key, row), sorted: flush level 0, merge every run into one, then merge
-        # that with the static part
+        # every live (key, row), sorted: flush level 0 into a run, then one k-way merge of
+        # the static part and every run (merging the runs pairwise first moved each entry of
+        # the newer runs several times)
         self._flush_l0(cascade=False)
-        while self.doff.shape[0] > 2:
-            self._merge_top()
-        return K.kv_collect(self.ys, self.rows, self.dys, self.drows, int(self.doff[-1]))
+        return K.kv_fold(self.ys, self.rows, self.dys, self.drows, self.doff)
 
     def _ensure_runs(self, extra: int) -> None:
         need = int(self.doff[-1]) + extra
