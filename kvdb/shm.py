@@ -531,7 +531,8 @@ class StoreView:
         return seg
 
     def _current(self):
-        """(views, header, counter) of the latest generation, or None to try again."""
+        """(views, header, counter, generation) of the latest generation, or None to try
+        again."""
         c = self._cache
         s1 = int(self._reader._cw[1])
         if c is not None and s1 == c[5]:
@@ -541,7 +542,7 @@ class StoreView:
             t1 = int(hv[1])
             if t1 & 1 or int(hv[2]) != c[1]:
                 return None
-            return c[2], hv, t1
+            return c[2], hv, t1, c[1]
         c = hv = None  # no reference to the old views may outlive _drop below
         ctl = self._reader._control()
         if ctl is None:
@@ -575,7 +576,7 @@ class StoreView:
         if int(hv[1]) != t1:
             return None
         self._cache = (name, gen, views, hv, t1, s1)
-        return views, hv, t1
+        return views, hv, t1, gen
 
     def _run(self, fn):
         # fn(views) on a consistent generation: run, then check the slot was not rewritten
@@ -584,10 +585,11 @@ class StoreView:
             if got is None:
                 self.retries += 1
                 continue
-            views, hv, t1 = got
+            views, hv, t1, gen = got
             out = fn(views)
+            # the generation is the one validated with t1, not hv[2] read now: the writer may
+            # have begun rewriting the slot (counter odd, new generation) since this check
             ok = int(hv[1]) == t1
-            gen = int(hv[2])
             # drop the views before the next try: a segment replaced meanwhile can only be
             # closed once no array points into it
             got = views = hv = None
