@@ -514,8 +514,18 @@ class StoreView:
     def _drop(self) -> None:
         self._cache = None  # the views go first: a segment with exported buffers cannot close
         for seg in self._segs.values():
-            seg.close()
+            try:
+                seg.close()
+            except BufferError:  # an array of a caller still points into it: the mapping
+                pass  # goes when that array does
         self._segs = {}
+
+    def __del__(self) -> None:
+        # a view left open: release the mappings before the segments' own finalisers run
+        try:
+            self._drop()
+        except Exception:  # interpreter shutdown: nothing left to do
+            pass
 
     def _segment(self, name: str) -> shared_memory.SharedMemory | None:
         seg = self._segs.get(name)

@@ -132,9 +132,11 @@ def test_view_never_answers_from_a_torn_table_while_a_writer_publishes():
     w = subprocess.Popen([sys.executable, "-c", _WRITER, run, str(final)], stdin=subprocess.PIPE,
                          stdout=subprocess.PIPE, text=True)  # fmt: skip
     rng = np.random.default_rng(72)
+    views = []
     try:
         assert w.stdout.readline().strip() == "ready"
         view = attach(run)
+        views.append(view)
         gens = set()
         checked = 0
         deadline = time.monotonic() + 90
@@ -161,6 +163,8 @@ def test_view_never_answers_from_a_torn_table_while_a_writer_publishes():
         w.stdin.flush()
         w.wait(timeout=30)
     finally:
+        for v in views:
+            v.close()
         if w.poll() is None:
             w.kill()
             w.wait(timeout=30)
