@@ -1377,3 +1377,36 @@ def kv_fold(ys, rows, dys, drows, doff):
         pos[best] = p + 1
         w += 1
     return v, r
+
+
+@njit(cache=True, nogil=True)
+def l0_insert_all(bkeys, brows, bcnt, bq0, bs0, vals, rws, f32):
+    """:func:`l0_insert` of column ``j`` of ``vals`` (b, m) into the level-0 buckets of the
+    ``j``-th 1-D index, for every ``j`` in one call (tuples of the indices' arrays). Returns
+    per index the position of the first entry whose bucket was full (``b`` when all went
+    in); the caller flushes that index and inserts the rest."""
+    m = len(bkeys)
+    b = vals.shape[0]
+    stops = np.full(m, b, dtype=np.int64)
+    for j in range(m):
+        bk = bkeys[j]
+        br = brows[j]
+        bc = bcnt[j]
+        nb = bc.shape[0]
+        cap = bk.shape[0] // nb
+        q0 = bq0[j]
+        s0 = bs0[j]
+        for i in range(b):
+            y = vals[i, j]
+            if f32:
+                y = np.float64(np.float32(min(max(y, -_F32MAX), _F32MAX)))
+            k = _bucket(y, q0, s0, nb)
+            c = bc[k]
+            if c == cap:
+                stops[j] = i
+                break
+            w = k * cap + c
+            bk[w] = y
+            br[w] = rws[i]
+            bc[k] = c + 1
+    return stops

@@ -181,6 +181,7 @@ class Store:
         self._dirty: list[np.ndarray] = []
         self._deleted: list[np.ndarray] = []
         self._journal: list[tuple] = []  # removals since the last commit (see remove)
+        self._l0_cache: tuple | None = None  # the 1-D indices' level-0 arrays (_l0_insert)
         # deferred index upkeep (:meth:`deferred`): nesting depth, the indexed values of the
         # rows changed or removed since it began (row -> (m,) values), the rows added
         self._defer = 0
@@ -515,17 +516,64 @@ class Store:
 
     def _index_insert(self, rows: np.ndarray, vals: np.ndarray) -> None:
         b = rows.shape[0]
+        if self._l0_insert(rows, vals):
+            pass  # every 1-D index took the batch into its dynamic part, in one call
+        else:
+            self._index_insert_1d(rows, vals)
+        if self._nd is not None:
+            if self._nd.insert(np.ascontiguousarray(vals[:, self._nd_dims]), rows):
+                self.stats.static_rebuilds["nd"] += 1
+            else:
+                self.stats.dynamic_inserts["nd"] = self.stats.dynamic_inserts.get("nd", 0) + b
+
+    def _l0_insert(self, rows: np.ndarray, vals: np.ndarray) -> bool:
+        """The usual insert into every 1-D index at once (one compiled call instead of one
+        per metric: the calls' overhead was about a third of an insert's time). False, with
+        nothing done, when some index must rebuild or has no level-0 buckets yet."""
+        kvs = self._kv
+        b = rows.shape[0]
+        if not kvs or any(kv.needs_rebuild(0, b) or kv.bcnt.shape[0] == 0 for kv in kvs):
+            return False
+        key = tuple(id(kv.bkeys) for kv in kvs)
+        if self._l0_cache is None or self._l0_cache[0] != key:
+            self._l0_cache = (
+                key,
+                tuple(kv.bkeys for kv in kvs),
+                tuple(kv.brows for kv in kvs),
+                tuple(kv.bcnt for kv in kvs),
+                np.array([kv.bq0 for kv in kvs]),
+                np.array([kv.bs0 for kv in kvs]),
+            )
+        _, bk, br, bc, q0, s0 = self._l0_cache
+        f32 = kvs[0].key_dtype != np.float64
+        v = vals if vals.flags.c_contiguous else np.ascontiguousarray(vals)
+        stops = K.l0_insert_all(bk, br, bc, q0, s0, v, rows, f32).tolist()
+        di = self.stats.dynamic_inserts
+        sr = self.stats.static_rebuilds
+        for j, name in enumerate(self.metrics):
+            kv = kvs[j]
+            t = stops[j]
+            kv.n_l0 += t
+            kv.nd += t
+            kv.n_dynamic_inserts += t
+            folded = False
+            if t < b:  # a bucket is full: flush, then the rest as usual
+                kv._flush_l0()
+                folded = kv._insert_dynamic(np.ascontiguousarray(v[t:, j]), rows[t:])
+            if folded:
+                sr[name] += 1
+            else:
+                di[name] = di.get(name, 0) + b
+        return True
+
+    def _index_insert_1d(self, rows: np.ndarray, vals: np.ndarray) -> None:
+        b = rows.shape[0]
         for j, name in enumerate(self.metrics):
             col = np.ascontiguousarray(vals[:, j])
             if self._kv[j]._insert(col, rows):
                 self.stats.static_rebuilds[name] += 1
             else:
                 self.stats.dynamic_inserts[name] = self.stats.dynamic_inserts.get(name, 0) + b
-        if self._nd is not None:
-            if self._nd.insert(np.ascontiguousarray(vals[:, self._nd_dims]), rows):
-                self.stats.static_rebuilds["nd"] += 1
-            else:
-                self.stats.dynamic_inserts["nd"] = self.stats.dynamic_inserts.get("nd", 0) + b
 
     @contextmanager
     def deferred(self) -> Iterator[Store]:
