@@ -236,7 +236,9 @@ def default_agents() -> dict[str, AgentSpec]:
             inputs=["sensor/imu", "sensor/rgbd", "imaging/features", "match/matches"],
             outputs=["slam/state", "kvdb/buffer"],
         ),
-        "dbutil": _spec(inputs=["kvdb/buffer"], trigger="rate", rate_hz=10.0, store="write"),
+        "dbutil": _spec(
+            inputs=["kvdb/buffer", "slam/state"], trigger="rate", rate_hz=10.0, store="write"
+        ),
         "planner": _spec(
             inputs=["slam/state", "planning/goal"],
             outputs=["planning/trajectory"],
@@ -245,8 +247,7 @@ def default_agents() -> dict[str, AgentSpec]:
             store="read",
         ),
         # nice 19: range queries come from outside the pipeline and get the CPU it leaves
-        # (a 2000 q/s flood from this host cost 31-36 % of the frame rate at nice 0, 15-24 %
-        # at 19, docs/realtime.md)
+        # (the flood figures are in docs/decisions.md and docs/realtime.md)
         "query": _spec(
             queryables=["kvdb/query"],
             listen=[DEFAULT_QUERY_ENDPOINT],
@@ -254,7 +255,32 @@ def default_agents() -> dict[str, AgentSpec]:
             idle_s=1.0,
             store="read",
         ),
+        # the rerun viewer (optional extra 'viz'): off unless asked for (cans run --viz ...)
+        "viz": _spec(
+            enabled=False,
+            inputs=["sensor/rgbd", "slam/state", "imaging/features", "planning/trajectory"],
+            trigger="rate",
+            rate_hz=2.0,
+            store="read",
+            nice=10,
+        ),
     }
+
+
+class VizSettings(Section):
+    """The viz agent's recording (``launch.agents.viz``; extra ``viz``)."""
+
+    target: str = Field(
+        "save:viz.rrd",
+        description="spawn (a local viewer), save:FILE.rrd (relative: in the run folder) or "
+        "connect[:HOST:PORT] (a running viewer's gRPC port, default 127.0.0.1:9876)",
+    )
+    image_every: int = Field(
+        1, ge=1, le=1000, description="Log the images of every n-th step of the agent"
+    )
+    image_scale: float = Field(
+        0.5, gt=0, le=1, description="Scale of the logged images (decimation), 0..1"
+    )
 
 
 class LaunchConfig(Section):
@@ -264,6 +290,7 @@ class LaunchConfig(Section):
         default_factory=default_agents, description="Agents by name (registry names)"
     )
     zenoh: ZenohEndpoints = Field(default_factory=ZenohEndpoints)
+    viz: VizSettings = Field(default_factory=VizSettings)
     external_inputs: list[str] = Field(
         default_factory=lambda: ["planning/goal"],
         description="Topics produced outside the run (clients), exempt from the producer check",

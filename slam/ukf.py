@@ -37,6 +37,7 @@ from scipy.spatial.transform import Rotation
 from cans.config.errors import InputError
 from cans.config.slam import SlamConfig
 from cans.config.validation import check_array
+from cans.slam.covariance import CovarianceGuard
 
 __all__ = [
     "PoseUKF",
@@ -161,6 +162,11 @@ def _state_residual(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+#: Largest standard deviation kept for the attitude error and the angular rate (see
+#: ``PoseUKF._bound_spread``): 1 rad, and 3 rad/s (170 °/s, beyond a hand-held camera's turns).
+MAX_ATTITUDE_SIGMA_RAD = 1.0
+MAX_RATE_SIGMA_RPS = 3.0
+
 _MOTION_CODES = {"cv": 0, "gyro": 1, "odometry": 2}
 _EYE4 = np.eye(4)
 _ZERO3 = np.zeros(3)
@@ -176,10 +182,12 @@ def _fx_kernel(
     new_ref: np.ndarray,
     odo_rate: np.ndarray,
     dt: float,
+    tau: float,
 ) -> np.ndarray:
     """The process model of one sigma point (see :meth:`PoseUKF._fx`): ``code`` 2 odometry
     (``T_inc`` the increment, ``odo_rate`` its rotation vector), 1 gyro (rate ``w_in``),
-    0 constant velocity and rate; the attitude error is taken about ``new_ref``."""
+    0 constant velocity and rate, decaying with time constant ``tau`` (0 = none); the
+    attitude error is taken about ``new_ref``."""
     out = s.copy()
     R_s = _exp(s[6:9]) @ R_ref
     if code == 2:
@@ -189,12 +197,28 @@ def _fx_kernel(
         out[9:12] = odo_rate / dt
         R_new = R_s @ np.ascontiguousarray(T_inc[:3, :3])
     else:
+        # v(t) = v e^(−t/τ): the displacement is v τ (1 − e^(−dt/τ)) = v dt · frac
+        keep, frac = _decay(dt, tau)
         w = w_in.copy() if code == 1 else s[9:12].copy()
-        out[0:3] = s[0:3] + s[3:6] * dt
-        out[9:12] = w
-        R_new = R_s @ _exp(w * dt)
+        out[0:3] = s[0:3] + s[3:6] * (dt * frac)
+        out[3:6] = s[3:6] * keep
+        if code == 1:
+            out[9:12] = w
+            R_new = R_s @ _exp(w * dt)
+        else:
+            out[9:12] = w * keep
+            R_new = R_s @ _exp(w * (dt * frac))
     out[6:9] = _log(R_new @ new_ref.T)
     return out
+
+
+@njit(cache=True)
+def _decay(dt: float, tau: float) -> tuple[float, float]:
+    """(e^(−dt/τ), τ (1 − e^(−dt/τ)) / dt); (1, 1) for τ = 0 (no decay)."""
+    if tau <= 0.0 or dt <= 0.0:
+        return 1.0, 1.0
+    keep = np.exp(-dt / tau)
+    return keep, tau * (1.0 - keep) / dt
 
 
 def state_add(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
@@ -283,10 +307,10 @@ class _PoseFilter(UnscentedKalmanFilter):
 
 
 @njit(cache=True)
-def _fx_all(sigmas, code, T_inc, w_in, R_ref, new_ref, odo_rate, dt):
+def _fx_all(sigmas, code, T_inc, w_in, R_ref, new_ref, odo_rate, tau, dt):
     out = np.empty_like(sigmas)
     for i in range(sigmas.shape[0]):
-        out[i] = _fx_kernel(sigmas[i].copy(), code, T_inc, w_in, R_ref, new_ref, odo_rate, dt)
+        out[i] = _fx_kernel(sigmas[i].copy(), code, T_inc, w_in, R_ref, new_ref, odo_rate, dt, tau)
     return out
 
 
@@ -400,10 +424,17 @@ class PoseUKF:
         x[_P] = T0[:3, 3]
         self._ukf.x = x
         self._ukf.P = np.diag([1e-6] * 3 + [1e-4] * 3 + [1e-6] * 3 + [1e-2] * 3)
+        #: repairs an indefinite P and resets a non-finite one (counters ``repairs``, ``resets``)
+        self.guard = CovarianceGuard(self._ukf.P.copy(), name="PoseUKF")
+        #: motion input of the last predict: "odometry", "gyro" or "constant_velocity"
+        self.last_motion = "none"
+        #: predicts after which the attitude or rate variance was capped
+        self.spread_bounded = 0
         self.stamp_s = float(stamp_s)
         self._new_ref = self.R_ref
         self._motion: tuple[str, np.ndarray | None] = ("cv", None)
         self._odo_rate = np.zeros(3)
+        self._tau = float(self.config.constant_velocity_time_constant_s)
 
     # -- process model ---------------------------------------------------------------------
     def _fx(self, s: np.ndarray, dt: float) -> np.ndarray:
@@ -412,8 +443,9 @@ class PoseUKF:
         T_inc = u if kind == "odometry" else _EYE4
         w_in = u if kind == "gyro" else _ZERO3
         return _fx_kernel(
-            s, code, T_inc, w_in, self._R_ref_m, self._new_ref_m, self._odo_rate, float(dt)
-        )
+            s, code, T_inc, w_in, self._R_ref_m, self._new_ref_m, self._odo_rate, float(dt),
+            self._tau,
+        )  # fmt: skip
 
     def _Q(self, dt: float) -> np.ndarray:
         c = self.config
@@ -447,14 +479,18 @@ class PoseUKF:
         if T_prev_curr is not None:
             u = check_array(T_prev_curr, "T_prev_curr", shape=(4, 4), finite=True)
             self._motion = ("odometry", u)
+            self.last_motion = "odometry"
             mean_dR = Rotation.from_quat(_quat_from_matrix(np.ascontiguousarray(u[:3, :3])))
         elif gyro_rps is not None:
             w = check_array(gyro_rps, "gyro_rps", shape=(3,), finite=True)
             self._motion = ("gyro", w)
+            self.last_motion = "gyro"
             mean_dR = Rotation.from_rotvec(w * max(dt, 0.0))
         else:
             self._motion = ("cv", None)
-            mean_dR = Rotation.from_rotvec(self._ukf.x[_W] * max(dt, 0.0))
+            self.last_motion = "constant_velocity"
+            _, frac = _decay(max(dt, 0.0), self._tau)
+            mean_dR = Rotation.from_rotvec(self._ukf.x[_W] * (max(dt, 0.0) * frac))
         if dt <= 0:
             return  # out-of-order or repeated time: nothing to propagate
         self._new_ref = Rotation.from_rotvec(self._ukf.x[_TH]) * self.R_ref * mean_dR
@@ -470,12 +506,41 @@ class PoseUKF:
             self._R_ref_m,
             self._new_ref_m,
             self._odo_rate,
+            self._tau,
         )
         self._ukf.Q = self._Q(dt)
-        self._ukf.predict(dt=dt, UT=_state_transform)
+        self._guard("predict (before)")
+        x0, P0, R0 = self._ukf.x.copy(), self._ukf.P.copy(), self.R_ref
+        self._ukf.predict(dt=dt, UT=self._ut)
         self.R_ref = self._new_ref
         self.stamp_s = t
+        if not np.all(np.isfinite(self._ukf.x)):
+            self._restore(x0, P0, R0, "predict")
         self._reset_attitude()
+        self._bound_spread()
+
+    def _ut(self, sigmas, Wm, Wc, noise_cov=None, mean_fn=None, residual_fn=None):
+        # the predicted covariance is checked here, before filterpy draws the next sigma
+        # points from it inside predict()
+        x, P = _state_transform(sigmas, Wm, Wc, noise_cov, mean_fn, residual_fn)
+        P, _ = self.guard.check(P, f"t={self.stamp_s:.3f} s, predict")
+        return x, P
+
+    def _bound_spread(self) -> None:
+        # A long prediction without a motion input (odometry lost for seconds, keyframe-only
+        # sources) lets the rate and attitude variances grow past what a rotation vector can
+        # carry (σ·dt of radians): the sigma points then wrap around π and the unscented
+        # covariance turns indefinite. Scaling a row and column by the same positive factor
+        # keeps P positive definite and the correlations unchanged.
+        P = self._ukf.P
+        d = np.sqrt(np.maximum(np.diag(P), 0.0))
+        cap = np.full(DIM_X, np.inf)
+        cap[_TH] = MAX_ATTITUDE_SIGMA_RAD
+        cap[_W] = MAX_RATE_SIGMA_RPS
+        s = np.where(d > cap, cap / np.maximum(d, 1e-300), 1.0)
+        if np.any(s < 1.0):
+            self._ukf.P = P * s[:, None] * s[None, :]
+            self.spread_bounded += 1
 
     # -- observations ----------------------------------------------------------------------
     def _obs_R(self, k: int, sigmas: np.ndarray | None) -> np.ndarray:
@@ -496,6 +561,7 @@ class PoseUKF:
         ``gate_probability`` with 3 degrees of freedom rejects the match.
         """
         z, m, sig = self._check_obs(obs_camera_m, map_world_m, obs_sigma_m)
+        self._guard("innovations")
         sigmas = self._ukf.points_fn.sigma_points(self._ukf.x, self._ukf.P)
         R_ref = self.R_ref.as_matrix()
         d2 = np.empty(len(z))
@@ -537,6 +603,8 @@ class PoseUKF:
         z, m, sig = self._check_obs(obs_camera_m, map_world_m, obs_sigma_m)
         if len(z) == 0:
             return
+        self._guard("update (before)")
+        x0, P0, R0 = self._ukf.x.copy(), self._ukf.P.copy(), self.R_ref
         # sigma points of the current state (also after an earlier update in the same step)
         self._ukf.sigmas_f = self._ukf.points_fn.sigma_points(self._ukf.x, self._ukf.P)
         self._ukf.update(
@@ -546,8 +614,21 @@ class PoseUKF:
             map_world=m,
             R_ref=self.R_ref.as_matrix(),
         )
-        self._ukf.P = 0.5 * (self._ukf.P + self._ukf.P.T)
+        if not np.all(np.isfinite(self._ukf.x)):
+            self._restore(x0, P0, R0, "update")
         self._reset_attitude()
+        self._guard("update")
+
+    def _guard(self, where: str) -> None:
+        P, action = self.guard.check(self._ukf.P, f"t={self.stamp_s:.3f} s, {where}")
+        self._ukf.P = P  # symmetrised even when nothing else was needed
+
+    def _restore(self, x0: np.ndarray, P0: np.ndarray, R0, where: str) -> None:
+        # a non-finite state cannot be repaired: keep the state before the step and reset P
+        self._ukf.x = x0
+        self._ukf.P = np.full_like(P0, np.nan)  # makes the guard reset it (counted, logged)
+        self.R_ref = R0
+        self._guard(where + ": non-finite state, step dropped")
 
     @staticmethod
     def _check_obs(z, m, sig):
@@ -562,6 +643,24 @@ class PoseUKF:
         self.R_ref = Rotation.from_rotvec(x[_TH]) * self.R_ref
         x[_TH] = 0.0
         self._ukf.x = x
+
+    def move_world(self, C: np.ndarray) -> None:
+        """Re-express the state in another world: ``T_new_world = C · T_world`` for the (4, 4)
+        rigid ``C`` (relocalisation). Position, velocity and attitude move with ``C``, their
+        covariance blocks rotate with it; the camera-frame rate is unchanged."""
+        M = check_array(C, "C", shape=(4, 4), finite=True)
+        R = M[:3, :3]
+        x = self._ukf.x.copy()
+        self.R_ref = Rotation.from_matrix(R) * Rotation.from_rotvec(x[_TH]) * self.R_ref
+        x[_TH] = 0.0
+        x[_P] = R @ x[_P] + M[:3, 3]
+        x[_V] = R @ x[_V]
+        J = np.eye(DIM_X)
+        for b in (_P, _V, _TH):
+            J[b, b] = R
+        self._ukf.x = x
+        self._ukf.P = J @ self._ukf.P @ J.T
+        self._guard("move_world")
 
     # -- read-out ---------------------------------------------------------------------------
     @property

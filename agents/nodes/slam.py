@@ -2,6 +2,16 @@
 matched map features, publishes ``slam/state`` and puts the observed features, globalised with
 the corrected pose, into ``kvdb/buffer``.
 
+With ``slam.imu_fusion`` and a source whose IMU has a gyro, the filter is
+:class:`~cans.slam.imu.InertialUKF` instead: the IMU samples since the last frame predict, the
+odometry increment updates through its chi-square gate, and the pose is cloned for the next
+increment (map-centroid updates are then not applied). Every frame gets a row in
+``slam_status.csv`` (:data:`STATUS_COLUMNS`): the motion input (``odometry``, ``gyro``,
+``constant_velocity``, ``imu``, ``imu_gap``), the odometry's outcome (``keyframe`` = KLT,
+``descriptor`` = the ORB fallback, ``gated``, ``failed``), its inliers, the increment's
+normalised innovation squared, and whether the covariance was ``repaired`` or ``reset``;
+``summary.json``'s ``slam`` entry counts them (:meth:`SlamAgent.run_summary`).
+
 Per frame (lockstep order, DESIGN.md): on a new ``sensor/rgbd`` frame it runs visual odometry
 and predicts the UKF to the frame time, publishing the predicted state (which the match agent
 uses); on that frame's ``match/matches`` it gates the pairs with the filter's innovations,
@@ -15,132 +25,35 @@ globalised with the pose recorded for their frame. A restarted agent resumes fro
 
 from __future__ import annotations
 
-from pathlib import Path
+import logging
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from cans.agents.nodes.match import feature_arrays
 from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
-from cans.agents.runtime.messages import BufferEntry, BufferEntryMsg, FeaturesMsg, SlamStateMsg
+from cans.agents.runtime.convert import buffer_message, feature_arrays
+from cans.agents.runtime.messages import FeaturesMsg, SlamStateMsg
+from cans.agents.runtime.run_folder import CsvAppender, TrajectoryWriter
 from cans.config.errors import InputError
+from cans.config.metrics import CENTROID
 from cans.slam.association import centroid_gate, globalise_values
+from cans.slam.frontend import (
+    inflate_centroid_sigmas,
+    initial_pose,
+    pose_sigma_m,
+    select_update,
+)
+from cans.slam.imu import InertialUKF, level_from_accelerometer
 from cans.slam.odometry import VisualOdometry, frame_gap
-from cans.slam.ukf import PoseUKF, SlamState, quat_from_matrix
+from cans.slam.place import PlaceIndex, place_arrays, recognise_place
+from cans.slam.ukf import PoseUKF, SlamState
 
-__all__ = ["SlamAgent", "buffer_message", "initial_pose"]
+_log = logging.getLogger(__name__)
 
-#: Camera optical axes (x right, y down, z forward) expressed in a z-up world looking along +x.
-_R_WORLD_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+#: Columns of ``slam_status.csv``, one row per processed frame (see :meth:`SlamAgent._status`).
+STATUS_COLUMNS = ("frame", "stamp_s", "motion", "odometry", "inliers", "nis", "covariance")
 
-
-def initial_pose(mode: str, imu: np.ndarray | None) -> np.ndarray:
-    """(4, 4) pose of the first camera in the run's world (see ``slam.initial_attitude``)."""
-    T = np.eye(4)
-    T[:3, :3] = _R_WORLD_OPTICAL
-    acc_rows = None if imu is None else imu[:, 4:7][np.all(np.isfinite(imu[:, 4:7]), axis=1)]
-    if mode == "gravity" and acc_rows is not None and len(acc_rows):
-        # a gyro-only IMU (accelerometer NaN) leaves the camera-derived attitude
-        acc = acc_rows.mean(axis=0)
-        n = float(np.linalg.norm(acc))
-        if 8.0 < n < 11.6:
-            up_cam = acc / n  # specific force at rest points up
-            fwd = np.array([0.0, 0.0, 1.0]) - up_cam[2] * up_cam
-            if np.linalg.norm(fwd) > 1e-3:
-                fwd /= np.linalg.norm(fwd)
-                left = np.cross(up_cam, fwd)
-                # rows: world axes expressed in the camera frame
-                T[:3, :3] = np.vstack([fwd, left, up_cam])
-    return T
-
-
-def buffer_message(
-    stamp_s: float,
-    metrics: list[str],
-    feature_ids: np.ndarray,
-    kinds: list[str],
-    values: np.ndarray,
-    sigmas: np.ndarray,
-) -> BufferEntryMsg:
-    """The ``kvdb/buffer`` message of one frame's observations (one entry per row).
-
-    The rows come from validated features and the store's metric list: ``feature_ids`` int64
-    >= -1, ``kinds`` of :data:`cans.kvdb.store.KINDS`, ``values`` and ``sigmas`` finite (n, m)
-    float64 with ``sigmas`` >= 0, ``metrics`` distinct names. Those are what the message schema
-    checks, so the message is built without validating every entry again (a test checks that it
-    equals the validated message); receivers validate it when they decode it.
-    """
-    ids = np.asarray(feature_ids, dtype=np.int64)
-    vals = np.ascontiguousarray(values, dtype=np.float64)
-    sigs = np.ascontiguousarray(sigmas, dtype=np.float64)
-    n, m = vals.shape
-    if (
-        ids.shape != (n,)
-        or sigs.shape != (n, m)
-        or len(kinds) != n
-        or len(metrics) != m
-        or len(set(metrics)) != m
-        or (n and ids.min() < -1)
-        or not np.isfinite(vals).all()
-        or not (np.isfinite(sigs).all() and (sigs >= 0).all())
-        or any(k not in ("ellipsoid", "prism") for k in kinds)
-    ):
-        raise InputError("buffer_message: inconsistent or non-finite buffer rows")
-    vals.flags.writeable = False
-    sigs.flags.writeable = False
-    names = list(metrics)
-    entries = [
-        BufferEntry.model_construct(
-            feature_id=int(ids[i]),
-            kind=kinds[i],
-            metric_names=names,
-            values=vals[i],
-            sigmas=sigs[i],
-            n_obs=1,
-        )
-        for i in range(n)
-    ]
-    return BufferEntryMsg.model_construct(stamp_s=float(stamp_s), entries=entries)
-
-
-def _tum_line(stamp_s: float, T: np.ndarray) -> str:
-    q = quat_from_matrix(T[:3, :3])  # scalar part >= 0
-    p = T[:3, 3]
-    return (
-        f"{stamp_s:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} "
-        f"{q[0]:.6f} {q[1]:.6f} {q[2]:.6f} {q[3]:.6f}\n"
-    )
-
-
-def _last_pose(path: Path) -> tuple[float, np.ndarray] | None:
-    """The newest well-formed pose of a trajectory file, or None.
-
-    A last line cut short (the agent was killed while writing it) is removed from the file, so
-    that the lines appended next do not run on from it; malformed lines are passed over.
-    """
-    try:
-        data = path.read_bytes()
-        cut = data.rfind(b"\n") + 1
-        if cut < len(data):
-            with open(path, "r+b") as fh:
-                fh.truncate(cut)
-    except OSError:
-        return None
-    for ln in reversed(data[:cut].decode("utf-8", errors="replace").splitlines()):
-        if not ln.strip() or ln.startswith("#"):
-            continue
-        try:
-            v = np.array([float(x) for x in ln.split()])
-        except ValueError:
-            continue
-        if len(v) != 8 or not np.all(np.isfinite(v)) or not 0.5 < np.linalg.norm(v[4:8]) < 2:
-            continue
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_quat(v[4:8]).as_matrix()
-        T[:3, 3] = v[1:4]
-        return float(v[0]), T
-    return None
+__all__ = ["STATUS_COLUMNS", "SlamAgent"]
 
 
 class SlamAgent(Agent):
@@ -152,7 +65,7 @@ class SlamAgent(Agent):
 
     def __init__(self, bus: Bus, context: RunContext) -> None:
         super().__init__(bus, context)
-        self.ukf: PoseUKF | None = None
+        self.ukf: PoseUKF | InertialUKF | None = None
         self.vo: VisualOdometry | None = None
         self._vo_frame: int | None = None  # frame_index of the last frame given to the odometry
         self._features: dict[int, FeaturesMsg] = {}
@@ -162,6 +75,10 @@ class SlamAgent(Agent):
         self._traj = None
         self._resume: tuple[float, np.ndarray] | None = None
         self._last_gyro = None
+        self._status_file = None
+        self._frame_status: dict | None = None  # of the frame being processed
+        # relocalisation on a stored map: {"index", "tried", "held"} while searching
+        self._reloc: dict | None = None
 
     def setup(self) -> None:
         self.frames = self.mailbox(Topic.RGBD)
@@ -170,18 +87,17 @@ class SlamAgent(Agent):
         self.feature_msgs = self.queue(Topic.FEATURES, maxlen=64)
         out = self.context.out_dir
         if out is not None:
-            path = Path(out) / "trajectory.tum"
-            if self.context.extras.get("resume_trajectory", True):
-                self._resume = _last_pose(path)
-            self._traj = open(path, "a", encoding="utf-8")
+            self._traj = TrajectoryWriter(out, resume=self.context.resume_trajectory)
+            self._resume = self._traj.last_pose
+            self._status_file = CsvAppender(out, "slam_status.csv", STATUS_COLUMNS)
 
     def warm_up(self) -> None:
         """Step a twin on a private bus through two synthetic frames
-        (:func:`~cans.agents.nodes.imaging.warm_up_frame`, the second shifted): the filter's
+        (:func:`~cans.imaging.sources.synthetic.warmup.warm_up_frame`, the second shifted): the filter's
         set-up and one visual-odometry step, whose kernels are otherwise loaded on the second
         real frame. Nothing reaches the run's bus or ``trajectory.tum``."""
-        from cans.agents.nodes.imaging import warm_up_frame
         from cans.agents.runtime.messages import RGBDFrameMsg
+        from cans.imaging.sources.synthetic.warmup import warm_up_frame
 
         with self._shadow() as twin:
             for i in range(2):
@@ -199,46 +115,157 @@ class SlamAgent(Agent):
         w = w[np.all(np.isfinite(w), axis=1)]
         return w.mean(axis=0) if len(w) else None
 
+    def _make_filter(self, imu: list[np.ndarray], stamp_s: float) -> None:
+        cfg = self.config.slam
+        rows = np.vstack(imu) if imu else np.zeros((0, 7))
+        has_gyro = bool(len(rows)) and bool(np.isfinite(rows[:, 1:4]).all(axis=1).any())
+        has_acc = bool(len(rows)) and bool(np.isfinite(rows[:, 4:7]).all(axis=1).any())
+        inertial = cfg.imu_fusion and has_gyro and cfg.motion in ("auto", "imu")
+        if self._resume is not None:
+            T0 = self._resume[1]
+            self.counters["resumed"] += 1
+        elif inertial and has_acc and cfg.imu_use_accelerometer:
+            T0 = level_from_accelerometer(rows)  # the accelerometer needs a levelled world
+        else:
+            T0 = initial_pose(cfg.initial_attitude, rows if len(rows) else None)
+        if inertial:
+            use_acc = has_acc and cfg.imu_use_accelerometer
+            self.ukf = InertialUKF(cfg, T0, stamp_s, use_accelerometer=use_acc)
+            self.counters["filter_inertial"] = 1
+        else:
+            self.ukf = PoseUKF(cfg, T0, stamp_s)
+
     def _predict(self, msg) -> None:
         # the message's arrays as they are: its schema checked dtypes, shapes and that the
         # depth is finite and >= 0 (an RGBDFrame would scan and clean the depth image again)
         stamp_s = float(msg.stamp_s)
         imu = [m.samples for m in self.imu.drain()]
-        gyro = self._gyro_mean(imu)
-        if self.ukf is None:
-            if self._resume is not None:
-                T0 = self._resume[1]
-                self.counters["resumed"] += 1
-            else:
-                T0 = initial_pose(
-                    self.config.slam.initial_attitude, np.vstack(imu) if imu else None
-                )
-            self.ukf = PoseUKF(self.config.slam, T0, stamp_s)
+        first = self.ukf is None
+        if first:
+            self._make_filter(imu, stamp_s)
+            self._start_relocalisation()
             self.vo = VisualOdometry(
                 msg.intrinsics.to_intrinsics(),
                 motion_prior_m=self.config.slam.odometry_motion_prior_m,
             )
+        ukf = self.ukf
+        repairs0 = ukf.guard.repairs + ukf.guard.resets
+        st = {"motion": "none", "odometry": "none", "inliers": 0, "nis": float("nan")}
+        inertial = isinstance(ukf, InertialUKF)
+        if inertial and not first:
+            ukf.predict_imu(stamp_s, np.vstack(imu) if imu else None)
+            st["motion"] = ukf.last_motion
+            self.counters["predict_" + ukf.last_motion] += 1
         motion = self.config.slam.motion
-        T_inc = None
-        if motion in ("auto", "odometry"):
+        res = None
+        if motion in ("auto", "odometry"):  # (inertial with motion = "imu": IMU alone)
             # frame periods since the last frame it tracked (> 1 when frames were skipped)
             gap = frame_gap(self._vo_frame, msg.frame_index)
             self._vo_frame = msg.frame_index
             res = self.vo.step_clean(msg.rgb, msg.depth_m, frames=gap)
+            st["inliers"] = int(res.inliers)
             if res.ok and res.reference != "none":
-                T_inc = res.T_prev_curr
+                st["odometry"] = res.reference  # "keyframe" (KLT) or "descriptor" (fallback)
+                if res.reference == "descriptor":
+                    self.counters["odometry_descriptor"] += 1
             else:
+                st["odometry"] = "failed"
                 self.counters["odometry_failures"] += 1
-        if T_inc is not None:
-            self.ukf.predict(stamp_s, T_prev_curr=T_inc)
-            self.counters["predict_odometry"] += 1
-        elif gyro is not None and motion in ("auto", "imu"):
-            self.ukf.predict(stamp_s, gyro_rps=gyro)
-            self.counters["predict_gyro"] += 1
+        good = res is not None and st["odometry"] not in ("failed", "none")
+        if inertial:
+            if good and not first:
+                if ukf.update_odometry(res.T_prev_curr, res.information):
+                    self.counters["odometry_updates"] += 1
+                else:
+                    st["odometry"] = "gated"
+                    self.counters["odometry_gated"] += 1
+                st["nis"] = ukf.last_nis
+            ukf.clone()
         else:
-            self.ukf.predict(stamp_s)
-            self.counters["predict_constant_velocity"] += 1
+            gyro = self._gyro_mean(imu)
+            if good:
+                ukf.predict(stamp_s, T_prev_curr=res.T_prev_curr)
+            elif gyro is not None and motion in ("auto", "imu"):
+                ukf.predict(stamp_s, gyro_rps=gyro)
+            else:
+                ukf.predict(stamp_s)
+            st["motion"] = ukf.last_motion
+            self.counters["predict_" + ukf.last_motion] += 1
+        if ukf.guard.repairs + ukf.guard.resets > repairs0:
+            st["covariance"] = "repaired" if ukf.guard.resets == 0 else "reset"
+        self.counters["covariance_repairs"] = ukf.guard.repairs
+        self.counters["covariance_resets"] = ukf.guard.resets
+        st.setdefault("covariance", "ok")
+        self._frame_status = {"frame": int(msg.frame_index), "stamp_s": stamp_s, **st}
         self._publish_state()
+
+    # -- relocalisation on a stored map -------------------------------------------------
+    def _start_relocalisation(self) -> None:
+        store = self.context.store
+        if (
+            not self.config.slam.relocalise_on_resume
+            or self._resume is not None  # a restarted agent knows its pose
+            or store is None
+            or len(store) == 0
+        ):
+            return
+        rows = store.rows()
+        try:
+            c, a, k = place_arrays(rows.kinds, rows.values, store.metrics)
+        except InputError as exc:
+            _log.warning("relocalisation impossible: %s", exc)
+            self.counters["relocalisation_impossible"] += 1
+            return
+        if len(c) < 3:
+            _log.warning(
+                "the stored map has %d ellipsoids, too few to relocalise: this run starts a "
+                "new frame at its initial pose",
+                len(c),
+            )
+            self.counters["relocalisation_impossible"] += 1
+            return
+        self._reloc = {"index": PlaceIndex(c, a, k), "tried": 0, "held": []}
+
+    def _relocalise(self, cam, metrics) -> None:
+        """Try to place this frame in the stored map; on success move the filter's world."""
+        r = self._reloc
+        qc, qa, qk = place_arrays(cam.kinds, cam.values, metrics)
+        if len(qc) < 3:
+            return  # nothing to place by: does not count as a try
+        r["tried"] += 1
+        match = recognise_place(r["index"], qc, qa, qk)
+        if match is not None:
+            C = match.T_map_query @ np.linalg.inv(self.ukf.state.T_world_camera)
+            self.ukf.move_world(C)
+            self._flush_held(C)
+            self.counters["relocalised"] = 1
+            self.counters["relocalised_after_tries"] = r["tried"]
+            _log.info(
+                "relocalised in the stored map after %d frame(s): %d ellipsoids matched, "
+                "RMS %.3f m",
+                r["tried"],
+                match.inliers,
+                match.rms_m,
+            )
+            self._reloc = None
+        elif r["tried"] >= self.config.slam.relocalise_within_frames:
+            _log.warning(
+                "no relocalisation in the stored map within %d frames: this run goes on in a "
+                "new frame from its initial pose",
+                r["tried"],
+            )
+            self.counters["relocalisation_failed"] = 1
+            self._flush_held(None)
+            self._reloc = None
+
+    def _flush_held(self, C: np.ndarray | None) -> None:
+        for stamp_s, T in self._reloc["held"]:
+            self._write_pose(stamp_s, T if C is None else C @ T)
+        self._reloc["held"] = []
+
+    def _write_pose(self, stamp_s: float, T: np.ndarray) -> None:
+        if self._traj is not None:
+            self._traj.write(stamp_s, T)
 
     # -- update -------------------------------------------------------------------------
     def _update(self, m) -> None:
@@ -249,11 +276,19 @@ class SlamAgent(Agent):
         store = self.context.store
         metrics = list(store.metrics) if store is not None else list(self.config.kvdb.metrics)
         cam = feature_arrays(fm, metrics)
+        if self._reloc is not None:
+            # until the frame is placed in the stored map, nothing is written to the map
+            self._relocalise(cam, metrics)
+            self.counters["frames_before_relocalisation"] += 1
+            self._publish_state()
+            self._record(m.frame_index)
+            return
         pairs = m.pairs
         accepted = np.zeros(len(pairs), bool)
-        if len(pairs) and store is not None and self.config.slam.update_map_features:
+        map_updates = self.config.slam.update_map_features and isinstance(self.ukf, PoseUKF)
+        if len(pairs) and store is not None and map_updates:
             rows = store.get(pairs[:, 1])
-            cols = [metrics.index(c) for c in ("x", "y", "z")]
+            cols = [metrics.index(c) for c in CENTROID]
             maps = rows.values[:, cols]
             obs = cam.centroid_m[pairs[:, 0]]
             sig = cam.sigmas[pairs[:, 0]][:, cols]
@@ -263,12 +298,12 @@ class SlamAgent(Agent):
             )
             accepted = d2 <= self.ukf.gate_threshold()
             self.counters["gated_in_update"] += int((~accepted).sum())
-            # only ellipsoids (labels of interest) localise; patches are not unique (thesis III.A.4)
-            use = accepted & np.array([cam.kinds[i] == "ellipsoid" for i in pairs[:, 0]])
-            if use.sum() > self.config.slam.max_update_features:
-                best = np.argsort(np.where(use, sig.max(axis=1), np.inf), kind="stable")
-                use = np.zeros_like(use)
-                use[best[: self.config.slam.max_update_features]] = True
+            use = select_update(
+                accepted,
+                [cam.kinds[i] for i in pairs[:, 0]],
+                sig.max(axis=1),
+                self.config.slam.max_update_features,
+            )
             if use.any():
                 # all matched centroids in one joint update (PoseUKF.update_centroids)
                 self.ukf.update_centroids(obs[use], maps[use], sig[use])
@@ -297,7 +332,6 @@ class SlamAgent(Agent):
         self._send_buffer(fm, cam, metrics, m.pairs, accepted, m.unmatched, st)
 
     def _send_buffer(self, fm, cam, metrics, pairs, accepted, unmatched, st: SlamState) -> None:
-        pos_sigma = float(np.sqrt(max(np.trace(st.covariance[:3, :3]) / 3, 0.0)))
         obs = np.concatenate([np.asarray(pairs[:, 0])[accepted], unmatched]).astype(np.int64)
         fids = np.concatenate(
             [np.asarray(pairs[:, 1])[accepted], np.full(len(unmatched), -1)]
@@ -305,10 +339,7 @@ class SlamAgent(Agent):
         if len(obs) == 0:
             return
         values = globalise_values(cam.values[obs], metrics, st.T_world_camera)
-        sig = cam.sigmas[obs]
-        for j, n in enumerate(metrics):
-            if n in ("x", "y", "z"):
-                sig[:, j] = np.hypot(sig[:, j], pos_sigma)
+        sig = inflate_centroid_sigmas(cam.sigmas[obs], metrics, pose_sigma_m(st.covariance))
         finite = np.all(np.isfinite(values), axis=1)
         keep = np.flatnonzero(finite & np.all(np.isfinite(sig) & (sig >= 0), axis=1))
         if not finite.all():
@@ -343,9 +374,16 @@ class SlamAgent(Agent):
         if len(self._poses) > 64:
             for k in sorted(self._poses)[:-64]:
                 del self._poses[k]
-        if self._traj is not None:
-            self._traj.write(_tum_line(st.stamp_s, st.T_world_camera))
-            self._traj.flush()
+        if self._reloc is not None:
+            self._reloc["held"].append((st.stamp_s, st.T_world_camera))
+        else:
+            self._write_pose(st.stamp_s, st.T_world_camera)
+        fs = self._frame_status
+        if self._status_file is not None and fs is not None and fs["frame"] == frame_index:
+            self._status_file.write_row(
+                f"{fs['frame']},{fs['stamp_s']:.6f},{fs['motion']},{fs['odometry']},"
+                f"{fs['inliers']},{fs['nis']:.4g},{fs['covariance']}"
+            )
         self._pending = None
 
     def step(self, now_s: float) -> bool:
@@ -376,6 +414,38 @@ class SlamAgent(Agent):
     def finish(self) -> None:
         if self._pending is not None and self.ukf is not None:
             self._record(self._pending[0])
+        if self._reloc is not None:  # the run ended while still searching
+            _log.warning(
+                "no relocalisation in the stored map before the run ended (%d frames tried)",
+                self._reloc["tried"],
+            )
+            self.counters["relocalisation_failed"] = 1
+            self._flush_held(None)
+            self._reloc = None
         if self._traj is not None:
             self._traj.close()
             self._traj = None
+        if self._status_file is not None:
+            self._status_file.close()
+            self._status_file = None
+
+    def run_summary(self) -> dict:
+        """The run's SLAM figures for ``summary.json`` (filter kind, odometry outcomes, gate
+        rejections, covariance repairs and resets, IMU rows set aside)."""
+        c = self.counters
+        out = {
+            "filter": "inertial" if isinstance(self.ukf, InertialUKF) else "odometry",
+            "odometry_failures": int(c["odometry_failures"]),
+            "odometry_descriptor": int(c["odometry_descriptor"]),
+            "odometry_gated": int(c["odometry_gated"]),
+            "covariance_repairs": int(c["covariance_repairs"]),
+            "covariance_resets": int(c["covariance_resets"]),
+            "relocalised": int(c["relocalised"]),
+            "relocalised_after_tries": int(c["relocalised_after_tries"]),
+            "relocalisation_failed": int(c["relocalisation_failed"]),
+        }
+        if isinstance(self.ukf, InertialUKF):
+            out["imu_rows_set_aside"] = self.ukf.imu_counts.as_dict()
+            out["gyro_bias_rps"] = [round(float(v), 6) for v in self.ukf.gyro_bias_rps]
+            out["accel_bias_mps2"] = [round(float(v), 5) for v in self.ukf.accel_bias_mps2]
+        return out

@@ -10,7 +10,10 @@
 ``timing.csv``      ``frame,stage,ms`` (:func:`write_timing_csv`)
 ``summary.json``    :func:`write_summary`, with the keys of :data:`SUMMARY_KEYS`
 ``features.jsonl``  the imaging features of every frame (``cans run --dump-features``)
-``merges.jsonl``    dbutil's merges of duplicate ellipsoids
+``merges.jsonl``    dbutil's merges of duplicate ellipsoids (:func:`append_jsonl`)
+``carves.jsonl``    dbutil's cuts of obstacles the camera passed through (:func:`append_jsonl`)
+``slam_status.csv`` one row per processed frame: motion input, odometry outcome, gate
+                    (:class:`CsvAppender`, the slam agent's)
 ``agents.json``     in realtime, the supervisor's record of its agents (:func:`write_json_atomic`)
 ==================  ============================================================================
 
@@ -37,7 +40,11 @@ __all__ = [
     "OUTPUT_FILES",
     "SUMMARY_KEYS",
     "RunError",
+    "CsvAppender",
     "TrajectoryWriter",
+    "append_jsonl",
+    "merge_timing_logs",
+    "open_features_file",
     "prepare_run_dir",
     "write_json_atomic",
     "write_map_json",
@@ -56,7 +63,9 @@ OUTPUT_FILES = (
     "summary.json",
     "features.jsonl",
     "merges.jsonl",
+    "carves.jsonl",
     "agents.json",
+    "slam_status.csv",
 )
 
 #: Keys every ``summary.json`` holds, lockstep or realtime (each runtime adds its own beside):
@@ -148,6 +157,62 @@ def write_timing_csv(out_dir: str | Path, rows: Iterable[tuple[int, str, float]]
     return path
 
 
+def merge_timing_logs(out_dir: str | Path) -> dict[str, float]:
+    """Merge the agents' ``logs/timing-<agent>.csv`` of a realtime run into ``DIR/timing.csv``.
+
+    In realtime ``frame`` is the agent's own count of steps that did work; malformed lines (a
+    line cut by a kill) are passed over. No file is written when no agent timed anything.
+
+    Returns
+    -------
+    dict
+        Stage -> median ms (three decimals), for ``summary.json``'s ``stage_median_ms``.
+    """
+    import statistics
+
+    out = Path(out_dir)
+    rows: list[str] = []
+    per: dict[str, list[float]] = {}
+    for path in sorted((out / "logs").glob("timing-*.csv")):
+        for line in path.read_text(encoding="utf-8").splitlines():
+            parts = line.split(",")
+            if len(parts) != 3:
+                continue
+            try:
+                ms = float(parts[2])
+            except ValueError:
+                continue
+            rows.append(line)
+            per.setdefault(parts[1], []).append(ms)
+    if rows:
+        (out / "timing.csv").write_text("frame,stage,ms\n" + "\n".join(rows) + "\n")
+    return {k: round(statistics.median(v), 3) for k, v in sorted(per.items())}
+
+
+def open_features_file(out_dir: str | Path) -> IO[str]:
+    """``DIR/features.jsonl`` opened for writing (one line per frame,
+    :func:`cans.imaging.io.features_line`)."""
+    return open(Path(out_dir) / "features.jsonl", "w", encoding="utf-8")
+
+
+def append_jsonl(out_dir: str | Path, name: str, records: Iterable[dict[str, Any]]) -> None:
+    """Append records to ``DIR/<name>`` (``merges.jsonl``, ``carves.jsonl``): one JSON object
+    per line, keys in the records' order; nothing is written for no records.
+
+    Raises
+    ------
+    ValueError
+        ``name`` is not one of :data:`OUTPUT_FILES` ending in ``.jsonl``.
+    """
+    if name not in OUTPUT_FILES or not name.endswith(".jsonl"):
+        raise ValueError(f"append_jsonl: {name!r} is not a JSON-lines run output")
+    lines = [json.dumps(m) for m in records]
+    if not lines:
+        return
+    with open(Path(out_dir) / name, "a", encoding="utf-8") as fh:
+        fh.write("\n".join(lines) + "\n")
+
+
 def write_summary(out_dir: str | Path, summary: dict[str, Any]) -> Path:
     """Write ``DIR/summary.json`` atomically, after checking it has every key of
     :data:`SUMMARY_KEYS`.
@@ -163,6 +228,46 @@ def write_summary(out_dir: str | Path, summary: dict[str, Any]) -> Path:
     path = Path(out_dir) / "summary.json"
     write_json_atomic(path, summary, indent=1)
     return path
+
+
+class CsvAppender:
+    """A CSV run output appended one row at a time and flushed at once (``slam_status.csv``).
+
+    The header is written when the file is new or empty, so a restarted writer continues the
+    same table.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        The run folder.
+    name : str
+        One of :data:`OUTPUT_FILES` ending in ``.csv`` (not ``timing.csv``, written whole).
+    columns : sequence of str
+        The header.
+    """
+
+    def __init__(self, out_dir: str | Path, name: str, columns: Iterable[str]) -> None:
+        if name not in OUTPUT_FILES or not name.endswith(".csv") or name == "timing.csv":
+            raise ValueError(f"CsvAppender: {name!r} is not a row-appended CSV run output")
+        self.path = Path(out_dir) / name
+        self.columns = tuple(columns)
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        self._fh: IO[str] | None = open(self.path, "a", encoding="utf-8")
+        if new:
+            self._fh.write(",".join(self.columns) + "\n")
+
+    def write_row(self, text: str) -> None:
+        """Append one row, already formatted (no newline); flushed."""
+        if self._fh is None:
+            raise ValueError(f"{self.path}: the writer is closed")
+        self._fh.write(text + "\n")
+        self._fh.flush()
+
+    def close(self) -> None:
+        """Close the file (idempotent)."""
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
 
 
 class TrajectoryWriter:

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from cans.config import InputError, KvdbConfig
 from cans.kvdb.store import Store
@@ -73,9 +76,33 @@ def _reference_merges(ids, vals, nobs, last, sigs, reach, colour_tol):
             w = nobs[k] / (nobs[k] + nobs[j])
             merged = vals[k].copy()
             merged[rest] = w * vals[k, rest] + (1 - w) * vals[j, rest]
-            merged[abc] = np.maximum(vals[k, abc], vals[j, abc])
-            merged[q] = vals[k, q] if nobs[k] >= nobs[j] else vals[j, q]
-            merged[q] /= np.linalg.norm(merged[q])
+            # shapes in a common frame: j's equivalent frame (24 axis permutations and
+            # flips) nearest in angle to k's, extents the larger along each axis, the
+            # rotation the weighted chordal mean (SVD of the weighted sum)
+            Rk = Rotation.from_quat(vals[k, q]).as_matrix()
+            Rj = Rotation.from_quat(vals[j, q]).as_matrix()
+            best = None
+            for perm in itertools.permutations(range(3)):
+                for sg in itertools.product((1, -1), repeat=3):
+                    P = np.zeros((3, 3))
+                    P[list(perm), [0, 1, 2]] = sg
+                    if np.linalg.det(P) < 0:
+                        continue
+                    ang = (
+                        Rotation.from_matrix(Rk).inv() * Rotation.from_matrix(Rj @ P)
+                    ).magnitude()
+                    if best is None or ang < best[0] - 1e-12:
+                        best = (ang, Rj @ P, np.abs(P).T @ vals[j, abc])
+            h = np.maximum(vals[k, abc], best[2])
+            U, _, Vt = np.linalg.svd(w * Rk + (1 - w) * best[1])
+            Rm = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+            order = np.argsort(-h, kind="stable")
+            h, Rm = h[order], Rm[:, order]
+            if np.linalg.det(Rm) < 0:
+                Rm[:, 2] *= -1
+            qm = Rotation.from_matrix(Rm).as_quat()
+            merged[abc] = h
+            merged[q] = qm if qm[3] >= 0 else -qm
             vals[k] = merged
             nobs[k] += nobs[j]
             last[k] = max(last[k], last[j])
@@ -118,3 +145,44 @@ def test_chains_of_merges_equal_pairwise_merging_one_at_a_time():
     hi = np.full(len(M), np.nan)
     lo[:3], hi[:3] = -1.0, 1.0  # the index stays exact
     assert s.search(lo, hi).tolist() == s.brute_force(lo, hi).tolist()
+
+
+def _shape_store(rows, kinds):
+    s = Store(M, KvdbConfig(metrics=M))
+    s.add(np.array(rows, float), np.full((len(rows), len(M)), 0.01), kinds, n_obs=[3] * len(rows))
+    return s
+
+
+def test_carve_visited_cuts_a_box_back_to_the_free_ball_and_keeps_the_rest():
+    from cans.planning.obstacles import Obstacle, clearance
+    from cans.slam.mapping import carve_visited
+
+    turn = Rotation.from_euler("z", 30, degrees=True)
+    q = turn.as_quat()
+    rows = [
+        [0, 0, 0, 1.0, 0.8, 0.3, *q, 100, 50],  # a slab the camera went through near its top
+        [5, 0, 0, 0.2, 0.1, 0.05, 0, 0, 0, 1, 100, 50],  # far away: untouched
+        [0, 3, 0, 0.2, 0.15, 0.1, 0, 0, 0, 1, 100, 50],  # an ellipsoid around a visited pose
+        [0, -3, 0, 0.04, 0.03, 0.004, 0, 0, 0, 1, 100, 50],  # a small box the ball swallows
+    ]
+    s = _shape_store(rows, ["prism", "prism", "ellipsoid", "prism"])
+    pos = np.array([[0.0, 0.0, 0.2], [0.0, 3.12, 0.0], [0.0, -3.0, 0.0]])
+    log: list = []
+    assert carve_visited(s, pos, radius_m=0.05, log=log) == (2, 1)
+    assert sorted(log) == [(0, "cut"), (2, "cut"), (3, "removed")]
+    r = s.get([0, 1, 2])
+    # the slab: cut along its thin axis (z) just below the ball, the largest part kept:
+    # z in [-0.3, 0.15], so half 0.225 centred at z = -0.075; x y extents and turn unchanged
+    assert np.allclose(r.values[0, :6], [0, 0, -0.075, 1.0, 0.8, 0.225])
+    assert abs(abs(r.values[0, 6:10] @ q) - 1) < 1e-12
+    assert np.array_equal(r.values[1], np.array(rows[1], float))
+    # the ellipsoid: the pose 12 cm off its centre along b = 0.15 (d = 0.8), scaled by
+    # f = d - r / a_min = 0.8 - 0.05 / 0.1 = 0.3
+    assert np.allclose(r.values[2, 3:6], [0.06, 0.045, 0.03])
+    assert 3 not in s.ids().tolist()
+    # whatever was kept, no visited ball meets a feature any more
+    obs = [
+        Obstacle.from_metrics(k, v[0:3], v[3:6], v[6:10])
+        for k, v in zip(s.get(s.ids()).kinds, s.get(s.ids()).values, strict=True)
+    ]
+    assert (clearance(pos, obs) >= 0.05 - 1e-9).all()
