@@ -540,8 +540,59 @@ class VisualOdometry:
     ) -> tuple[np.ndarray, int] | None:
         """(4, 4) world pose of the current frame from ORB matches against the previous frame
         (its depth gives the 3-D points) and its inlier count, or None."""
-        kp0, d0 = self._orb.detectAndCompute(self._clahe.apply(self._pyr), None)
-        kp1, d1 = self._orb.detectAndCompute(self._clahe.apply(grey), None)
+        found = self._match(self._pyr, self._prev_depth, grey, depth)
+        if found is None:
+            return None
+        T_prev_curr, n_inl = found
+        T_world = self.T_world_curr @ T_prev_curr
+        if (
+            not np.all(np.isfinite(T_world))
+            or _angle_rad(T_prev_curr[:3, :3]) > self.max_rotation * g
+            or np.linalg.norm(T_prev_curr[:3, 3]) > self.max_translation * g
+        ):
+            return None
+        return T_world, n_inl
+
+    def match_frames(
+        self, rgb_a: np.ndarray, depth_a: np.ndarray, rgb_b: np.ndarray, depth_b: np.ndarray
+    ) -> tuple[np.ndarray, int, np.ndarray] | None:
+        """Relative pose of two frames by ORB matching and PnP on ``a``'s depth (the descriptor
+        fallback as a function of two frames, e.g. the geometric check of a loop closure).
+
+        Parameters
+        ----------
+        rgb_a, rgb_b : numpy.ndarray
+            uint8 (H, W, 3) colour images of the intrinsics' size.
+        depth_a, depth_b : numpy.ndarray
+            float32 (H, W) depth, metres (0 = invalid).
+
+        Returns
+        -------
+        tuple or None
+            ``(T_a_b, inliers, information)``: (4, 4) camera ``b`` in camera ``a``'s frame,
+            the PnP inliers after refinement, and the (6, 6) Gauss–Newton information of the
+            refinement (:attr:`OdometryResult.information`); None when no pose is found. The
+            odometry's state is not changed.
+        """
+        shape = (self.intrinsics.height, self.intrinsics.width)
+        ga = cv2.cvtColor(check_rgb_image(rgb_a, "rgb_a", shape), cv2.COLOR_RGB2GRAY)
+        gb = cv2.cvtColor(check_rgb_image(rgb_b, "rgb_b", shape), cv2.COLOR_RGB2GRAY)
+        da = check_depth_image(depth_a, "depth_a", shape)
+        db = check_depth_image(depth_b, "depth_b", shape)
+        if self._orb is None:
+            self._orb = cv2.ORB_create(2000, fastThreshold=7)
+        info0 = self._info
+        try:
+            found = self._match(ga, da, gb, db)
+            info = self._info.copy()
+        finally:
+            self._info = info0
+        return None if found is None else (found[0], found[1], info)
+
+    def _match(self, grey0, depth0, grey1, depth1) -> tuple[np.ndarray, int] | None:
+        """(T_0_1, inliers): frame 1 in frame 0's camera, from ORB + PnP on frame 0's depth."""
+        kp0, d0 = self._orb.detectAndCompute(self._clahe.apply(grey0), None)
+        kp1, d1 = self._orb.detectAndCompute(self._clahe.apply(grey1), None)
         if d0 is None or d1 is None or len(kp0) < self.min_inliers or len(kp1) < self.min_inliers:
             return None
         pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(d0, d1, k=2)
@@ -550,13 +601,11 @@ class VisualOdometry:
             return None
         uv0 = np.array([kp0[m.queryIdx].pt for m in good], np.float64)
         uv1 = np.array([kp1[m.trainIdx].pt for m in good], np.float64)
-        z0 = self._depth_at(self._prev_depth, uv0, check_edges=True)
+        z0 = self._depth_at(depth0, uv0, check_edges=True)
         has = np.isfinite(z0)
         if has.sum() < self.min_inliers:
             return None
-        T_wp = self.T_world_curr
-        Xc = self._backproject(uv0[has], z0[has])
-        X = Xc @ T_wp[:3, :3].T + T_wp[:3, 3]
+        X = self._backproject(uv0[has], z0[has])  # frame 0's camera frame
         uv = uv1[has]
         cv2.setRNGSeed(12345)
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
@@ -569,7 +618,7 @@ class VisualOdometry:
         T_cw = np.eye(4)
         T_cw[:3, :3] = cv2.Rodrigues(rvec)[0]
         T_cw[:3, 3] = tvec.ravel()
-        zm = self._depth_at(depth, uv, check_edges=False)
+        zm = self._depth_at(depth1, uv, check_edges=False)
         w_r, w_t, self._w_prior_r, self._w_prior_t = self._w_prior_r, self._w_prior_t, 0.0, 0.0
         try:  # no motion prior: the motion is what KLT could not follow
             T_cw = self._refine(T_cw, X[inl], uv[inl], zm[inl], np.eye(4))
@@ -581,15 +630,10 @@ class VisualOdometry:
             T_cw = self._refine(T_cw, X[inl], uv[inl], zm[inl], np.eye(4))
         finally:
             self._w_prior_r, self._w_prior_t = w_r, w_t
-        T_world = _inv(T_cw)
-        T_prev_curr = _inv(T_wp) @ T_world
-        if (
-            not np.all(np.isfinite(T_world))
-            or _angle_rad(T_prev_curr[:3, :3]) > self.max_rotation * g
-            or np.linalg.norm(T_prev_curr[:3, 3]) > self.max_translation * g
-        ):
+        T_0_1 = _inv(T_cw)
+        if not np.all(np.isfinite(T_0_1)):
             return None
-        return T_world, len(inl)
+        return T_0_1, len(inl)
 
     # -- public -----------------------------------------------------------------------------
     def step(self, rgb: np.ndarray, depth_m: np.ndarray, frames: int = 1) -> OdometryResult:
