@@ -135,6 +135,12 @@ class SlamConfig(Section):
         description="With imu_fusion: chi-square probability (6 dof) of the gate that rejects "
         "an odometry increment disagreeing with the IMU prediction",
     )
+    loop_closure: bool = Field(
+        False,
+        description="Lockstep: the loop agent closes loops over keyframes (place recognition, "
+        "image check, gtsam pose graph); trajectory.tum then holds the corrected poses and "
+        "trajectory_online.tum the published ones (docs/slam.md, 'Loop closure')",
+    )
     relocalise_on_resume: bool = Field(
         True,
         description="A run that starts on a stored map (--resume) places its first frames in "

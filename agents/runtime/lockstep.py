@@ -61,6 +61,7 @@ OUTPUT_FILES = (
     "merges.jsonl",
     "agents.json",
     "slam_status.csv",
+    "trajectory_online.tum",
 )
 
 
@@ -192,6 +193,12 @@ def run_lockstep(
     dbutil = DbUtilAgent(bus, ctx)
     planner = PlannerAgent(bus, ctx)
     agents = [sensor, slam, imaging, match, dbutil, planner]
+    loop = None
+    if cfg.slam.loop_closure:
+        from cans.agents.nodes.loop import LoopAgent
+
+        loop = LoopAgent(bus, ctx)
+        agents.append(loop)  # last: it reads the frame's final state, and finishes last
     for a in agents:
         a.setup()
     try:
@@ -223,6 +230,8 @@ def run_lockstep(
             _timed(timing, "slam.update", slam.step, now)
             _timed(timing, "dbutil", dbutil.step, now)
             _timed(timing, "planner", planner.step, now)
+            if loop is not None:
+                _timed(timing, "loop", loop.step, now)
             timing("total", (time.perf_counter() - t0) * 1e3)
             res = imaging.last_result
             observed.append(0 if res is None else len(res.features))

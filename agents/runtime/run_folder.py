@@ -58,6 +58,7 @@ OUTPUT_FILES = (
     "merges.jsonl",
     "agents.json",
     "slam_status.csv",
+    "trajectory_online.tum",
 )
 
 #: Keys every ``summary.json`` holds, lockstep or realtime (each runtime adds its own beside):
