@@ -236,7 +236,9 @@ def default_agents() -> dict[str, AgentSpec]:
             inputs=["sensor/imu", "sensor/rgbd", "imaging/features", "match/matches"],
             outputs=["slam/state", "kvdb/buffer"],
         ),
-        "dbutil": _spec(inputs=["kvdb/buffer"], trigger="rate", rate_hz=10.0, store="write"),
+        "dbutil": _spec(
+            inputs=["kvdb/buffer", "slam/state"], trigger="rate", rate_hz=10.0, store="write"
+        ),
         "planner": _spec(
             inputs=["slam/state", "planning/goal"],
             outputs=["planning/trajectory"],
@@ -245,8 +247,7 @@ def default_agents() -> dict[str, AgentSpec]:
             store="read",
         ),
         # nice 19: range queries come from outside the pipeline and get the CPU it leaves
-        # (a 2000 q/s flood from this host cost 31-36 % of the frame rate at nice 0, 15-24 %
-        # at 19, docs/realtime.md)
+        # (the flood figures are in docs/decisions.md and docs/realtime.md)
         "query": _spec(
             queryables=["kvdb/query"],
             listen=[DEFAULT_QUERY_ENDPOINT],

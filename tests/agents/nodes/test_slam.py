@@ -11,6 +11,7 @@ from cans.agents.runtime.agent import RunContext
 from cans.agents.runtime.bus import InProcessBus, Topic
 from cans.agents.runtime.messages import FeaturesMsg, MatchesMsg, RGBDFrameMsg
 from cans.config import load_config
+from cans.config.metrics import COLOUR, GIS
 from cans.imaging.features import Feature
 from cans.imaging.sources.synthetic import SyntheticSource
 from cans.kvdb.store import Store
@@ -22,7 +23,9 @@ def _feature(x: float) -> Feature:
         centroid_m=np.array([x, 0.0, 1.5]),
         axes_m=np.array([0.1, 0.05, 0.02]),
         quat_xyzw=np.array([0.0, 0.0, 0.0, 1.0]),
-        means={n: 100.0 for n in ("R", "G", "B", "L", "u", "v")},
+        # every channel the store keeps (colour and the GIS metrics): a feature lacking one is
+        # left out of the buffer
+        means={n: 100.0 for n in (*COLOUR, *GIS)},
         sigmas={"x": 0.01, "y": 0.01, "z": 0.01},
     )
 
@@ -59,7 +62,7 @@ def test_a_resumed_sensor_continues_after_its_last_frame():
     bus = InProcessBus(cfg.bus)
     stamps = []
     bus.subscribe(Topic.RGBD, lambda key, msg: stamps.append(msg.stamp_s))
-    ctx = RunContext(config=cfg, extras={"source": src, "resume_stamp_s": float(src.stamps_s[1])})
+    ctx = RunContext(config=cfg, frame_source=src, resume_stamp_s=float(src.stamps_s[1]))
     sensor = SensorAgent(bus, ctx)
     sensor.setup()
     while sensor.step(0.0):
@@ -69,7 +72,7 @@ def test_a_resumed_sensor_continues_after_its_last_frame():
 
 
 def test_feature_arrays_are_the_metric_values_of_the_features():
-    from cans.agents.nodes.match import feature_arrays
+    from cans.agents.runtime.convert import feature_arrays
 
     rng = np.random.default_rng(5)
     metrics = load_config(env={}).kvdb.metrics + ["gis_a"]
@@ -98,7 +101,7 @@ def test_feature_arrays_are_the_metric_values_of_the_features():
 
 
 def test_buffer_message_equals_the_validated_message():
-    from cans.agents.nodes.slam import buffer_message
+    from cans.agents.runtime.convert import buffer_message
     from cans.agents.runtime.messages import BufferEntry, BufferEntryMsg, decode, encode
     from cans.config import InputError
 
