@@ -153,6 +153,12 @@ def run_lockstep(
     dbutil = agent_class("dbutil")(bus, ctx)
     planner = agent_class("planner")(bus, ctx)
     agents = [sensor, slam, imaging, match, dbutil, planner]
+    loop = None
+    if cfg.slam.loop_closure:
+        from cans.agents.nodes.loop import LoopAgent
+
+        loop = LoopAgent(bus, ctx)
+        agents.append(loop)  # last: it reads the frame's final state, and finishes last
     for a in agents:
         a.setup()
     try:
@@ -184,6 +190,8 @@ def run_lockstep(
             _timed(timing, "slam.update", slam.step, now)
             _timed(timing, "dbutil", dbutil.step, now)
             _timed(timing, "planner", planner.step, now)
+            if loop is not None:
+                _timed(timing, "loop", loop.step, now)
             timing("total", (time.perf_counter() - t0) * 1e3)
             res = imaging.last_result
             observed.append(0 if res is None else len(res.features))

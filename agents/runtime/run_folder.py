@@ -66,6 +66,7 @@ OUTPUT_FILES = (
     "carves.jsonl",
     "agents.json",
     "slam_status.csv",
+    "trajectory_online.tum",
 )
 
 #: Keys every ``summary.json`` holds, lockstep or realtime (each runtime adds its own beside):
