@@ -20,7 +20,7 @@ import numpy as np
 
 from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
-from cans.agents.runtime.run_folder import append_merges, write_map_json
+from cans.agents.runtime.run_folder import append_carves, append_merges, write_map_json
 from cans.kvdb.ops import Buffer, dbutil_cycle
 from cans.slam.mapping import carve_visited, merge_duplicates
 
@@ -150,10 +150,7 @@ class DbUtilAgent(Agent):
         if n_cut or n_gone:
             self.counters["carved"] += n_cut
             self.counters["carved_away"] += n_gone
-            self._log_jsonl(
-                "carves.jsonl",
-                [{"stamp_s": round(now_s, 6), "id": i, "action": a} for i, a in carved],
-            )
+            self._log_carves(round(now_s, 6), carved)  # after their commit
         if merged:
             self.counters["merged"] += merged
             self._log_merges(now_s, pairs)  # after their commit
@@ -161,14 +158,14 @@ class DbUtilAgent(Agent):
             self.last_cycle = res
         return True
 
-    def _log_jsonl(self, name: str, records: list[dict]) -> None:
-        """Append ``records`` to ``name`` in the run folder, one JSON line each (after their
-        commit)."""
-        if self.context.out_dir is None or not records:
+    def _log_carves(self, stamp_s: float | None, carved: list[tuple[int, str]]) -> None:
+        """Append this cycle's cuts to ``carves.jsonl`` in the run folder, after their commit."""
+        if self.context.out_dir is None or not carved:
             return
-        with open(Path(self.context.out_dir) / name, "a", encoding="utf-8") as fh:
-            for rec in records:
-                fh.write(json.dumps(rec) + "\n")
+        append_carves(
+            self.context.out_dir,
+            ({"stamp_s": stamp_s, "id": i, "action": a} for i, a in carved),
+        )
 
     def _log_merges(self, now_s: float, pairs: list[tuple[int, int]]) -> None:
         """Append the merges of this cycle to ``merges.jsonl`` in the run folder (one line each:
@@ -206,10 +203,7 @@ class DbUtilAgent(Agent):
             self.counters["carved"] += cut
             self.counters["carved_away"] += gone
             self.store.commit()
-            self._log_jsonl(
-                "carves.jsonl",
-                [{"stamp_s": None, "id": i, "action": a} for i, a in carved],
-            )
+            self._log_carves(None, carved)
         if self.store is not None:
             self.store.commit()
             if self.context.out_dir is not None:

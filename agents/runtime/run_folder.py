@@ -11,6 +11,7 @@
 ``summary.json``    :func:`write_summary`, with the keys of :data:`SUMMARY_KEYS`
 ``features.jsonl``  the imaging features of every frame (``cans run --dump-features``)
 ``merges.jsonl``    dbutil's merges of duplicate ellipsoids
+``carves.jsonl``    dbutil's cuts of features reaching into space the camera went through
 ``agents.json``     in realtime, the supervisor's record of its agents (:func:`write_json_atomic`)
 ==================  ============================================================================
 
@@ -196,6 +197,16 @@ def append_merges(out_dir: str | Path, merges: Iterable[dict[str, Any]]) -> None
     if not lines:
         return
     with open(Path(out_dir) / "merges.jsonl", "a", encoding="utf-8") as fh:
+        fh.write("\n".join(lines) + "\n")
+
+
+def append_carves(out_dir: str | Path, carves: Iterable[dict[str, Any]]) -> None:
+    """Append records to ``DIR/carves.jsonl`` (``{"stamp_s", "id", "action"}``, action ``cut``
+    or ``removed``: :func:`cans.slam.mapping.carve_visited`), one JSON object per line."""
+    lines = [json.dumps(c) for c in carves]
+    if not lines:
+        return
+    with open(Path(out_dir) / "carves.jsonl", "a", encoding="utf-8") as fh:
         fh.write("\n".join(lines) + "\n")
 
 
