@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import re
+import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -179,6 +180,7 @@ class Store:
         self._backend: Any = None
         self._dirty: list[np.ndarray] = []
         self._deleted: list[np.ndarray] = []
+        self._journal: list[tuple] = []  # removals since the last commit (see remove)
         # deferred index upkeep (:meth:`deferred`): nesting depth, the indexed values of the
         # rows changed or removed since it began (row -> (m,) values), the rows added
         self._defer = 0
@@ -250,9 +252,10 @@ class Store:
             "n_obs": self._n_obs[rows],
             "last_seen": self._last_seen[rows],
         }
-        self._backend.write(payload, deleted, self._next_id)
+        self._backend.write(payload, deleted, self._next_id, self._journal)
         self._dirty.clear()
         self._deleted.clear()
+        self._journal = []
         return int(rows.shape[0] + deleted.shape[0])
 
     def close(self) -> None:
@@ -511,12 +514,10 @@ class Store:
         return np.take(self._values, rows, axis=0)[:, self._nd_dims]
 
     def _index_insert(self, rows: np.ndarray, vals: np.ndarray) -> None:
-        vmin = vals.min(axis=0)
-        vmax = vals.max(axis=0)
         b = rows.shape[0]
         for j, name in enumerate(self.metrics):
             col = np.ascontiguousarray(vals[:, j])
-            if self._kv[j]._insert(col, rows, float(vmin[j]), float(vmax[j])):
+            if self._kv[j]._insert(col, rows):
                 self.stats.static_rebuilds[name] += 1
             else:
                 self.stats.dynamic_inserts[name] = self.stats.dynamic_inserts.get(name, 0) + b
@@ -587,15 +588,13 @@ class Store:
         ins_all = ins_mask.all(axis=0)
         n_del_j = del_mask.sum(axis=0)
         n_ins_j = ins_mask.sum(axis=0)
-        vmin = np.where(ins_mask, ins_vals, np.inf).min(axis=0) if ins_rows.shape[0] else None
-        vmax = np.where(ins_mask, ins_vals, -np.inf).max(axis=0) if ins_rows.shape[0] else None
         live = None
         for j, name in enumerate(self.metrics):
             n_del, n_ins = int(n_del_j[j]), int(n_ins_j[j])
             if n_del + n_ins == 0:
                 continue
             kv = self._kv[j]
-            if n_ins and kv._breaks(n_del + n_ins, float(vmin[j]), float(vmax[j]), True):
+            if kv.needs_rebuild(n_del, n_ins):
                 if live is None:
                     live = self._live_rows()
                 kv._build(self._values[live, j], live, presorted=False)
@@ -614,8 +613,12 @@ class Store:
                     c = ins_mask[:, j]
                     iv, ir = np.ascontiguousarray(ins_vals[c, j]), ins_rows[c]
                 # the rules were checked above for the deletes and inserts together
-                kv._insert_dynamic(iv, ir)
-                self.stats.dynamic_inserts[name] = self.stats.dynamic_inserts.get(name, 0) + n_ins
+                if kv._insert_dynamic(iv, ir):
+                    self.stats.static_rebuilds[name] += 1
+                else:
+                    self.stats.dynamic_inserts[name] = (
+                        self.stats.dynamic_inserts.get(name, 0) + n_ins
+                    )
         if self._nd is not None:
             d = self._nd_dims
             dc = del_mask[:, d].any(axis=1)
@@ -806,15 +809,13 @@ class Store:
         # the table first: an index rebuilt during the moves reads exact values from it
         self._values[rows] = v
         n_changed = changed.sum(axis=0)
-        vmin = np.where(changed, v, np.inf).min(axis=0)
-        vmax = np.where(changed, v, -np.inf).max(axis=0)
         live = None  # live rows ascending, for the indices rebuilt from the table
         for j, name in enumerate(self.metrics):
             k = int(n_changed[j])
             if k == 0:
                 continue
             kv = self._kv[j]
-            if kv._breaks(2 * k, float(vmin[j]), float(vmax[j]), True):
+            if kv.needs_rebuild(k, k):
                 # a move is a delete and an insert (2 changes); when they would revert the
                 # index to a static build anyway (section IV.F), build it straight from the
                 # table: the same entries, without the deletes and the merge first
@@ -826,7 +827,7 @@ class Store:
             c = changed[:, j]
             nv = np.ascontiguousarray(v[c, j])
             kv._delete(np.ascontiguousarray(old[c, j]), rows[c])
-            if kv._insert(nv, rows[c], float(vmin[j]), float(vmax[j])):
+            if kv._insert(nv, rows[c]):
                 self.stats.static_rebuilds[name] += 1
             else:
                 self.stats.dynamic_inserts[name] = self.stats.dynamic_inserts.get(name, 0) + k
@@ -858,11 +859,56 @@ class Store:
         if self._backend is not None:
             self._dirty.append(ids)
 
-    def remove(self, ids) -> None:
-        """Remove features ``ids`` (their ids are never given out again)."""
+    def remove(self, ids, *, reason: str = "removed", survivors=None, stamp_s=None) -> None:
+        """Remove features ``ids`` (their ids are never given out again).
+
+        In a store with a file every removal is journaled (table ``removals`` of
+        :mod:`cans.kvdb.persist`, written by the :meth:`commit` that deletes the rows, in the
+        same transaction), so that ids ever committed = ids present ∪ ids journaled;
+        :func:`cans.kvdb.read_removals` reads it back.
+
+        Parameters
+        ----------
+        ids : array_like of int, shape (n,)
+            Live feature ids.
+        reason : {"prune", "merge", "loop_merge", "removed"}
+            Why map upkeep removed them (``removed``: another reason).
+        survivors : array_like of int, shape (n,), optional
+            For a merge: the id each removed feature was merged into (-1: none).
+        stamp_s : float or array_like of float, shape (n,), optional
+            Map time of the removal, seconds (for example the frame's stamp).
+        """
+        from cans.kvdb.persist import REMOVAL_REASONS
+
         i = self._check_ids(ids)
+        n = i.shape[0]
+        if reason not in REMOVAL_REASONS:
+            raise InputError(f"reason: expected one of {list(REMOVAL_REASONS)}, got {reason!r}")
+        if survivors is None:
+            surv = np.full(n, -1, dtype=np.int64)
+        else:
+            surv = np.asarray(survivors)
+            if surv.ndim == 0:
+                surv = np.full(n, surv)
+            if surv.shape != (n,) or (n and surv.dtype.kind not in "iu"):
+                raise InputError(
+                    f"survivors: expected integer ids of shape ({n},), got {surv.dtype} {surv.shape}"
+                )
+            surv = surv.astype(np.int64)
+            if n and surv.min() < -1:
+                raise InputError(f"survivors: expected ids >= 0 or -1, got {int(surv.min())}")
+            if n and reason not in ("merge", "loop_merge") and (surv >= 0).any():
+                raise InputError(f"survivors: only a merge has survivors, got reason {reason!r}")
+        if stamp_s is None:
+            stamp = np.full(n, np.nan)
+        else:
+            stamp = np.broadcast_to(np.asarray(stamp_s, dtype=float), (n,))
+            if not np.isfinite(stamp).all():
+                raise InputError("stamp_s: expected finite times, seconds")
+        if n and (surv == i).any():
+            raise InputError("survivors: a feature cannot be merged into itself")
         rows = self._lookup_rows(i).astype(np.int32)
-        if i.shape[0] == 0:
+        if n == 0:
             return
         if self._defer:
             self._remember(rows)
@@ -876,6 +922,17 @@ class Store:
         self._n_alive -= i.shape[0]
         if self._backend is not None:
             self._deleted.append(i)
+            now = time.time()
+            self._journal.extend(
+                (
+                    idx,
+                    reason,
+                    None if sv < 0 else sv,
+                    None if st != st else st,
+                    now,
+                )
+                for idx, sv, st in zip(i.tolist(), surv.tolist(), stamp.tolist(), strict=True)
+            )
 
     def get(self, ids) -> Rows:
         """The table rows of features ``ids``, in the order given."""
@@ -1019,7 +1076,7 @@ class Store:
             else:
                 kv = self._kv[best]
                 out = K.kv_query_rows(
-                    kv.ys, kv.rows, kv.k, kv.m, kv.q, kv.dys, kv.drows, kv.nd, best,
+                    kv.ys, kv.rows, kv.k, kv.m, kv.q, *kv.dyn_args(), best,
                     kv.key_dtype != np.float64, vals, los, his, bounded, self._kinds, code,
                     limit, self._ids, self._n_obs,
                 )  # fmt: skip
@@ -1121,7 +1178,7 @@ class Store:
             else:
                 kv = self._kv[c]
                 flat, counts = K.kv_search_many(
-                    kv.ys, kv.rows, kv.k, kv.m, kv.q, kv.dys, kv.drows, kv.nd, c,
+                    kv.ys, kv.rows, kv.k, kv.m, kv.q, *kv.dyn_args(), c,
                     kv.key_dtype != np.float64, vals, los, his, qsel, bounded,
                 )  # fmt: skip
                 name = self.metrics[c]
@@ -1167,7 +1224,7 @@ class Store:
             return flat
         kv = self._kv[best]
         flat, _ = K.kv_search_many(
-            kv.ys, kv.rows, kv.k, kv.m, kv.q, kv.dys, kv.drows, kv.nd, best,
+            kv.ys, kv.rows, kv.k, kv.m, kv.q, *kv.dyn_args(), best,
             kv.key_dtype != np.float64, self._values, los, his, _Q0, bounded,
         )  # fmt: skip
         return flat

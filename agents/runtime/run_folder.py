@@ -10,8 +10,10 @@
 ``timing.csv``      ``frame,stage,ms`` (:func:`write_timing_csv`)
 ``summary.json``    :func:`write_summary`, with the keys of :data:`SUMMARY_KEYS`
 ``features.jsonl``  the imaging features of every frame (``cans run --dump-features``)
-``merges.jsonl``    dbutil's merges of duplicate ellipsoids
-``carves.jsonl``    dbutil's cuts of features reaching into space the camera went through
+``merges.jsonl``    dbutil's merges of duplicate ellipsoids (:func:`append_jsonl`)
+``carves.jsonl``    dbutil's cuts of obstacles the camera passed through (:func:`append_jsonl`)
+``slam_status.csv`` one row per processed frame: motion input, odometry outcome, gate
+                    (:class:`CsvAppender`, the slam agent's)
 ``agents.json``     in realtime, the supervisor's record of its agents (:func:`write_json_atomic`)
 ==================  ============================================================================
 
@@ -38,8 +40,9 @@ __all__ = [
     "OUTPUT_FILES",
     "SUMMARY_KEYS",
     "RunError",
+    "CsvAppender",
     "TrajectoryWriter",
-    "append_merges",
+    "append_jsonl",
     "merge_timing_logs",
     "open_features_file",
     "prepare_run_dir",
@@ -60,7 +63,9 @@ OUTPUT_FILES = (
     "summary.json",
     "features.jsonl",
     "merges.jsonl",
+    "carves.jsonl",
     "agents.json",
+    "slam_status.csv",
 )
 
 #: Keys every ``summary.json`` holds, lockstep or realtime (each runtime adds its own beside):
@@ -190,23 +195,21 @@ def open_features_file(out_dir: str | Path) -> IO[str]:
     return open(Path(out_dir) / "features.jsonl", "w", encoding="utf-8")
 
 
-def append_merges(out_dir: str | Path, merges: Iterable[dict[str, Any]]) -> None:
-    """Append records to ``DIR/merges.jsonl`` (one JSON object per line, keys in the records'
-    order)."""
-    lines = [json.dumps(m) for m in merges]
+def append_jsonl(out_dir: str | Path, name: str, records: Iterable[dict[str, Any]]) -> None:
+    """Append records to ``DIR/<name>`` (``merges.jsonl``, ``carves.jsonl``): one JSON object
+    per line, keys in the records' order; nothing is written for no records.
+
+    Raises
+    ------
+    ValueError
+        ``name`` is not one of :data:`OUTPUT_FILES` ending in ``.jsonl``.
+    """
+    if name not in OUTPUT_FILES or not name.endswith(".jsonl"):
+        raise ValueError(f"append_jsonl: {name!r} is not a JSON-lines run output")
+    lines = [json.dumps(m) for m in records]
     if not lines:
         return
-    with open(Path(out_dir) / "merges.jsonl", "a", encoding="utf-8") as fh:
-        fh.write("\n".join(lines) + "\n")
-
-
-def append_carves(out_dir: str | Path, carves: Iterable[dict[str, Any]]) -> None:
-    """Append records to ``DIR/carves.jsonl`` (``{"stamp_s", "id", "action"}``, action ``cut``
-    or ``removed``: :func:`cans.slam.mapping.carve_visited`), one JSON object per line."""
-    lines = [json.dumps(c) for c in carves]
-    if not lines:
-        return
-    with open(Path(out_dir) / "carves.jsonl", "a", encoding="utf-8") as fh:
+    with open(Path(out_dir) / name, "a", encoding="utf-8") as fh:
         fh.write("\n".join(lines) + "\n")
 
 
@@ -225,6 +228,46 @@ def write_summary(out_dir: str | Path, summary: dict[str, Any]) -> Path:
     path = Path(out_dir) / "summary.json"
     write_json_atomic(path, summary, indent=1)
     return path
+
+
+class CsvAppender:
+    """A CSV run output appended one row at a time and flushed at once (``slam_status.csv``).
+
+    The header is written when the file is new or empty, so a restarted writer continues the
+    same table.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        The run folder.
+    name : str
+        One of :data:`OUTPUT_FILES` ending in ``.csv`` (not ``timing.csv``, written whole).
+    columns : sequence of str
+        The header.
+    """
+
+    def __init__(self, out_dir: str | Path, name: str, columns: Iterable[str]) -> None:
+        if name not in OUTPUT_FILES or not name.endswith(".csv") or name == "timing.csv":
+            raise ValueError(f"CsvAppender: {name!r} is not a row-appended CSV run output")
+        self.path = Path(out_dir) / name
+        self.columns = tuple(columns)
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        self._fh: IO[str] | None = open(self.path, "a", encoding="utf-8")
+        if new:
+            self._fh.write(",".join(self.columns) + "\n")
+
+    def write_row(self, text: str) -> None:
+        """Append one row, already formatted (no newline); flushed."""
+        if self._fh is None:
+            raise ValueError(f"{self.path}: the writer is closed")
+        self._fh.write(text + "\n")
+        self._fh.flush()
+
+    def close(self) -> None:
+        """Close the file (idempotent)."""
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
 
 
 class TrajectoryWriter:
