@@ -425,6 +425,10 @@ class SharedStoreReader:
         if gen == 0:
             raise StoreError(f"shared store {self.prefix!r}: nothing published yet")
         if not self._use(name):
+            if not (_SHM_DIR / (self.prefix + "_ctl")).exists():
+                # the writer closed (its slots and control block unlinked): retrying cannot
+                # succeed, and 100 000 failed attaches held a stopping reader for seconds
+                raise StoreError(f"shared store {self.prefix!r}: its writer is gone")
             return None
         hv = self._segv
         t1 = int(hv[1])
@@ -514,8 +518,18 @@ class StoreView:
     def _drop(self) -> None:
         self._cache = None  # the views go first: a segment with exported buffers cannot close
         for seg in self._segs.values():
-            seg.close()
+            try:
+                seg.close()
+            except BufferError:  # an array of a caller still points into it: the mapping
+                pass  # goes when that array does
         self._segs = {}
+
+    def __del__(self) -> None:
+        # a view left open: release the mappings before the segments' own finalisers run
+        try:
+            self._drop()
+        except Exception:  # interpreter shutdown: nothing left to do
+            pass
 
     def _segment(self, name: str) -> shared_memory.SharedMemory | None:
         seg = self._segs.get(name)
@@ -531,7 +545,8 @@ class StoreView:
         return seg
 
     def _current(self):
-        """(views, header, counter) of the latest generation, or None to try again."""
+        """(views, header, counter, generation) of the latest generation, or None to try
+        again."""
         c = self._cache
         s1 = int(self._reader._cw[1])
         if c is not None and s1 == c[5]:
@@ -541,7 +556,7 @@ class StoreView:
             t1 = int(hv[1])
             if t1 & 1 or int(hv[2]) != c[1]:
                 return None
-            return c[2], hv, t1
+            return c[2], hv, t1, c[1]
         c = hv = None  # no reference to the old views may outlive _drop below
         ctl = self._reader._control()
         if ctl is None:
@@ -575,7 +590,7 @@ class StoreView:
         if int(hv[1]) != t1:
             return None
         self._cache = (name, gen, views, hv, t1, s1)
-        return views, hv, t1
+        return views, hv, t1, gen
 
     def _run(self, fn):
         # fn(views) on a consistent generation: run, then check the slot was not rewritten
@@ -584,10 +599,11 @@ class StoreView:
             if got is None:
                 self.retries += 1
                 continue
-            views, hv, t1 = got
+            views, hv, t1, gen = got
             out = fn(views)
+            # the generation is the one validated with t1, not hv[2] read now: the writer may
+            # have begun rewriting the slot (counter odd, new generation) since this check
             ok = int(hv[1]) == t1
-            gen = int(hv[2])
             # drop the views before the next try: a segment replaced meanwhile can only be
             # closed once no array points into it
             got = views = hv = None
