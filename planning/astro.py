@@ -59,7 +59,7 @@ from cans.planning.obstacles import (
     to_obstacles,
 )
 
-__all__ = ["BfgsResult", "Trajectory", "bfgs", "planning_config", "plan"]
+__all__ = ["BfgsResult", "Trajectory", "bfgs", "path_clearance", "planning_config", "plan"]
 
 _WALL_SCALE_M = 0.05  # length scale of the wall penalty: (violation / scale)^2
 _TIME_WEIGHT = 0.05  # share of the obstacle penalty weighted by time rather than arc length
@@ -559,6 +559,20 @@ def _failure(cfg, basis, C0, reason, t0, n_obstacles, clear=math.nan) -> Traject
         solve_ms=(time.perf_counter() - t0) * 1e3,
         n_obstacles=n_obstacles,
     )
+
+
+def path_clearance(points_m: Any, packed: PackedObstacles) -> float:
+    """Least exact clearance (m) of sample points to obstacles; ``inf`` without obstacles.
+
+    Parameters
+    ----------
+    points_m : array_like
+        (n, 3) points in the world frame, metres (e.g. a trajectory's samples).
+    packed : PackedObstacles
+        :func:`cans.planning.obstacles.pack_obstacles` of the obstacles (with its margin).
+    """
+    X = np.ascontiguousarray(check_array(points_m, "points_m", shape=(None, 3), finite=True))
+    return _path_clearance(X, packed)
 
 
 def _path_clearance(X: np.ndarray, packed: PackedObstacles) -> float:

@@ -199,7 +199,7 @@ def _sustained(n, rows, window, batch, q, rng, repeat):
     import numpy as np
     from scipy.spatial import cKDTree
 
-    from cans.kvdb import _kernels as K
+    from cans.kvdb.reference import scan_boxes
     from cans.kvdb.store import Store
 
     values = _workload(rng, n)
@@ -255,9 +255,7 @@ def _sustained(n, rows, window, batch, q, rng, repeat):
             }
         )
     every = np.vstack(parts)
-    tf, tc = K.scan_many(
-        every, np.ones(every.shape[0], np.bool_), every.shape[0], lo, hi, np.arange(q)
-    )
+    tf, tc = scan_boxes(every, lo, hi)
     flat, off = store.search_many_flat(lo, hi)
     exact = bool(np.array_equal(flat, tf) and np.array_equal(np.diff(off), tc))
     summary = {
@@ -330,9 +328,9 @@ def _study_one(n, q, rng, repeat):
     """Times (seconds per batch of q features) of every operation at store size n."""
     import numpy as np
 
-    from cans.kvdb import _kernels as K
     from cans.kvdb import ops
     from cans.kvdb.ndindex import NDIndex
+    from cans.kvdb.reference import build_kvector, sort_metric
     from cans.kvdb.store import Store
 
     values = _workload(rng, n)
@@ -373,14 +371,14 @@ def _study_one(n, q, rng, repeat):
     rows = np.arange(n, dtype=np.int32)
 
     def sort_all():
-        return [K.bucket_sort_pairs(c, rows) for c in cols]
+        return [sort_metric(c, rows) for c in cols]
 
     out["sort"], sorted_cols = _timeit(sort_all, repeat)
 
     def build_all():
         for ys, _ in sorted_cols:
             m = (ys[-1] - ys[0] + 2e-9) / max(n - 1, 1)
-            K.kvector_build(ys, m, ys[0] - m - 1e-9)
+            build_kvector(ys, m, ys[0] - m - 1e-9)
         NDIndex(values[:, :3])
 
     out["build"], _ = _timeit(build_all, repeat)
@@ -402,7 +400,7 @@ def _side_by_side(n, q, subset, peers, peer_max_n, rng, repeat):
     import numpy as np
 
     from cans.config.kvdb import KvdbConfig
-    from cans.kvdb import _kernels as K
+    from cans.kvdb.reference import scan_boxes
     from cans.kvdb.store import Store
 
     values = _workload(rng, n)
@@ -414,7 +412,7 @@ def _side_by_side(n, q, subset, peers, peer_max_n, rng, repeat):
     build_s = time.perf_counter() - t0
     alive = np.ones(n, dtype=np.bool_)
     # truth: the compiled full scan
-    tflat, tcounts = K.scan_many(values, alive, n, lo, hi, np.arange(q, dtype=np.int64))
+    tflat, tcounts = scan_boxes(values, lo, hi, alive)
     toff = np.concatenate([[0], np.cumsum(tcounts)])
     truth = [tflat[toff[i] : toff[i + 1]] for i in range(q)]
 
@@ -634,14 +632,7 @@ def _side_by_side(n, q, subset, peers, peer_max_n, rng, repeat):
     # exactness after the dynamic inserts
     f2, o2 = store.search_many_flat(lo, hi)
     values2 = np.vstack([values, *batches])
-    tf, tc = K.scan_many(
-        values2,
-        np.ones(values2.shape[0], np.bool_),
-        values2.shape[0],
-        lo,
-        hi,
-        np.arange(q, dtype=np.int64),
-    )
+    tf, tc = scan_boxes(values2, lo, hi)
     insert["exact_after_inserts"] = bool(np.array_equal(f2, tf) and np.array_equal(np.diff(o2), tc))
     cpu = {}
     t_rb, _ = _timeit(lambda: store.rebuild(compact=False), repeat, cpu)

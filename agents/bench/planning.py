@@ -226,7 +226,7 @@ def run(
     """Run the benchmark; return the results as a JSON-ready dict."""
     import numpy as np
 
-    from cans.planning.astro import _path_clearance, plan, planning_config
+    from cans.planning.astro import path_clearance, plan, planning_config
     from cans.planning.grid import grid_shortest_path, occupancy_grid
     from cans.planning.obstacles import pack_obstacles
     from cans.planning.query import brute_force_source, plan_with_queries
@@ -290,7 +290,7 @@ def run(
                 )
                 pq, vq = _sampled(res.trajectory, 1000)
                 bcq = float(max(np.linalg.norm(pq[0] - start), np.linalg.norm(pq[-1] - goal)))
-                cl_all = _path_clearance(pq, pack_obstacles(obstacles, margin))
+                cl_all = path_clearance(pq, pack_obstacles(obstacles, margin))
                 row["query_success"] = bool(
                     res.trajectory.success and cl_all > 0 and bcq <= 1e-3 and res.converged
                 )
@@ -304,7 +304,7 @@ def run(
                     row[f"{key}_ms"] = ms_r
                     row[f"{key}_success"] = False
                     if ok_r:
-                        cl = _path_clearance(_densify(pts), pack_obstacles(obstacles, margin))
+                        cl = path_clearance(_densify(pts), pack_obstacles(obstacles, margin))
                         row[f"{key}_success"] = bool(cl > 0)
                         row[f"{key}_clearance_m"] = cl
                         row[f"{key}_len_straight"] = _path_length(pts) / straight
@@ -408,7 +408,7 @@ def map_case(run_dir, pairs: int, seed: int, config: Any = None, min_separation_
 
     import numpy as np
 
-    from cans.planning.astro import _path_clearance, planning_config
+    from cans.planning.astro import path_clearance, planning_config
     from cans.planning.mapfile import load_map
     from cans.planning.obstacles import clearance, pack_obstacles
     from cans.planning.query import brute_force_source, plan_with_queries
@@ -431,7 +431,7 @@ def map_case(run_dir, pairs: int, seed: int, config: Any = None, min_separation_
             continue
         res = plan_with_queries(start, goal, brute_force_source(obstacles), cfg)
         p, _ = _sampled(res.trajectory, 1000)
-        cl = _path_clearance(p, packed) if obstacles else math.inf
+        cl = path_clearance(p, packed) if obstacles else math.inf
         ok = bool(res.trajectory.success and cl > 0 and res.converged)
         rows.append(
             {

@@ -114,3 +114,26 @@ def test_range_rows_refuses_bad_arrays():
         range_rows(store, lo, hi, cols, 2, 5)
     with pytest.raises(InputError, match="limit"):
         range_rows(store, lo, hi, cols, -1, -1)
+
+
+def test_reference_blocks_agree_with_numpy():
+    from cans.kvdb.reference import build_kvector, scan_boxes, sort_metric
+
+    rng = np.random.default_rng(5)
+    y = rng.normal(0, 1, 500)
+    ys, rows = sort_metric(y, np.arange(500, dtype=np.int32))
+    assert np.array_equal(ys, np.sort(y)) and np.array_equal(y[rows], ys)
+    m = (ys[-1] - ys[0] + 2e-9) / 499
+    q = ys[0] - m - 1e-9
+    k = build_kvector(ys, m, q)
+    assert np.array_equal(k, [np.sum(ys <= m * i + q) for i in range(1, 501)])
+    vals = rng.uniform(0, 1, (300, 3))
+    lo, hi = rng.uniform(0, 0.5, (4, 3)), rng.uniform(0.5, 1, (4, 3))
+    flat, counts = scan_boxes(vals, lo, hi)
+    want = [np.flatnonzero(np.all((vals >= lo[i]) & (vals <= hi[i]), axis=1)) for i in range(4)]
+    assert np.array_equal(counts, [len(w) for w in want])
+    assert np.array_equal(flat, np.concatenate(want))
+    with pytest.raises(ValueError, match="ascending"):
+        build_kvector(y, m, q)
+    with pytest.raises(ValueError, match="rows"):
+        sort_metric(y, np.arange(500))
