@@ -32,6 +32,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="lockstep: frames the imaging thread may run ahead of the agents (0: none; the "
         "outputs do not depend on it)",
     )
+    p.add_argument(
+        "--mission",
+        metavar="FILE",
+        help="carry out a mission file (docs/mission.md); with synthetic[:SEED] the camera "
+        "follows the plans (lockstep only)",
+    )
     add_config_options(p)
     p.set_defaults(func=_run)
 
@@ -40,6 +46,17 @@ def _run(args: argparse.Namespace) -> int:
     from cans.agents.cli import config_from_args
 
     cfg = config_from_args(args)
+    mission = None
+    if getattr(args, "mission", None):
+        from cans.config.errors import ConfigError
+        from cans.config.mission import load_mission
+
+        mission = load_mission(args.mission)  # before DIR is touched
+        if args.mode == "realtime":
+            raise ConfigError(
+                "--mission runs in lockstep only for now (the realtime manifest has the "
+                "mission agent, disabled: docs/mission.md)"
+            )
     if args.mode == "realtime":
         from pathlib import Path
 
@@ -66,7 +83,13 @@ def _run(args: argparse.Namespace) -> int:
         resume=args.resume,
         force=args.force,
         read_ahead=args.read_ahead,
+        mission=mission,
     )
     brief = {k: s[k] for k in ("frames", "wall_s", "fps", "features")}
+    if mission is not None:
+        st = s["mission"].get("status", {})
+        brief["mission"] = {"state": st.get("state"), "reason": st.get("reason")}
+        if "active" in s:
+            brief["active"] = {k: s["active"][k] for k in ("collisions", "distance_m")}
     print(json.dumps(brief, indent=1, sort_keys=True))
     return 0

@@ -77,6 +77,8 @@ class RunContext:
         The slam agent continues an existing ``trajectory.tum`` from its last pose.
     store_source : LiveStore or None
         A realtime reader's view of the shared store, made by the agent process.
+    mission : MissionFile or None
+        The mission the mission agent carries out (``cans run --mission FILE``).
     """
 
     config: CansConfig
@@ -95,6 +97,7 @@ class RunContext:
     features_sink: Callable[[float, list], None] | None = None
     resume_trajectory: bool = True
     store_source: Any = None
+    mission: Any = None
 
 
 class MessageQueue:

@@ -96,6 +96,7 @@ class Topic(enum.StrEnum):
     QUERY = "kvdb/query"
     GOAL = "planning/goal"
     TRAJECTORY = "planning/trajectory"
+    MISSION_STATUS = "mission/status"
 
 
 #: First chunk of the health topics, ``health/<agent>``.

@@ -5,7 +5,15 @@ feature dumps (timings aside).
 Order per frame (DESIGN.md): sensor publishes the frame and its IMU samples → slam predicts to
 the frame time (visual odometry) → imaging extracts features → match associates them with the
 store → slam updates and fills the buffer → dbutil applies the buffer to the store and commits
-→ planner, at its own rate in frame time, replans.
+→ planner, at its own rate in frame time, replans → mission (with ``mission``), at its own
+rate, chooses the next goal.
+
+With a mission on ``synthetic[:SEED]`` the source is the active one
+(:class:`~cans.imaging.sources.synthetic.active.ActiveSource`): the camera follows the newest
+``planning/trajectory`` (the runner hands each one to the source as it is published), so frame
+k+1 depends on the agents' work on frame k and the read-ahead thread is off. ``summary.json``
+then has ``mission`` (the mission agent's final status and decision times) and ``active``
+(collisions, distance travelled; :meth:`ActiveSource.report`).
 
 :func:`run_lockstep` writes into the run folder: ``trajectory.tum``, ``map.sqlite``,
 ``map.json``, ``timing.csv`` (``frame,stage,ms`` with a ``total`` row per frame),
@@ -76,6 +84,8 @@ def run_lockstep(
     force: bool = False,
     progress: bool = True,
     read_ahead: int = 2,
+    mission: Any = None,
+    observer: Any = None,
 ) -> dict[str, Any]:
     """Run the whole system over a source in lockstep; return the summary (also in the folder).
 
@@ -98,6 +108,11 @@ def run_lockstep(
     read_ahead : int
         Frames the imaging thread may run ahead of the agents (0: no thread, imaging runs in
         the imaging agent's step). Outputs do not depend on it.
+    mission : MissionFile, optional
+        Run the mission agent after the planner (:mod:`cans.agents.nodes.mission`); a
+        ``synthetic[:SEED]`` source becomes the active one (module docstring).
+    observer : callable, optional
+        ``observer(frame_index, stamp_s, context)`` after every frame's agents (benchmarks).
     """
     from cans.kvdb.store import Store
 
@@ -106,7 +121,15 @@ def run_lockstep(
         raise RunError(f"read_ahead: expected an int >= 0, got {read_ahead!r}")
     if frames is not None and int(frames) < 1:
         raise RunError(f"--frames: expected a positive number, got {frames!r}")
-    if isinstance(source, str):
+    if isinstance(source, str) and mission is not None and source.startswith("synthetic"):
+        from cans.imaging.sources import parse_src
+        from cans.imaging.sources.synthetic.active import ActiveSource
+
+        spec = parse_src(source)
+        seed = int(spec.arg) if spec.arg else 0
+        src_name = source
+        src = ActiveSource(seed, cfg, active=mission.active, robot_radius_m=mission.robot.radius_m)
+    elif isinstance(source, str):
         from cans.imaging.sources import open_source
 
         src_name = source
@@ -138,7 +161,10 @@ def run_lockstep(
         frame_source=src,
         features_sink=sink,
         resume_trajectory=False,
+        mission=mission,
     )
+    if callable(getattr(src, "follow", None)):
+        read_ahead = 0  # the next frame depends on this frame's plan
     bus = InProcessBus(cfg.bus)
     sensor = agent_class("sensor")(bus, ctx)
     slam = agent_class("slam")(bus, ctx)
@@ -153,6 +179,17 @@ def run_lockstep(
     dbutil = agent_class("dbutil")(bus, ctx)
     planner = agent_class("planner")(bus, ctx)
     agents = [sensor, slam, imaging, match, dbutil, planner]
+    mission_agent = None
+    if mission is not None:
+        mission_agent = agent_class("mission")(bus, ctx)
+        agents.append(mission_agent)
+    if callable(getattr(src, "follow", None)):
+        from cans.agents.runtime.bus import Topic
+
+        def _follow(key: str, msg: Any) -> None:
+            src.follow(msg.stamp_s, msg.t_s, msg.position_m, msg.velocity_mps, msg.success)
+
+        bus.subscribe(Topic.TRAJECTORY, _follow)
     for a in agents:
         a.setup()
     try:
@@ -184,10 +221,14 @@ def run_lockstep(
             _timed(timing, "slam.update", slam.step, now)
             _timed(timing, "dbutil", dbutil.step, now)
             _timed(timing, "planner", planner.step, now)
+            if mission_agent is not None:
+                _timed(timing, "mission", mission_agent.step, now)
             timing("total", (time.perf_counter() - t0) * 1e3)
             res = imaging.last_result
             observed.append(0 if res is None else len(res.features))
             n += 1
+            if observer is not None:
+                observer(n - 1, now, ctx)
             if bar is not None:
                 bar.update(1)
     except BaseException as exc:  # the outputs so far are still written, then it is re-raised
@@ -233,6 +274,10 @@ def run_lockstep(
             "dynamic_inserts": int(store.stats.total_dynamic_inserts),
         },
     }
+    if mission_agent is not None:
+        summary["mission"] = mission_agent.run_summary()
+    if callable(getattr(src, "report", None)):
+        summary["active"] = src.report()
     if error is not None:
         summary["error"] = f"{type(error).__name__}: {error}"
     write_summary(out, summary)

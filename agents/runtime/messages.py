@@ -73,6 +73,7 @@ __all__ = [
     "IntrinsicsRecord",
     "MatchesMsg",
     "Message",
+    "MissionStatusMsg",
     "RGBDFrameMsg",
     "RangeQueryMsg",
     "RangeReplyMsg",
@@ -1134,6 +1135,25 @@ class TrajectoryMsg(BaseMessage):
         return self
 
 
+class MissionStatusMsg(BaseMessage):
+    """Where the mission stands (topic ``mission/status``), run world.
+
+    ``state``: ``running``, ``done`` (every task done), ``finished`` (every task ended, some
+    failed) or ``failed``; ``task_index`` the active task (-1: none); ``goal_m`` the goal
+    published (None: none); ``reason`` why, in words; ``tasks_json`` the per-task states
+    (:meth:`cans.planning.mission.MissionStatus.to_dict`, JSON text).
+    """
+
+    KIND: ClassVar[str] = "mission_status"
+    kind: Literal["mission_status"] = "mission_status"
+    stamp_s: Stamp
+    state: Annotated[str, Field(pattern=r"^[a-z_]+$", max_length=32)]
+    task_index: Annotated[int, BeforeValidator(_np_int), Field(ge=-1, le=_INT64_MAX)] = -1
+    goal_m: _arr("float64", 3, finite=True) | None = None
+    reason: Annotated[str, Field(max_length=4096)] = ""
+    tasks_json: Annotated[str, Field(max_length=65536)] = ""
+
+
 class HealthMsg(BaseMessage):
     """An agent's health (topic ``health/<agent>``): state, pid and event counters."""
 
@@ -1414,6 +1434,7 @@ _CLASSES: tuple[type[BaseMessage], ...] = (
     RangeReplyMsg,
     GoalMsg,
     TrajectoryMsg,
+    MissionStatusMsg,
     HealthMsg,
 )
 
@@ -1429,6 +1450,7 @@ Message = Annotated[
     | RangeReplyMsg
     | GoalMsg
     | TrajectoryMsg
+    | MissionStatusMsg
     | HealthMsg,
     Field(discriminator="kind"),
 ]
@@ -1448,6 +1470,7 @@ TOPIC_MESSAGES: dict[str, type[BaseMessage]] = {
     "kvdb/query": RangeQueryMsg,
     "planning/goal": GoalMsg,
     "planning/trajectory": TrajectoryMsg,
+    "mission/status": MissionStatusMsg,
 }
 
 

@@ -17,6 +17,7 @@ AGENTS: dict[str, str] = {
     "dbutil": "cans.agents.nodes.dbutil:DbUtilAgent",
     "planner": "cans.agents.nodes.planner:PlannerAgent",
     "query": "cans.agents.nodes.query:QueryAgent",
+    "mission": "cans.agents.nodes.mission:MissionAgent",
 }
 
 

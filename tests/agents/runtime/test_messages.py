@@ -241,6 +241,18 @@ def trajectory_msgs(draw: st.DrawFn) -> M.TrajectoryMsg:
 
 
 @st.composite
+def mission_status_msgs(draw: st.DrawFn) -> M.MissionStatusMsg:
+    return M.MissionStatusMsg(
+        stamp_s=draw(stamps),
+        state=draw(st.sampled_from(["running", "done", "finished", "failed"])),
+        task_index=draw(st.integers(-1, 20)),
+        goal_m=draw(st.none() | f64(3)),
+        reason=draw(st.text(max_size=30)),
+        tasks_json=draw(st.text(max_size=30)),
+    )
+
+
+@st.composite
 def health_msgs(draw: st.DrawFn) -> M.HealthMsg:
     word = st.from_regex(r"[A-Za-z0-9_\-]{1,12}", fullmatch=True)
     return M.HealthMsg(
@@ -262,6 +274,7 @@ STRATEGIES = {
     "range_reply": reply_msgs(),
     "goal": goal_msgs(),
     "trajectory": trajectory_msgs(),
+    "mission_status": mission_status_msgs(),
     "health": health_msgs(),
 }
 any_message = st.one_of(*STRATEGIES.values())
