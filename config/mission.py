@@ -109,7 +109,9 @@ class ExploreTask(_Task):
     @model_validator(mode="after")
     def _box(self) -> ExploreTask:
         if any(h <= lo for lo, h in zip(self.box_lo_m, self.box_hi_m, strict=True)):
-            raise ValueError(f"explore: box_lo_m {self.box_lo_m} < box_hi_m {self.box_hi_m} expected")
+            raise ValueError(
+                f"explore: box_lo_m {self.box_lo_m} < box_hi_m {self.box_hi_m} expected"
+            )
         if self.min_goal_distance_m >= self.max_goal_distance_m:
             raise ValueError("explore: min_goal_distance_m < max_goal_distance_m expected")
         return self
@@ -145,9 +147,7 @@ class ReturnTask(_Task):
     type: Literal["return"]
 
 
-Task = Annotated[
-    VisitTask | ExploreTask | InspectTask | ReturnTask, Field(discriminator="type")
-]
+Task = Annotated[VisitTask | ExploreTask | InspectTask | ReturnTask, Field(discriminator="type")]
 
 
 class RobotConfig(Section):

@@ -136,9 +136,11 @@ class MapSnapshot:
             if not np.isfinite(v[:6]).all():
                 continue
             if kind == "area":
-                cls_name = str(getattr(rows, "classes", {}).get(fid, "")) if hasattr(
-                    rows, "classes"
-                ) else ""
+                cls_name = (
+                    str(getattr(rows, "classes", {}).get(fid, ""))
+                    if hasattr(rows, "classes")
+                    else ""
+                )
                 areas.append(Area(fid, cls_name, v[:3].copy(), int(counts[j])))
                 continue
             if kind not in ("ellipsoid", "prism"):
@@ -319,7 +321,6 @@ class Mission:
         """(goal or None, state, reason) for task ``k``; state: active, waiting, done, failed."""
         t = self.file.task[k]
         st = self.tasks[k]
-        w = self._work[k]
         elapsed = now_s - (st.started_s if st.started_s is not None else now_s)
         tol = self.cfg.reach_tolerance_m
         if isinstance(t, ReturnTask):
@@ -438,7 +439,11 @@ class Mission:
         # keep the current goal while it still shows unknown space and is not reached
         if self.goal is not None and self.active == k:
             gi = np.floor((self.goal - free.lo) / free.voxel).astype(int)
-            g_gain = float(gain[gi[0], gi[1]]) if 0 <= gi[0] < st.shape[0] and 0 <= gi[1] < st.shape[1] else 0.0  # noqa: E501
+            g_gain = (
+                float(gain[gi[0], gi[1]])
+                if 0 <= gi[0] < st.shape[0] and 0 <= gi[1] < st.shape[1]
+                else 0.0
+            )
             reached = np.linalg.norm(pos - self.goal) <= max(tol, 0.25)
             if reached:
                 self.tasks[k].reached += 1
@@ -562,7 +567,9 @@ class Mission:
         ended = all(t.state in ("done", "failed") for t in self.tasks)
         if ended:
             state = "done" if all(t.state == "done" for t in self.tasks) else "finished"
-            failed = [f"task {t.index} ({t.type}): {t.reason}" for t in self.tasks if t.state == "failed"]  # noqa: E501
+            failed = [
+                f"task {t.index} ({t.type}): {t.reason}" for t in self.tasks if t.state == "failed"
+            ]
             reason = "every task done" if state == "done" else "; ".join(failed)
         else:
             state = "running"

@@ -54,6 +54,7 @@ class MissionAgent(Agent):
         self.last_status = None
         self.history: list[dict] = []  # one compact row per decision (for the run summary)
         self.feedback: list = []
+        self.solve_ms: list[float] = []  # every plan's solve time (the replanning latency)
 
     def setup(self) -> None:
         self.states = self.mailbox(Topic.STATE)
@@ -76,6 +77,7 @@ class MissionAgent(Agent):
             self.free.integrate(fr.depth_m, fr.intrinsics, T, stride=self.stride)
             self.counters["frames_integrated"] += 1
         for tr in self.trajectories.drain():
+            self.solve_ms.append(float(tr.solve_ms))
             if len(tr.position_m):
                 self.feedback.append(
                     PlanFeedback(tr.position_m[-1], bool(tr.success), tr.reason, tr.solve_ms)
@@ -132,6 +134,9 @@ class MissionAgent(Agent):
             "decisions": len(self.history),
             "decide_ms_median": round(float(np.median(ms)), 3) if ms else None,
             "decide_ms_max": round(float(np.max(ms)), 3) if ms else None,
+            "plans": len(self.solve_ms),
+            "plan_ms_median": round(float(np.median(self.solve_ms)), 3) if self.solve_ms else None,
+            "plan_ms_max": round(float(np.max(self.solve_ms)), 3) if self.solve_ms else None,
         }
         if self.last_status is not None:
             out["status"] = self.last_status.to_dict()

@@ -58,9 +58,10 @@ def scene_collision(scene: Scene, point_m: Any, radius_m: float) -> str:
     if np.any(p < lo + radius_m) or np.any(p > hi - radius_m):
         return "wall"
     for o in scene.objects:
-        if np.linalg.norm(p - o.centre_m) <= o.bounding_radius_m + radius_m and o.contains(
-            p[None, :], radius_m
-        )[0]:
+        if (
+            np.linalg.norm(p - o.centre_m) <= o.bounding_radius_m + radius_m
+            and o.contains(p[None, :], radius_m)[0]
+        ):
             return f"object {o.id}"
     pk = scene._packed  # same package: the table's boxes as the renderer has them
     for j in np.nonzero(pk["labels"] < 0)[0]:
@@ -313,7 +314,9 @@ class ActiveSource(SyntheticSource):
         self.radius_m = float(robot_radius_m)
         where = scene_collision(self.scene, act.start_m, self.radius_m)
         if where:
-            raise InputError(f"active.start_m {act.start_m}: the robot starts in collision ({where})")
+            raise InputError(
+                f"active.start_m {act.start_m}: the robot starts in collision ({where})"
+            )
         self.collisions: list[dict[str, Any]] = []
         self.positions: list[np.ndarray] = []  # true camera position of every frame made
         self.last_frame: RGBDFrame | None = None
