@@ -246,6 +246,16 @@ def default_agents() -> dict[str, AgentSpec]:
             rate_hz=2.0,
             store="read",
         ),
+        # off by default: the realtime process has no way yet to be given the mission file
+        # (lockstep: cans run --mission FILE); docs/mission.md
+        "mission": _spec(
+            inputs=["slam/state", "planning/trajectory", "sensor/rgbd"],
+            outputs=["planning/goal", "mission/status"],
+            trigger="rate",
+            rate_hz=2.0,
+            store="read",
+            enabled=False,
+        ),
         # nice 19: range queries come from outside the pipeline and get the CPU it leaves
         # (the flood figures are in docs/decisions.md and docs/realtime.md)
         "query": _spec(

@@ -180,6 +180,12 @@ class MissionConfig(Section):
         4, ge=1, description="Failed plans in a row before a goal counts as unreachable"
     )
     rate_hz: float = Field(2.0, gt=0, description="Mission decisions per second")
+    plan_duration_s: float | None = Field(
+        4.0,
+        gt=0,
+        description="planning.duration_s during the mission (the time the planner gives each "
+        "leg; its default, 10 s, makes the robot crawl to near goals); None: the config's",
+    )
     free_voxel_m: float = Field(0.1, gt=0, description="Edge of a free-space voxel, metres")
     free_stride: int = Field(8, ge=1, description="Depth pixels used: every n-th row and column")
 

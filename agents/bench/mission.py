@@ -44,13 +44,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration-s", type=float, default=120.0, help="simulated time per run, s")
     p.add_argument("--return-s", type=float, default=25.0, help="time left for the return, s")
     p.add_argument("--rate-hz", type=int, default=15, help="frame rate of the synthetic camera")
+    p.add_argument("--look", choices=("motion", "point"), default="motion", help="heading rule")
     p.add_argument("--lane-m", type=float, default=1.0, help="sweep lane spacing, m")
     p.add_argument("--sample-s", type=float, default=10.0, help="map sampling interval, s")
     p.add_argument("--out", metavar="DIR", help="keep the run folders here (default: temporary)")
     p.add_argument("--runs", default="mission,sweep", help="which runs: mission,sweep")
 
 
-def default_mission(duration_s: float, return_s: float) -> Any:
+def default_mission(duration_s: float, return_s: float, look: str = "motion") -> Any:
     """The bench's mission: explore the room less 0.5 m, then return (run world of the
     default start, scene (-2, 0, 1.25) facing +x)."""
     from cans.config.mission import parse_mission
@@ -62,6 +63,7 @@ bounds_lo_m = [-1.0, -3.0, -1.25]
 bounds_hi_m = [5.0, 3.0, 1.75]
 [active]
 duration_s = {duration_s}
+look = "{look}"
 [[task]]
 type = "explore"
 box_lo_m = [-0.5, -2.5, -1.25]
@@ -75,27 +77,29 @@ type = "return"
 
 
 def objects_mapped(rows: Any, metrics: list[str], to_scene, scene, within_m: float = 0.05):
-    """Ids of the scene objects mapped within ``within_m`` (module docstring)."""
+    """Ids of the scene objects mapped within ``within_m`` (module docstring), and of those
+    with any map ellipsoid inside them (grown by 3 cm) however far its mean is."""
     names = list(metrics)
     if not len(rows):
-        return []
+        return [], []
     xyz = np.asarray(rows.values)[:, [names.index(n) for n in ("x", "y", "z")]]
     ell = np.array([k == "ellipsoid" for k in rows.kinds])
     ok = ell & np.isfinite(xyz).all(axis=1)
     if not ok.any():
-        return []
+        return [], []
     c = to_scene(xyz[ok])
     w = np.asarray(rows.n_obs, float)[ok]
-    out = []
+    out, seen = [], []
     taken = np.zeros(len(c), bool)
     for o in scene.objects:
         inside = o.contains(c, 0.03) & ~taken
         taken |= inside
         if inside.any():
+            seen.append(o.id)
             mean = (w[inside, None] * c[inside]).sum(axis=0) / w[inside].sum()
             if np.linalg.norm(mean - o.centre_m) <= within_m:
                 out.append(o.id)
-    return out
+    return out, seen
 
 
 class _Observer:
@@ -119,11 +123,12 @@ class _Observer:
         if now_s + 1e-9 >= self.next_s or last:
             self.next_s += self.sample_s
             store = ctx.store
-            ids = objects_mapped(store.rows(), list(store.metrics), self.src.path.to_scene,
+            ids, seen = objects_mapped(store.rows(), list(store.metrics), self.src.path.to_scene,
                                  self.src.scene)  # fmt: skip
             st = self.free.states()
             self.samples.append(
                 {"t_s": round(float(now_s), 3), "objects_mapped": len(ids),
+                 "objects_seen": len(seen),
                  "coverage": round(float((st != 0).mean()), 4),
                  "distance_m": round(float(self.src.path.distance_m), 3)}
             )  # fmt: skip
@@ -152,6 +157,10 @@ def _run(kind, seed, args, cfg, out: Path, mission, speed_mps=None) -> dict[str,
     final = obs.samples[-1]
     t90 = next((x["t_s"] for x in obs.samples if x["objects_mapped"] >= 0.9 * n_obj), None)
     at = [x for x in obs.samples if x["t_s"] <= 120.0 + 1e-6]
+    est = np.loadtxt(out / "trajectory.tum", ndmin=2)
+    true = np.array(src.positions)
+    n = min(len(est), len(true))
+    err = np.linalg.norm(src.path.to_scene(est[:n, 1:4]) - true[:n], axis=1) if n else np.zeros(1)
     res = {
         "kind": kind,
         "seed": seed,
@@ -164,6 +173,9 @@ def _run(kind, seed, args, cfg, out: Path, mission, speed_mps=None) -> dict[str,
         if at
         else None,
         "time_to_90pct_s": t90,
+        "objects_seen": final["objects_seen"],
+        "slam_error_rms_m": round(float(np.sqrt(np.mean(err**2))), 4),
+        "slam_error_final_m": round(float(err[-1]), 4),
         "coverage": final["coverage"],
         "distance_m": rep["distance_m"],
         "coverage_per_m": round(final["coverage"] / dist, 5),
@@ -212,10 +224,13 @@ def main(args: argparse.Namespace) -> int:
 
     seeds = [int(x) for x in str(args.seeds).split(",") if x.strip()]
     overrides = list(getattr(args, "overrides", None) or [])
-    overrides.append(f"imaging.sources.synthetic.rate_hz={args.rate_hz}")
+    # the bench's own settings first, so that --set can still change them
+    overrides[:0] = [
+        f"imaging.sources.synthetic.rate_hz={args.rate_hz}",
+    ]
     args.overrides = overrides
     cfg = config_from_args(args)
-    mission = default_mission(args.duration_s, args.return_s)
+    mission = default_mission(args.duration_s, args.return_s, args.look)
     runs = [r.strip() for r in args.runs.split(",")]
     root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="cans-bench-mission-"))
     results = []
@@ -251,6 +266,7 @@ def _line(r: dict) -> str:
                  f"plans {r['plans']} (median {r['plan_ms_median']} ms)")  # fmt: skip
     return (
         f"seed {r['seed']} {r['kind']:7s}: objects {r['objects_mapped']}/{r['objects']} "
+        f"(seen {r['objects_seen']}; SLAM error rms {r['slam_error_rms_m']:.3f} m) "
         f"(at 120 s {r['objects_mapped_fraction_at_120s']}), coverage {r['coverage']:.3f}, "
         f"distance {r['distance_m']:.1f} m, coverage/m {r['coverage_per_m']:.4f}, "
         f"collisions {r['collisions']} {r['collision_with']}{extra}"

@@ -117,6 +117,9 @@ def run_lockstep(
     from cans.kvdb.store import Store
 
     cfg = config or CansConfig()
+    if mission is not None and mission.mission.plan_duration_s is not None:
+        planning = cfg.planning.model_copy(update={"duration_s": mission.mission.plan_duration_s})
+        cfg = cfg.model_copy(update={"planning": planning})
     if isinstance(read_ahead, bool) or not isinstance(read_ahead, int) or read_ahead < 0:
         raise RunError(f"read_ahead: expected an int >= 0, got {read_ahead!r}")
     if frames is not None and int(frames) < 1:

@@ -98,6 +98,8 @@ class ActivePath:
         self.R_scene_run = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         self.plan: tuple | None = None  # (t0, t (n,), p (n,3), v (n,3), ok) in the scene world
         self.distance_m = 0.0
+        #: every successful plan taken: (stamp_s, (n, 3) positions, scene world), decimated
+        self.plans: list[tuple[float, np.ndarray]] = []
         #: (lo (3,), hi (3,)) or None: a solid box the robot cannot leave (the room's walls)
         self.bounds: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -133,6 +135,8 @@ class ActivePath:
         ps = (p - p[0]) @ self.R_scene_run.T + anchor
         vs = v @ self.R_scene_run.T
         self.plan = (float(stamp_s), t - t[0], ps, vs, bool(success))
+        if success:
+            self.plans.append((float(stamp_s), ps[:: max(1, len(ps) // 20)].copy()))
 
     def follow_scene(self, t0_s: float, t_s: Any, position_m: Any, velocity_mps: Any) -> None:
         """Take a plan already in the scene world (absolute positions; a fixed sweep)."""
