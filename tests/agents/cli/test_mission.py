@@ -1,0 +1,69 @@
+"""``cans mission --check`` and ``cans run --mission`` on good and bad input."""
+
+from __future__ import annotations
+
+import json
+
+from cans.agents.cli.main import main as cli_main
+
+GOOD = """
+[[task]]
+type = "visit"
+point_m = [1.0, 0.0, 0.0]
+standoff_m = 0.3
+[[task]]
+type = "return"
+"""
+
+
+def test_check_a_good_file(tmp_path, capsys) -> None:
+    f = tmp_path / "m.toml"
+    f.write_text(GOOD)
+    assert cli_main(["mission", "--check", str(f)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["ok"] and out["tasks"] == ["visit", "return"]
+
+
+def test_check_bad_files_one_line_each(tmp_path, capsys) -> None:
+    cases = {
+        '[[task]]\ntype = "fly"\n': "unknown task type 'fly'",
+        '[[task]]\ntype = "inspect"\nkind = "cube"\n': "kind",
+        '[[task]]\ntype = "visit"\narea_class = "shiny"\n': "area_class",
+        '[[task]]\ntype = "visit"\npoint_m = [0, 9, 0]\n': "outside the room",
+        "[mission]\norder = 'random'\n[[task]]\ntype = 'return'\n": "order",
+    }
+    for text, want in cases.items():
+        f = tmp_path / "bad.toml"
+        f.write_text(text)
+        assert cli_main(["mission", "--check", str(f)]) == 2
+        err = capsys.readouterr().err
+        assert want in err and err.count("\n") == 1, err
+    assert cli_main(["mission", "--check", str(tmp_path / "missing.toml")]) == 2
+    assert "cannot read" in capsys.readouterr().err
+
+
+def test_check_against_a_map(tmp_path, capsys) -> None:
+    f = tmp_path / "m.toml"
+    f.write_text('[[task]]\ntype = "visit"\npoint_m = [1.0, 0.0, 0.0]\n')
+    m = tmp_path / "map.json"
+    feat = {"id": 1, "kind": "ellipsoid", "centroid": [1.0, 0.0, 0.0], "axes": [0.3, 0.3, 0.3],
+            "quat_xyzw": [0, 0, 0, 1], "n_obs": 4}  # fmt: skip
+    m.write_text(json.dumps({"features": [feat]}))
+    assert cli_main(["mission", "--check", str(f), "--map", str(m)]) == 1
+    out = json.loads(capsys.readouterr().out)
+    assert not out["ok"] and "obstacle" in out["problems"][0]
+
+
+def test_run_with_a_bad_mission_leaves_the_folder_alone(tmp_path, capsys) -> None:
+    f = tmp_path / "bad.toml"
+    f.write_text('[[task]]\ntype = "fly"\n')
+    out = tmp_path / "run"
+    rc = cli_main(["run", "--source", "synthetic:0", "--out", str(out), "--mission", str(f)])
+    assert rc == 2 and not out.exists()
+    assert "unknown task type" in capsys.readouterr().err
+    g = tmp_path / "good.toml"
+    g.write_text(GOOD)
+    rc = cli_main(["run", "--source", "synthetic:0", "--out", str(out), "--mission", str(g),
+                   "--mode", "realtime"])  # fmt: skip
+    assert rc == 2 and not out.exists()
+    assert "lockstep only" in capsys.readouterr().err
