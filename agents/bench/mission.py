@@ -161,6 +161,28 @@ def _run(kind, seed, args, cfg, out: Path, mission, speed_mps=None) -> dict[str,
     true = np.array(src.positions)
     n = min(len(est), len(true))
     err = np.linalg.norm(src.path.to_scene(est[:n, 1:4]) - true[:n], axis=1) if n else np.zeros(1)
+    # the truth beside the run (TUM), and the final map once more after aligning the estimated
+    # trajectory to the truth (Umeyama, as cans demo does): the map's own error without drift
+    from scipy.spatial.transform import Rotation
+
+    from cans.kvdb.store import Store
+    from cans.slam.evaluation import Trajectory, umeyama_alignment, write_tum_trajectory
+
+    poses, stamps = src.trajectory()
+    write_tum_trajectory(
+        out / "groundtruth.txt",
+        Trajectory(stamps, poses[:, :3, 3], Rotation.from_matrix(poses[:, :3, :3]).as_quat()),
+    )
+    aligned = None
+    if n >= 3:
+        R, tt, _ = umeyama_alignment(est[:n, 1:4], true[:n])
+        st = Store.open(out / "map.sqlite", cfg.kvdb.metrics, cfg.kvdb)
+        try:
+            ids_a, _ = objects_mapped(st.rows(), list(st.metrics), lambda x: x @ R.T + tt,
+                                      src.scene)  # fmt: skip
+        finally:
+            st.close()
+        aligned = len(ids_a)
     res = {
         "kind": kind,
         "seed": seed,
@@ -174,6 +196,7 @@ def _run(kind, seed, args, cfg, out: Path, mission, speed_mps=None) -> dict[str,
         else None,
         "time_to_90pct_s": t90,
         "objects_seen": final["objects_seen"],
+        "objects_mapped_aligned": aligned,
         "slam_error_rms_m": round(float(np.sqrt(np.mean(err**2))), 4),
         "slam_error_final_m": round(float(err[-1]), 4),
         "coverage": final["coverage"],
