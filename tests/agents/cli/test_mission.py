@@ -67,3 +67,15 @@ def test_run_with_a_bad_mission_leaves_the_folder_alone(tmp_path, capsys) -> Non
                    "--mode", "realtime"])  # fmt: skip
     assert rc == 2 and not out.exists()
     assert "lockstep only" in capsys.readouterr().err
+
+
+def test_demo_mission_writes_the_top_view(tmp_path, capsys) -> None:
+    f = tmp_path / "m.toml"
+    f.write_text('[active]\nduration_s = 1.0\n[[task]]\ntype = "visit"\npoint_m = [0.5, 0, 0]\n')
+    out = tmp_path / "demo"
+    rc = cli_main(["demo", "--mission", str(f), "--out", str(out),
+                   "--set", "imaging.sources.synthetic.rate_hz=10"])  # fmt: skip
+    assert rc == 0
+    res = json.loads((out / "mission_demo.json").read_text())
+    assert res["frames"] == 10 and res["collisions"] == 0
+    assert (out / "mission_topview.png").stat().st_size > 10_000
