@@ -49,6 +49,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sample-s", type=float, default=10.0, help="map sampling interval, s")
     p.add_argument("--out", metavar="DIR", help="keep the run folders here (default: temporary)")
     p.add_argument("--runs", default="mission,sweep", help="which runs: mission,sweep")
+    p.add_argument(
+        "--plots", action="store_true", help="save mission_topview.png in every run folder"
+    )
 
 
 def default_mission(duration_s: float, return_s: float, look: str = "motion") -> Any:
@@ -151,6 +154,10 @@ def _run(kind, seed, args, cfg, out: Path, mission, speed_mps=None) -> dict[str,
     obs = _Observer(src, args.sample_s)
     s = run_lockstep(src, out, cfg, force=True, progress=False,
                      mission=mission if kind == "mission" else None, observer=obs)  # fmt: skip
+    if getattr(args, "plots", False):
+        from cans.agents.cli.demo_mission import plot_topview
+
+        plot_topview(out, src, json.loads((out / "map.json").read_text()), s)
     n_obj = len(src.scene.objects)
     rep = src.report()
     dist = max(rep["distance_m"], 1e-9)

@@ -19,7 +19,7 @@ import numpy as np
 
 from cans.config import CansConfig
 
-__all__ = ["DEFAULT_MISSION", "run_mission_demo"]
+__all__ = ["DEFAULT_MISSION", "plot_topview", "run_mission_demo"]
 
 #: The demo's mission (run world of the default start: scene (-2, 0, 1.25) facing +x).
 DEFAULT_MISSION = """
@@ -39,7 +39,9 @@ type = "return"
 """
 
 
-def _plot(out: Path, src, map_doc: dict, summary: dict) -> None:
+def plot_topview(out: Path, src, map_doc: dict, summary: dict) -> None:
+    """Save ``out/mission_topview.png`` of a finished closed-loop run on ``src`` (an
+    :class:`~cans.imaging.sources.synthetic.active.ActiveSource`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -112,7 +114,7 @@ def run_mission_demo(
     src = ActiveSource(seed, cfg, active=mf.active, robot_radius_m=mf.robot.radius_m)
     summary = run_lockstep(src, out, cfg, force=True, progress=progress, mission=mf)
     map_doc = json.loads((out / "map.json").read_text())
-    _plot(out, src, map_doc, summary)
+    plot_topview(out, src, map_doc, summary)
     st = summary["mission"].get("status", {})
     home = np.array(mf.active.start_m)
     res = {

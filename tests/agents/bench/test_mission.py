@@ -10,7 +10,7 @@ from cans.agents.cli.main import main as cli_main
 def test_bench_smoke(tmp_path, capsys) -> None:
     rc = cli_main(
         ["bench", "mission", "--seeds", "1", "--duration-s", "1", "--return-s", "0.5",
-         "--sample-s", "0.5", "--rate-hz", "10", "--out", str(tmp_path), "--json"]
+         "--sample-s", "0.5", "--rate-hz", "10", "--out", str(tmp_path), "--json", "--plots"]
     )  # fmt: skip
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
@@ -25,3 +25,5 @@ def test_bench_smoke(tmp_path, capsys) -> None:
     assert "return_error_m" in m and "plan_ms_median" in m
     assert set(out["summary"]) >= {"mission", "sweep", "coverage_per_m_ratio_mission_over_sweep"}
     assert (tmp_path / "bench_mission.json").is_file()
+    for kind in kinds:
+        assert (tmp_path / "seed1" / kind / "mission_topview.png").is_file()
