@@ -79,3 +79,17 @@ def test_demo_mission_writes_the_top_view(tmp_path, capsys) -> None:
     res = json.loads((out / "mission_demo.json").read_text())
     assert res["frames"] == 10 and res["collisions"] == 0
     assert (out / "mission_topview.png").stat().st_size > 10_000
+
+
+def test_run_synthetic_with_a_mission(tmp_path, capsys) -> None:
+    f = tmp_path / "m.toml"
+    f.write_text('[active]\nduration_s = 0.5\n[[task]]\ntype = "return"\n')
+    out = tmp_path / "run"
+    rc = cli_main(["run", "--source", "synthetic:1", "--out", str(out), "--mission", str(f),
+                   "--set", "imaging.sources.synthetic.rate_hz=10"])  # fmt: skip
+    assert rc == 0
+    brief = json.loads(capsys.readouterr().out)
+    assert brief["frames"] == 5 and brief["active"]["collisions"] == 0
+    assert brief["mission"]["state"] in ("running", "done")
+    s = json.loads((out / "summary.json").read_text())
+    assert s["read_ahead"] == 0 and "mission" in s and "active" in s
