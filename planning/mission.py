@@ -14,9 +14,11 @@ Tasks (see :mod:`cans.config.mission`):
   target). Done within ``mission.reach_tolerance_m`` of the goal.
 - ``explore``: goals are *frontiers* of the free-space record in the cruise layer (free voxels
   at the goal height with an unknown face-neighbour, inside the box), scored by the unknown
-  voxels of the box in a 0.5 m column around them over one plus their distance. Done when the
+  voxels of the box in a 0.5 m column around them over one plus their distance. Without a
+  frontier goal (the first frames, a narrow view) it *probes*: a move of
+  ``min_goal_distance_m + 0.3`` m toward the most unknown of 8 directions. Done when the
   share of known voxels in the box reaches ``coverage``; ends failed (and says the coverage)
-  at its time limit or when no reachable frontier is left.
+  at its time limit or after 10 s with neither a frontier nor a probe goal.
 - ``inspect``: every map feature of ``kind`` (or area of ``area_class``) seen at least
   ``min_observations`` times, nearest first, each visited at ``standoff_m``.
 - ``return``: home.
@@ -69,6 +71,7 @@ __all__ = [
 _AROUND = 12  # candidate directions around a target
 _BLACKLIST_M = 0.3  # no goal this close to an unreachable one (same task)
 _GAIN_WINDOW = 5  # voxels: the 0.5 m column of the frontier score
+_STUCK_S = 10.0  # s: explore fails after this long with neither a frontier nor a probe goal
 
 
 @dataclass(frozen=True)
@@ -229,6 +232,7 @@ class _Work:
     target_id: int | None = None
     target_m: np.ndarray | None = None
     initial_gain: float = 0.0
+    stuck_since: float | None = None
 
 
 class Mission:
@@ -261,6 +265,7 @@ class Mission:
         self._fails = 0
         self._had_success = False
         self._reason = ""
+        self._now = 0.0
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -469,30 +474,49 @@ class Mission:
         box2 = np.zeros_like(free_l)
         box2[sl[0], sl[1]] = True
         idx = np.argwhere(free_l & near & box2 & (gain > 0))
-        if len(idx) == 0:
-            return None, "failed", f"no frontier left in the box (coverage {cov:.3f})"
-        cent = free.lo[:2] + (idx + 0.5) * free.voxel
-        d = np.hypot(cent[:, 0] - pos[0], cent[:, 1] - pos[1])
-        ok = (d >= t.min_goal_distance_m) & (d <= t.max_goal_distance_m)
-        if not ok.any():
-            ok = d >= t.min_goal_distance_m
-        if not ok.any():
-            return None, "failed", f"no frontier farther than {t.min_goal_distance_m} m"
-        g_all = gain[idx[:, 0], idx[:, 1]]
-        score = np.where(ok, g_all / (1.0 + d), -np.inf)
-        order = np.argsort(-score, kind="stable")[:40]
-        why = ""
-        for j in order:
-            if not np.isfinite(score[j]):
-                break
-            q = np.array([cent[j, 0], cent[j, 1], z])
-            if self._blacklisted(k, q):
+        why = "no frontier in the box"
+        if len(idx):
+            cent = free.lo[:2] + (idx + 0.5) * free.voxel
+            d = np.hypot(cent[:, 0] - pos[0], cent[:, 1] - pos[1])
+            ok = (d >= t.min_goal_distance_m) & (d <= t.max_goal_distance_m)
+            if not ok.any():
+                ok = d >= t.min_goal_distance_m
+            why = f"no frontier farther than {t.min_goal_distance_m} m"
+            g_all = gain[idx[:, 0], idx[:, 1]]
+            score = np.where(ok, g_all / (1.0 + d), -np.inf)
+            for j in np.argsort(-score, kind="stable")[:40]:
+                if not np.isfinite(score[j]):
+                    break
+                q = np.array([cent[j, 0], cent[j, 1], z])
+                if self._blacklisted(k, q):
+                    continue
+                why = self.goal_problem(q, snap) or why
+                if not self.goal_problem(q, snap):
+                    w.initial_gain = float(g_all[j])
+                    w.stuck_since = None
+                    return q, "active", f"exploring (coverage {cov:.3f})"
+        # no frontier goal (the first frames, a narrow view): probe - a short move toward the
+        # most unknown space around, which also turns the camera (it looks along the motion)
+        r = t.min_goal_distance_m + 0.3
+        best, best_gain = None, -1.0
+        for j in range(8):
+            a = 2 * math.pi * j / 8
+            q = np.array([pos[0] + r * math.cos(a), pos[1] + r * math.sin(a), z])
+            gi = np.floor((q - free.lo) / free.voxel).astype(int)
+            if not (0 <= gi[0] < st.shape[0] and 0 <= gi[1] < st.shape[1]):
                 continue
-            why = self.goal_problem(q, snap)
-            if not why:
-                w.initial_gain = float(g_all[j])
-                return q, "active", f"exploring (coverage {cov:.3f})"
-        return None, "failed", f"no valid frontier goal (coverage {cov:.3f}; last: {why})"
+            gq = float(gain[gi[0], gi[1]])
+            if gq > best_gain and not self._blacklisted(k, q) and not self.goal_problem(q, snap):
+                best, best_gain = q, gq
+        if best is not None and best_gain > 0:
+            w.initial_gain = best_gain
+            w.stuck_since = None
+            return best, "active", f"probing for unknown space ({why}; coverage {cov:.3f})"
+        if w.stuck_since is None:
+            w.stuck_since = self._now
+        if self._now - w.stuck_since >= _STUCK_S:
+            return None, "failed", f"{why} for {_STUCK_S:.0f} s (coverage {cov:.3f})"
+        return None, "waiting", f"{why} (coverage {cov:.3f})"
 
     # ------------------------------------------------------------------ the step
     def _order(self) -> list[int]:
@@ -521,6 +545,7 @@ class Mission:
             Planner answers since the last step, oldest first.
         """
         t0 = time.perf_counter()
+        self._now = float(now_s)
         pos = check_array(position_m, "position_m", shape=(3,), finite=True)
         if not isinstance(snapshot, MapSnapshot):
             raise InputError(f"snapshot: expected a MapSnapshot, got {type(snapshot).__name__}")

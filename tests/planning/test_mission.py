@@ -195,3 +195,16 @@ def test_check_mission_against_a_map() -> None:
     assert any("task[0] (visit)" in p and "obstacle" in p for p in probs)
     assert any("the map has no prism" in p for p in probs)
     assert any("empty" in p for p in check_mission(mf, MapSnapshot()))
+
+
+def test_explore_probes_when_no_frontier_is_far_enough() -> None:
+    m = _mission(
+        '[[task]]\ntype = "explore"\nbox_lo_m = [-3, -3, -1]\nbox_hi_m = [3, 3, 2]\n'
+        "min_goal_distance_m = 0.5\n"
+    )
+    fs = FreeSpace([-3, -3, -1], [3, 3, 2], 0.1)
+    fs.touched[28:33, 28:33, :] = True  # a small seen-free cube about the robot
+    fs.odds[28:33, 28:33, :] = -5
+    d = m.step(0.0, [0.05, 0.05, 0.0], MapSnapshot(free=fs))
+    assert d.goal_m is not None and "probing" in m.tasks[0].reason
+    assert np.hypot(*(d.goal_m[:2] - 0.05)) == pytest.approx(0.8)
