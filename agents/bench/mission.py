@@ -45,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--return-s", type=float, default=25.0, help="time left for the return, s")
     p.add_argument("--rate-hz", type=int, default=15, help="frame rate of the synthetic camera")
     p.add_argument("--look", choices=("motion", "point"), default="motion", help="heading rule")
+    p.add_argument("--speed-limit", type=float, default=0.4, help="speed limit, m/s")
+    p.add_argument("--yaw-rate-limit", type=float, default=0.6, help="turn-rate limit, rad/s")
     p.add_argument("--lane-m", type=float, default=1.0, help="sweep lane spacing, m")
     p.add_argument("--sample-s", type=float, default=10.0, help="map sampling interval, s")
     p.add_argument("--out", metavar="DIR", help="keep the run folders here (default: temporary)")
@@ -54,7 +56,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def default_mission(duration_s: float, return_s: float, look: str = "motion") -> Any:
+def default_mission(
+    duration_s: float,
+    return_s: float,
+    look: str = "motion",
+    speed_limit_mps: float = 0.4,
+    yaw_rate_limit_rps: float = 0.6,
+) -> Any:
     """The bench's mission: explore the room less 0.5 m, then return (run world of the
     default start, scene (-2, 0, 1.25) facing +x)."""
     from cans.config.mission import parse_mission
@@ -67,6 +75,8 @@ bounds_hi_m = [5.0, 3.0, 1.75]
 [active]
 duration_s = {duration_s}
 look = "{look}"
+speed_limit_mps = {speed_limit_mps}
+yaw_rate_limit_rps = {yaw_rate_limit_rps}
 [[task]]
 type = "explore"
 box_lo_m = [-0.5, -2.5, -1.25]
@@ -260,7 +270,9 @@ def main(args: argparse.Namespace) -> int:
     ]
     args.overrides = overrides
     cfg = config_from_args(args)
-    mission = default_mission(args.duration_s, args.return_s, args.look)
+    mission = default_mission(
+        args.duration_s, args.return_s, args.look, args.speed_limit, args.yaw_rate_limit
+    )
     runs = [r.strip() for r in args.runs.split(",")]
     root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="cans-bench-mission-"))
     results = []
