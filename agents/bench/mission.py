@@ -45,6 +45,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--return-s", type=float, default=25.0, help="time left for the return, s")
     p.add_argument("--rate-hz", type=int, default=15, help="frame rate of the synthetic camera")
     p.add_argument("--look", choices=("motion", "point"), default="motion", help="heading rule")
+    p.add_argument(
+        "--sweep-speed",
+        type=float,
+        help="sweep speed, m/s (default: the mission run's mean speed; needed with --runs sweep)",
+    )
     p.add_argument("--speed-limit", type=float, default=0.4, help="speed limit, m/s")
     p.add_argument("--yaw-rate-limit", type=float, default=0.6, help="turn-rate limit, rad/s")
     p.add_argument("--lane-m", type=float, default=1.0, help="sweep lane spacing, m")
@@ -284,7 +289,10 @@ def main(args: argparse.Namespace) -> int:
             if not args.json:
                 print(_line(m), flush=True)
         if "sweep" in runs:
-            speed = (m["distance_m"] / args.duration_s) if m else 0.25
+            if args.sweep_speed is not None:
+                speed = args.sweep_speed
+            else:
+                speed = (m["distance_m"] / args.duration_s) if m else 0.1
             w = _run("sweep", seed, args, cfg, root / f"seed{seed}" / "sweep", mission,
                      speed_mps=max(speed, 0.05))  # fmt: skip
             results.append(w)
