@@ -490,8 +490,9 @@ class Mission:
                 q = np.array([cent[j, 0], cent[j, 1], z])
                 if self._blacklisted(k, q):
                     continue
-                why = self.goal_problem(q, snap) or why
-                if not self.goal_problem(q, snap):
+                prob = self.goal_problem(q, snap)
+                why = prob or why
+                if not prob:
                     w.initial_gain = float(g_all[j])
                     w.stuck_since = None
                     return q, "active", f"exploring (coverage {cov:.3f})"
