@@ -31,6 +31,8 @@ COMMAND_MODULES = [
     "subscribe",
     "run",
     "eval",
+    "export_map",
+    "view",
     "demo",
     "mission",
 ]

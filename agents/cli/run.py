@@ -15,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--source",
         required=True,
         metavar="SRC",
-        help="tum:PATH | oni:FILE | openni[:URI] | mat:FILE | synthetic[:SEED]",
+        help="tum:PATH | oni:FILE | openni[:URI] | mat:FILE | bag:FILE | synthetic[:SEED]",
     )
     p.add_argument("--out", required=True, metavar="DIR", help="run folder")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
@@ -38,6 +38,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="carry out a mission file (docs/mission.md); with synthetic[:SEED] the camera "
         "follows the plans (lockstep only)",
     )
+    p.add_argument(
+        "--viz",
+        metavar="TARGET",
+        help="rerun viewer (extra: viz): spawn, save:FILE.rrd or connect[:HOST:PORT]; realtime: "
+        "the viz agent logs the live run at its own rate; lockstep: the finished run is logged",
+    )
     add_config_options(p)
     p.set_defaults(func=_run)
 
@@ -45,6 +51,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     from cans.agents.cli import config_from_args
 
+    if args.viz:
+        from cans.agents.nodes.viz import import_rerun, parse_viz_target
+
+        parse_viz_target(args.viz)
+        import_rerun()  # says how to install the extra before anything runs
+        if args.mode == "realtime":
+            args.overrides = [
+                *args.overrides,
+                "launch.agents.viz.enabled=true",
+                f"launch.viz.target={args.viz}",
+            ]
     cfg = config_from_args(args)
     mission = None
     if getattr(args, "mission", None):
@@ -67,8 +84,13 @@ def _run(args: argparse.Namespace) -> int:
 
         # the sensor agent opens the source in its own process: check SRC before DIR is touched
         spec = parse_src(args.source)
-        if spec.scheme in ("tum", "oni", "mat") and not Path(spec.arg).exists():
-            raise DataError(f"--source {args.source!r}: {spec.arg!r} does not exist")
+        path = spec.arg
+        if spec.scheme == "bag":
+            from cans.imaging.sources.bag import parse_bag_arg
+
+            path = str(parse_bag_arg(spec.arg or "")[0])
+        if spec.scheme in ("tum", "oni", "mat", "bag") and not Path(path).exists():
+            raise DataError(f"--source {args.source!r}: {path!r} does not exist")
         check_agent_endpoints(cfg.launch)  # before --force removes anything
         prepare_run_dir(args.out, resume=args.resume, force=args.force)
         return run_realtime(cfg, args.source, args.out, args.rate, frames=args.frames)
@@ -92,4 +114,10 @@ def _run(args: argparse.Namespace) -> int:
         if "active" in s:
             brief["active"] = {k: s["active"][k] for k in ("collisions", "distance_m")}
     print(json.dumps(brief, indent=1, sort_keys=True))
+    if args.viz:
+        from cans.agents.nodes.viz import log_run_folder, open_recording
+
+        rec = open_recording(args.viz)
+        log_run_folder(rec, args.out, image_every=10, config=cfg)
+        rec.flush()
     return 0

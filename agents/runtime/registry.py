@@ -18,6 +18,7 @@ AGENTS: dict[str, str] = {
     "planner": "cans.agents.nodes.planner:PlannerAgent",
     "query": "cans.agents.nodes.query:QueryAgent",
     "mission": "cans.agents.nodes.mission:MissionAgent",
+    "viz": "cans.agents.nodes.viz:VizAgent",
 }
 
 
