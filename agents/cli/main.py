@@ -34,6 +34,7 @@ COMMAND_MODULES = [
     "export_map",
     "view",
     "demo",
+    "mission",
 ]
 
 
