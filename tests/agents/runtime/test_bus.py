@@ -88,6 +88,7 @@ def test_key_expr_builds_every_topic():
         "QUERY": "kvdb/query",
         "GOAL": "planning/goal",
         "TRAJECTORY": "planning/trajectory",
+        "MISSION_STATUS": "mission/status",
     }
     assert {t.name: t.value for t in Topic} == expected
     for t in Topic:
