@@ -16,6 +16,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 
 import pytest
 from realtime_harness import ROOT, env, free_port, launch_log, manifest, write_config
@@ -121,14 +122,22 @@ def _crossing(tmp_path, prefix_a, prefix_b, addr_a, addr_b):
         line = helper.stdout.readline()
         assert line.startswith("ready"), (line, launch_log(out))
         helper.wait(20)
-        # the map writer fills 50 features within 0.1 s of its start; ask for the first ten
-        q = subprocess.run(
-            [*prefix_b, sys.executable, "-m", "cans.agents.cli", "query", "--connect", ep_a,
-             "--range", "x=0:9", "--json", "--timeout", "5"],
-            env=env(), cwd=ROOT, capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
-        assert q.returncode == 0, q.stderr
-        ids = [f["id"] for f in json.loads(q.stdout)["features"]]
+        # the map writer adds one feature per step up to 50 (its first publications also load
+        # the shared view's kernels, seconds on a fresh install): ask until the first ten are
+        # there, every answer being a prefix of them
+        deadline = time.monotonic() + 60.0
+        while True:
+            q = subprocess.run(
+                [*prefix_b, sys.executable, "-m", "cans.agents.cli", "query", "--connect", ep_a,
+                 "--range", "x=0:9", "--json", "--timeout", "5"],
+                env=env(), cwd=ROOT, capture_output=True, text=True, timeout=60,
+            )  # fmt: skip
+            assert q.returncode == 0, q.stderr
+            ids = [f["id"] for f in json.loads(q.stdout)["features"]]
+            assert ids == list(range(len(ids))), ids
+            if ids == list(range(10)) or time.monotonic() > deadline:
+                break
+            time.sleep(0.2)
         assert ids == list(range(10)), ids
         s = subprocess.run(
             [*prefix_b, sys.executable, "-m", "cans.agents.cli", "subscribe", "goal",
