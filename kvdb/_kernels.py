@@ -148,13 +148,7 @@ def kv_lower(ys, k, m, q, a):
         lo = 0
     if hi < n and ys[hi] < a:
         hi = n
-    while lo < hi:
-        mid = (lo + hi) >> 1
-        if ys[mid] < a:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo
+    return _bs_lower_in(ys, lo, hi, a)
 
 
 @njit(cache=True, inline="always")
@@ -181,13 +175,7 @@ def kv_upper(ys, k, m, q, b):
         lo = 0
     if hi < n and not ys[hi] > b:
         hi = n
-    while lo < hi:
-        mid = (lo + hi) >> 1
-        if ys[mid] > b:
-            hi = mid
-        else:
-            lo = mid + 1
-    return lo
+    return _bs_upper_in(ys, lo, hi, b)
 
 
 @njit(cache=True, inline="always")
