@@ -89,13 +89,12 @@ def _merges(path: Path) -> dict[int, int]:
 
 def _confirmed_ids(path: Path) -> tuple[set[int], set[int]]:
     """(ids with n_obs >= 2, ids with n_obs == 1) committed in ``map.sqlite`` now."""
-    from cans.kvdb.persist import load_sqlite_store
+    from cans.kvdb.persist import read_feature_rows
 
     if not path.exists():
         return set(), set()
-    rows = load_sqlite_store(path).rows()
-    pairs = list(zip(rows.ids.tolist(), rows.n_obs.tolist(), strict=True))
-    return {i for i, n in pairs if n >= 2}, {i for i, n in pairs if n < 2}
+    rows = read_feature_rows(path, ["n_obs"])  # (id, kind, n_obs): no index is built
+    return {i for i, _, n in rows if n >= 2}, {i for i, _, n in rows if n < 2}
 
 
 class _Watch:
