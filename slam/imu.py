@@ -49,6 +49,7 @@ from cans.config.errors import InputError
 from cans.config.slam import SlamConfig
 from cans.config.validation import check_array
 from cans.slam.covariance import CovarianceGuard
+from cans.slam.frontend import initial_pose
 from cans.slam.odometry import relative_pose_covariance
 from cans.slam.ukf import SlamState, _exp, _log, _rotation_mean
 
@@ -126,10 +127,6 @@ def check_imu_samples(
     return np.ascontiguousarray(s)
 
 
-#: Camera optical axes (x right, y down, z forward) in a z-up world looking along +x.
-_R_WORLD_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-
-
 def level_from_accelerometer(samples: np.ndarray | None) -> np.ndarray:
     """(4, 4) initial ``T_world_camera`` whose world is z-up by the mean specific force.
 
@@ -145,28 +142,12 @@ def level_from_accelerometer(samples: np.ndarray | None) -> np.ndarray:
         The camera at the origin; world z along the measured "up" (the specific force at rest),
         world x along the camera's optical axis projected onto the horizontal. Without a usable
         accelerometer (none, or a norm outside 8–11.6 m/s²), the level-camera assumption: world
-        x = optical z, y = −optical x, z = −optical y.
+        x = optical z, y = −optical x, z = −optical y. The same levelling as
+        :func:`cans.slam.frontend.initial_pose` with ``mode="gravity"``.
     """
-    T = np.eye(4)
-    T[:3, :3] = _R_WORLD_OPTICAL
     if samples is None or len(samples) == 0:
-        return T
-    s = np.asarray(samples, dtype=np.float64)
-    acc = s[:, 4:7][np.all(np.isfinite(s[:, 4:7]), axis=1)]
-    if not len(acc):
-        return T
-    a = acc.mean(axis=0)
-    n = float(np.linalg.norm(a))
-    if not 8.0 < n < 11.6:
-        return T
-    up = a / n
-    fwd = np.array([0.0, 0.0, 1.0]) - up[2] * up
-    if np.linalg.norm(fwd) < 1e-3:
-        return T
-    fwd /= np.linalg.norm(fwd)
-    left = np.cross(up, fwd)
-    T[:3, :3] = np.vstack([fwd, left, up])  # rows: world axes in the camera frame
-    return T
+        return initial_pose("gravity", None)
+    return initial_pose("gravity", np.asarray(samples, dtype=np.float64))
 
 
 # -- manifold hooks (two rotation blocks) -----------------------------------------------------
