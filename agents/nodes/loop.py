@@ -25,12 +25,12 @@ from scipy.spatial.transform import Rotation
 from cans.agents.nodes.match import feature_arrays
 from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
+from cans.agents.runtime.run_folder import TrajectoryWriter
 from cans.slam.evaluation import read_tum_trajectory
 from cans.slam.loop import LoopCloser
 from cans.slam.odometry import VisualOdometry
 from cans.slam.place import place_arrays
 from cans.slam.posegraph import edge_covariance_from_information
-from cans.slam.ukf import quat_from_matrix
 
 __all__ = ["LoopAgent"]
 
@@ -136,20 +136,17 @@ class LoopAgent(Agent):
             return
         online = Path(out) / "trajectory_online.tum"
         os.replace(path, online)
-        lines = []
-        for i, t in enumerate(traj.stamps_s):
-            T = np.eye(4)
-            T[:3, :3] = Rotation.from_quat(traj.quat_xyzw[i]).as_matrix()
-            T[:3, 3] = traj.positions_m[i]
-            key = self._key_of_stamp.get(round(float(t), 6))
-            if key is not None:
-                T = self.closer.corrected_pose(key, T)
-            q = quat_from_matrix(T[:3, :3])
-            p = T[:3, 3]
-            lines.append(
-                f"{t:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} {q[0]:.6f} {q[1]:.6f} {q[2]:.6f} "
-                f"{q[3]:.6f}\n"
-            )
-        path.write_text("".join(lines), encoding="utf-8")
+        writer = TrajectoryWriter(out, resume=False)  # a new trajectory.tum, the corrected one
+        try:
+            for i, t in enumerate(traj.stamps_s):
+                T = np.eye(4)
+                T[:3, :3] = Rotation.from_quat(traj.quat_xyzw[i]).as_matrix()
+                T[:3, 3] = traj.positions_m[i]
+                key = self._key_of_stamp.get(round(float(t), 6))
+                if key is not None:
+                    T = self.closer.corrected_pose(key, T)
+                writer.write(float(t), T)
+        finally:
+            writer.close()
         _log.info("loop: %d closures over %d keyframes", len(self.closer.closures),
                   len(self.closer.keyframes))  # fmt: skip
