@@ -19,8 +19,8 @@ Colour and depth are paired one-to-one by nearest stamp within ``max_association
 is its colour stamp. Depth is assumed registered to the colour image (as in TUM's bags and an
 OpenNI driver's ``depth_registered`` topics): a depth image of another size is an error.
 
-A damaged bag (a ROS 1 bag without its index, a truncated ``.mcap``, a chunk that does not
-decode) is read record by record up to the damage: the frames before it are yielded and
+A damaged bag (a ROS 1 bag without its index, a truncated ``.mcap`` or ``.db3``, a chunk that
+does not decode) is read record by record (a ``.db3`` row by row) up to the damage: the frames before it are yielded and
 :attr:`BagSource.damage` says where reading stopped.
 """
 
@@ -29,6 +29,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import sqlite3
 import struct
 from collections.abc import Iterable, Iterator
 from io import BytesIO
@@ -334,6 +335,82 @@ class _McapScan:
         pass
 
 
+class _Db3Scan:
+    """A ROS 2 SQLite bag (``.db3``) read row by row in insertion order, up to the first
+    damaged page: what a bag cut short by a crash or a full disk still holds.
+
+    SQLite refuses a file shorter than its header says ("database disk image is malformed")
+    unless ``writable_schema`` is on, which makes it trust the file's real size; the file is
+    opened read-only, so nothing is written.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.ros2 = True
+        self.path = path
+        self._ts = _typestore(True)
+        self.damage = None
+        self._good_rows: int | None = None
+        try:
+            con = self._connect()
+            try:
+                rows = con.execute("SELECT id, name, type FROM topics").fetchall()
+            finally:
+                con.close()
+        except sqlite3.DatabaseError as exc:
+            raise DataError(f"{path}: cannot read its topics table ({exc})") from None
+        self._topic_of = {int(i): (str(name), str(msgtype)) for i, name, msgtype in rows}
+        counts: dict[str, list] = {}
+        for topic, msgtype, _t, _raw in self._scan(record_damage=True):
+            counts.setdefault(topic, [msgtype, 0])[1] += 1
+        self.topics = {k: (v[0], v[1]) for k, v in counts.items()}
+
+    def _connect(self) -> sqlite3.Connection:
+        con = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True)
+        con.execute("PRAGMA writable_schema = ON")
+        return con
+
+    def _scan(self, record_damage: bool = False) -> Iterator[tuple[str, str, int, bytes]]:
+        con = self._connect()
+        n = 0
+        last_t: int | None = None
+        try:
+            cur = con.execute("SELECT topic_id, timestamp, data FROM messages ORDER BY id")
+            while self._good_rows is None or n < self._good_rows:
+                try:
+                    row = cur.fetchone()
+                except sqlite3.DatabaseError as exc:
+                    if record_damage:
+                        after = (
+                            "" if last_t is None else f", after the one at {last_t * 1e-9:.6f} s"
+                        )
+                        self.damage = (
+                            f"{self.path}: damaged or truncated at message {n + 1}{after} ({exc})"
+                        )
+                    break
+                if row is None:
+                    break
+                n += 1
+                last_t = int(row[1])
+                if int(row[0]) in self._topic_of:
+                    yield (*self._topic_of[int(row[0])], last_t, bytes(row[2]))
+        finally:
+            con.close()
+            if record_damage:
+                self._good_rows = n
+
+    def messages(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
+        wanted = set(topics)
+        for topic, _msgtype, t_ns, raw in self._scan():
+            if topic in wanted:
+                yield topic, int(t_ns), raw
+
+    def deserialize(self, raw: bytes, msgtype: str) -> Any:
+        return self._ts.deserialize_cdr(raw, msgtype)
+
+    def close(self) -> None:
+        pass
+
+
 def _open_backend(path: Path):
     """The healthy reader of the bag at ``path``, or a record-by-record scan when its index,
     summary or footer is damaged; DataError when neither reads it."""
@@ -344,14 +421,15 @@ def _open_backend(path: Path):
     except Exception as exc:  # rosbags: AnyReaderError, ReaderError, KeyError, ... on damage
         first = f"{type(exc).__name__}: {exc}"
     scan: Path | None = None
-    if path.is_file() and path.suffix in (".bag", ".mcap"):
+    if path.is_file() and path.suffix in (".bag", ".mcap", ".db3"):
         scan = path
     elif path.is_dir():
-        mcaps = sorted(path.glob("*.mcap"))
-        scan = mcaps[0] if len(mcaps) == 1 else None
+        files = sorted(path.glob("*.mcap")) or sorted(path.glob("*.db3"))
+        scan = files[0] if len(files) == 1 else None
     if scan is not None:
+        scanners = {".bag": _Ros1Scan, ".mcap": _McapScan, ".db3": _Db3Scan}
         try:
-            backend = _Ros1Scan(scan) if scan.suffix == ".bag" else _McapScan(scan)
+            backend = scanners[scan.suffix](scan)
         except DataError:
             raise
         except OSError as exc:

@@ -202,7 +202,7 @@ def test_inspect_a_truncated_bag_says_where_it_stopped(capsys, tmp_path: Path) -
     assert f"of {size // 2}" in out
 
 
-def test_a_damaged_db3_is_one_line(capsys, tmp_path: Path) -> None:
+def test_a_truncated_db3_is_read_up_to_the_damage(capsys, tmp_path: Path) -> None:
     from cans.imaging.sources.bag import write_bag
 
     bag = tmp_path / "d"
@@ -210,6 +210,21 @@ def test_a_damaged_db3_is_one_line(capsys, tmp_path: Path) -> None:
     db = next(bag.glob("*.db3"))
     with db.open("r+b") as fh:
         fh.truncate(db.stat().st_size // 2)
+    code, out, _ = _run(capsys, "sources", "inspect", f"bag:{bag}")
+    assert code == 0
+    frames = int(out.split("frames            ")[1].split()[0])
+    assert 0 < frames < 6
+    assert f"stopped early     {db}: damaged or truncated at message" in out
+
+
+def test_a_db3_cut_inside_its_tables_is_one_line(capsys, tmp_path: Path) -> None:
+    from cans.imaging.sources.bag import write_bag
+
+    bag = tmp_path / "d"
+    write_bag(_frames_320(6), bag, storage="sqlite3")
+    db = next(bag.glob("*.db3"))
+    with db.open("r+b") as fh:
+        fh.truncate(4096)  # the first page only: no topics table left
     code, _, err = _run(capsys, "sources", "inspect", f"bag:{bag}")
     assert code == 2 and len(err.strip().splitlines()) == 1
-    assert "cannot read as a ROS bag" in err and "malformed" in err
+    assert "cannot read its topics table" in err

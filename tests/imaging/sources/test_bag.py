@@ -357,8 +357,17 @@ def test_not_a_bag(tmp_path: Path) -> None:
         open_source(f"bag:{tmp_path / 'missing.bag'}")
 
 
-@pytest.mark.parametrize("name", ["cut.bag", "cut_ros2"])
-def test_truncated_bag_yields_frames_before_the_damage(tmp_path: Path, name: str) -> None:
+@pytest.mark.parametrize(
+    ("name", "storage", "where"),
+    [
+        ("cut.bag", None, "truncated at byte"),
+        ("cut_ros2", None, "truncated at byte"),
+        ("cut_db3", "sqlite3", "truncated at message"),
+    ],
+)
+def test_truncated_bag_yields_frames_before_the_damage(
+    tmp_path: Path, name: str, storage: str | None, where: str
+) -> None:
     # 320x240: about two frames per 1 MiB chunk of rosbags' writers, so a cut keeps some chunks
     intr = Intrinsics(260.0, 260.0, 160.0, 120.0, 320, 240)
     frames = [
@@ -372,14 +381,15 @@ def test_truncated_bag_yields_frames_before_the_damage(tmp_path: Path, name: str
         for k in range(20)
     ]
     out = tmp_path / name
-    write_bag(frames, out)
-    file = out if out.suffix == ".bag" else next(out.glob("*.mcap"))
+    write_bag(frames, out, **({"storage": storage} if storage else {}))
+    file = out if out.suffix == ".bag" else next(out.glob("*.mcap")) if not storage else None
+    file = file or next(out.glob("*.db3"))
     size = file.stat().st_size
     with file.open("r+b") as fh:
         fh.truncate(int(size * 0.6))
     with BagSource(out) as src:
         got = list(src)
-        assert src.damage is not None and "truncated at byte" in src.damage
+        assert src.damage is not None and where in src.damage
     assert 0 < len(got) < 20
     for f, g in zip(frames, got, strict=False):
         np.testing.assert_array_equal(g.rgb, f.rgb)
