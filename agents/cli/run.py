@@ -115,9 +115,9 @@ def _run(args: argparse.Namespace) -> int:
             brief["active"] = {k: s["active"][k] for k in ("collisions", "distance_m")}
     print(json.dumps(brief, indent=1, sort_keys=True))
     if args.viz:
-        from cans.agents.nodes.viz import log_run_folder, open_recording
+        from cans.agents.nodes.viz import flush_recording, log_run_folder, open_recording
 
         rec = open_recording(args.viz)
         log_run_folder(rec, args.out, image_every=10, config=cfg)
-        rec.flush()
+        flush_recording(rec, args.viz)
     return 0

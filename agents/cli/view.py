@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 VIZ_HELP = (
-    "spawn (a local viewer), save:FILE.rrd (a recording to open later with 'rerun FILE.rrd') "
+    "spawn[:PORT] (a local viewer), save:FILE.rrd (a recording to open later with 'rerun FILE.rrd') "
     "or connect[:HOST:PORT] (a running viewer, default 127.0.0.1:9876)"
 )
 
@@ -40,7 +40,13 @@ def _view(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from cans.agents.cli import config_from_args
-    from cans.agents.nodes.viz import import_rerun, log_run_folder, open_recording, parse_viz_target
+    from cans.agents.nodes.viz import (
+        flush_recording,
+        import_rerun,
+        log_run_folder,
+        open_recording,
+        parse_viz_target,
+    )
     from cans.config import DataError, InputError
 
     parse_viz_target(args.viz)  # a malformed target before anything is read
@@ -60,7 +66,7 @@ def _view(args: argparse.Namespace) -> int:
     got = log_run_folder(
         rec, run, gt, image_every=args.images, labels=args.labels, config=config_from_args(args)
     )
-    rec.flush()
+    flush_recording(rec, args.viz)
     print(
         f"{args.viz}: {got['poses']} poses, {got['ellipsoids']} ellipsoids, {got['prisms']} "
         f"prisms, {got['merges']} merges, {got['timing_frames']} frames of timing, "

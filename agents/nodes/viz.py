@@ -30,6 +30,9 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import os
+import shutil
+import sys
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -46,8 +49,10 @@ __all__ = [
     "VizAgent",
     "import_rerun",
     "log_run_folder",
+    "flush_recording",
     "open_recording",
     "parse_viz_target",
+    "viewer_executable",
 ]
 
 _log = logging.getLogger(__name__)
@@ -69,19 +74,24 @@ def import_rerun():
 
 
 def parse_viz_target(target: str) -> tuple[str, str | None]:
-    """``spawn`` | ``save:FILE.rrd`` | ``connect[:ADDR]`` as (mode, argument).
+    """``spawn[:PORT]`` | ``save:FILE.rrd`` | ``connect[:ADDR]`` as (mode, argument).
 
-    ``ADDR`` is ``HOST:PORT`` (a viewer's gRPC port, default ``127.0.0.1:9876``) or a full
+    ``PORT`` is the spawned viewer's gRPC port (default 9876, rerun's); ``ADDR`` is
+    ``HOST:PORT`` (a viewer's gRPC port, default ``127.0.0.1:9876``) or a full
     ``rerun+http://…/proxy`` URL.
 
     Raises
     ------
     InputError
-        Another form, or ``save:`` without a file.
+        Another form, ``save:`` without a file, or a port that is not 1–65535.
     """
     mode, sep, arg = str(target).partition(":")
-    if mode == "spawn" and not sep:
-        return "spawn", None
+    if mode == "spawn":
+        if not sep:
+            return "spawn", None
+        if not arg.isdigit() or not 0 < int(arg) < 65536:
+            raise InputError(f"--viz {target!r}: expected spawn or spawn:PORT (1-65535)")
+        return "spawn", arg
     if mode == "save":
         if not arg:
             raise InputError("--viz save:FILE.rrd needs a file name")
@@ -104,10 +114,47 @@ def open_recording(target: str, name: str = "cans", *, recording_id: str | None 
         elif mode == "connect":
             rec.connect_grpc(arg)
         else:
-            rec.spawn()
+            if sys.platform.startswith("linux") and not (
+                os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+            ):
+                raise DataError(
+                    f"--viz {target}: no display (DISPLAY and WAYLAND_DISPLAY are not set) for "
+                    "a viewer window; use save:FILE.rrd, or connect:HOST:PORT to a viewer "
+                    "running elsewhere"
+                )
+            kwargs: dict[str, Any] = {"port": int(arg) if arg else 9876, "recording": rec}
+            exe = viewer_executable()
+            if exe is not None:
+                kwargs["executable_path"] = exe
+            rr.spawn(**kwargs)
+    except DataError:
+        raise
     except Exception as exc:  # rerun raises its own kinds (no viewer binary, no display...)
         raise DataError(f"--viz {target}: cannot open the recording: {exc}") from exc
     return rec
+
+
+def flush_recording(recording: Any, target: str) -> None:
+    """Wait until ``recording`` has sent everything; :class:`DataError` when the viewer it
+    sends to cannot be reached (a spawned viewer that found no display exits at once, a
+    ``connect`` address where nothing listens)."""
+    try:
+        recording.flush()
+    except Exception as exc:  # rerun's RuntimeError "gRPC has been unable to connect ..."
+        spawned = str(target).startswith("spawn")
+        hint = " (a spawned viewer needs a display; try save:FILE.rrd)" if spawned else ""
+        raise DataError(f"--viz {target}: the viewer is not reachable{hint}: {exc}") from None
+
+
+def viewer_executable() -> str | None:
+    """The ``rerun`` viewer to spawn: the one on ``PATH``, else the one installed beside this
+    Python (a virtual environment's ``bin``, which is not on ``PATH`` unless activated); None
+    lets rerun search (and say how to install it)."""
+    found = shutil.which("rerun")
+    if found:
+        return found
+    beside = Path(sys.executable).parent / "rerun"
+    return str(beside) if beside.is_file() and os.access(beside, os.X_OK) else None
 
 
 def _rot_quat(T: np.ndarray) -> np.ndarray:
@@ -521,7 +568,10 @@ class VizAgent(Agent):
     def finish(self) -> None:
         rec = getattr(self, "rec", None)
         if rec is not None:
-            rec.flush()
+            try:
+                flush_recording(rec, self.config.launch.viz.target)
+            except DataError as exc:  # the run's outputs do not depend on the viewer
+                _log.warning("%s", exc)
 
     def close(self) -> None:
         self.finish()

@@ -5,7 +5,12 @@ extra, ``--viz`` says how to install it."""
 from __future__ import annotations
 
 import json
+import os
+import signal
+import socket
+import subprocess
 import sys
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -14,11 +19,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cans.agents.cli import main
-from cans.agents.nodes.viz import INSTALL_HINT, VizAgent, parse_viz_target
+from cans.agents.nodes.viz import INSTALL_HINT, VizAgent, parse_viz_target, viewer_executable
 from cans.agents.runtime.agent import RunContext
 from cans.agents.runtime.bus import InProcessBus, Topic
 from cans.agents.runtime.messages import RGBDFrameMsg, SlamStateMsg
-from cans.config import InputError, load_config
+from cans.config import DataError, InputError, load_config
 from cans.imaging.sources.synthetic import SyntheticSource
 from cans.imaging.sources.tum import tum_pose_line
 from cans.kvdb.store import Store
@@ -26,13 +31,23 @@ from cans.kvdb.store import Store
 N = 12
 
 
-def _rrd(path: Path) -> tuple[Counter, dict]:
-    """Rows per entity, and per entity the last record batch (as Python values)."""
+def _rrd(path: Path, *, streamed: bool = False) -> tuple[Counter, dict]:
+    """Rows per entity, and per entity the last record batch (as Python values).
+
+    ``streamed``: a file a viewer wrote with ``--save`` as the data came in, which has no
+    footer (rerun warns, then scans the whole file)."""
+    import warnings
+
     from rerun.chunk import RrdReader
+    from rerun.error_utils import RerunWarning
 
     rows: Counter = Counter()
     last: dict = {}
-    for chunk in RrdReader(path).stream():
+    with warnings.catch_warnings():
+        if streamed:
+            warnings.filterwarnings("ignore", "RRD file has no footer", RerunWarning)
+        reader = RrdReader(path)
+    for chunk in reader.stream():
         rows[chunk.entity_path] += chunk.num_rows
         batch = chunk.to_record_batch()
         # log_time and stamp (ns) do not convert to datetime without pandas
@@ -195,3 +210,119 @@ def test_lockstep_run_with_viz_saves_images_and_labels(tmp_path: Path, capsys) -
     rows, last = _rrd(out)
     assert rows["/world/camera/image/labels"] == 3  # frames 0, 4, 8
     assert rows["/world/camera/image"] == 3  # the pinhole of each
+
+
+# --------------------------------------------------------------------------- live viewers
+# ``--viz connect:HOST:PORT`` and ``--viz spawn[:PORT]`` against a real rerun viewer process:
+# rerun's own binary (installed with rerun-sdk) run headless with ``--save`` listens on a
+# loopback port and writes what it receives to an .rrd file that rerun's reader reads back.
+# For ``spawn``, a ``rerun`` wrapper first on PATH adds ``--save`` to the command line rerun's
+# ``spawn`` builds, so the spawned viewer needs no display.
+
+RERUN = viewer_executable()
+needs_viewer = pytest.mark.skipif(RERUN is None, reason="the rerun viewer binary is not installed")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_listening(port: int, timeout_s: float = 20.0) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise AssertionError(f"no viewer listening on 127.0.0.1:{port} after {timeout_s} s")
+
+
+def _stop(pid: int) -> None:
+    """SIGINT (rerun then closes its .rrd), SIGKILL if it lingers."""
+    try:
+        os.kill(pid, signal.SIGINT)
+    except ProcessLookupError:
+        return
+    end = time.monotonic() + 10.0
+    while time.monotonic() < end:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        try:  # our child: reap it, or it stays a zombie that kill(0) still finds
+            if os.waitpid(pid, os.WNOHANG)[0] == pid:
+                return
+        except ChildProcessError:
+            pass
+        time.sleep(0.1)
+    os.kill(pid, signal.SIGKILL)
+
+
+@needs_viewer
+@pytest.mark.timeout(120)
+def test_connect_streams_the_run_to_a_running_viewer(tmp_path: Path, capsys) -> None:
+    run = _run_folder(tmp_path)
+    port = _free_port()
+    got = tmp_path / "received.rrd"
+    viewer = subprocess.Popen(
+        [RERUN, "--port", str(port), "--save", str(got)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        _wait_listening(port)
+        assert main(["view", str(run), "--viz", f"connect:127.0.0.1:{port}", "--images", "0"]) == 0
+        assert "12 poses, 2 ellipsoids, 1 prisms" in capsys.readouterr().out
+    finally:
+        _stop(viewer.pid)
+        viewer.wait(timeout=10)
+    rows, last = _rrd(got, streamed=True)
+    assert rows["/world/camera"] == N
+    assert rows["/world/map/ellipsoids"] == 1 and rows["/world/map/prisms"] == 1
+    assert last["/world/map/ellipsoids"]["Ellipsoids3D:labels"] == [["3", "5"]]
+
+
+@needs_viewer
+@pytest.mark.timeout(120)
+def test_spawn_starts_the_viewer_found_beside_python(tmp_path: Path, capsys, monkeypatch) -> None:
+    run = _run_folder(tmp_path)
+    port = _free_port()
+    got = tmp_path / "spawned.rrd"
+    pid_file = tmp_path / "viewer.pid"
+    wrapper_dir = tmp_path / "bin"
+    wrapper_dir.mkdir()
+    wrapper = wrapper_dir / "rerun"
+    wrapper.write_text(f'#!/bin/sh\necho $$ > "{pid_file}"\nexec "{RERUN}" "$@" --save "{got}"\n')
+    wrapper.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{wrapper_dir}{os.pathsep}{os.environ.get('PATH', '')}")
+    monkeypatch.setenv("DISPLAY", ":cans-test")  # never opened: --save runs without a window
+    try:
+        assert main(["view", str(run), "--viz", f"spawn:{port}", "--images", "0"]) == 0
+        assert "12 poses" in capsys.readouterr().out
+    finally:
+        if pid_file.is_file():
+            _stop(int(pid_file.read_text()))
+    rows, _ = _rrd(got, streamed=True)
+    assert rows["/world/camera"] == N and rows["/world/map/prisms"] == 1
+
+
+def test_spawn_without_a_display_is_one_line(tmp_path: Path, capsys, monkeypatch) -> None:
+    run = _run_folder(tmp_path)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the display check is Linux's")
+    assert main(["view", str(run), "--viz", "spawn"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no display" in err[0] and "save:FILE.rrd" in err[0]
+
+
+def test_connect_to_nothing_is_a_clear_error(tmp_path: Path) -> None:
+    from cans.agents.nodes.viz import flush_recording, open_recording
+
+    rec = open_recording(f"connect:127.0.0.1:{_free_port()}")
+    rec.log("x", __import__("rerun").Points3D([[0.0, 0.0, 0.0]]))
+    with pytest.raises(DataError, match="not reachable"):
+        flush_recording(rec, "connect")
