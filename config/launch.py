@@ -233,8 +233,22 @@ def default_agents() -> dict[str, AgentSpec]:
             inputs=["imaging/features", "slam/state"], outputs=["match/matches"], store="read"
         ),
         "slam": _spec(
-            inputs=["sensor/imu", "sensor/rgbd", "imaging/features", "match/matches"],
+            inputs=[
+                "sensor/imu",
+                "sensor/rgbd",
+                "imaging/features",
+                "match/matches",
+                "slam/correction",
+            ],
             outputs=["slam/state", "kvdb/buffer"],
+        ),
+        # loop closure off the frame path (slam.loop_closure; cans run turns it on with it)
+        "loop": _spec(
+            enabled=False,
+            inputs=["slam/state", "imaging/features", "sensor/rgbd"],
+            outputs=["slam/correction"],
+            store="read",
+            nice=10,
         ),
         "dbutil": _spec(
             inputs=["kvdb/buffer", "slam/state"], trigger="rate", rate_hz=10.0, store="write"
@@ -302,11 +316,13 @@ class LaunchConfig(Section):
     zenoh: ZenohEndpoints = Field(default_factory=ZenohEndpoints)
     viz: VizSettings = Field(default_factory=VizSettings)
     external_inputs: list[str] = Field(
-        default_factory=lambda: ["planning/goal"],
+        # slam/correction: the loop agent's when it runs, else nobody's (the slam agent then
+        # passes on the identity) or an outside system's (a pose fix)
+        default_factory=lambda: ["planning/goal", "slam/correction"],
         description="Topics produced outside the run (clients), exempt from the producer check",
     )
     stop_order: list[str] = Field(
-        default_factory=lambda: ["sensor", "imaging", "match", "slam", "dbutil"],
+        default_factory=lambda: ["sensor", "imaging", "match", "slam", "loop", "dbutil"],
         description="Agents stopped one after the other (each drained and exited before the "
         "next); the others stop together afterwards",
     )

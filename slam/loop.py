@@ -278,6 +278,14 @@ class LoopCloser:
         return closure
 
     # -- output ---------------------------------------------------------------------------
+    def correction(self) -> np.ndarray:
+        """(4, 4) ``C = T_corrected · T_online⁻¹`` of the newest keyframe (identity before the
+        first): what moves the frames after it, :meth:`corrected_pose`'s map."""
+        if not self.keyframes:
+            return np.eye(4)
+        kf = self.keyframes[-1]
+        return self.graph_pose_guess(kf.key) @ np.linalg.inv(kf.T_online)
+
     def corrected_pose(self, key: int, T_online: np.ndarray) -> np.ndarray:
         """(4, 4) a frame's online pose moved by the correction of the newest keyframe at or
         before it (the pose itself before the first keyframe)."""

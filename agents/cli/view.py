@@ -69,7 +69,8 @@ def _view(args: argparse.Namespace) -> int:
     flush_recording(rec, args.viz)
     print(
         f"{args.viz}: {got['poses']} poses, {got['ellipsoids']} ellipsoids, {got['prisms']} "
-        f"prisms, {got['merges']} merges, {got['timing_frames']} frames of timing, "
+        f"prisms, {got['merges']} merges, {got['loop_closures']} loop closures, "
+        f"{got['timing_frames']} frames of timing, "
         f"{got['images']} frames of images"
         + (f", ground truth ({got['ground_truth']} poses)" if got["ground_truth"] else "")
     )

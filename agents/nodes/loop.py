@@ -1,15 +1,28 @@
-"""The loop agent (lockstep, ``slam.loop_closure``): keyframes, place recognition, pose graph.
+"""The loop agent (``slam.loop_closure``): keyframes, place recognition, pose graph.
 
-Inputs only: every frame's final ``slam/state`` and its ``imaging/features`` (paired by
-stamp), and the ``sensor/rgbd`` frames, whose grey image and depth are kept for keyframes (the
-image check of a closure, :meth:`~cans.slam.odometry.VisualOdometry.match_frames`). The work is
-:class:`~cans.slam.loop.LoopCloser`'s. At the end of the run ``trajectory.tum`` becomes
-``trajectory_online.tum`` (the poses as published) and ``trajectory.tum`` holds the corrected
-poses (each frame moved by its keyframe's correction); ``summary.json`` counts keyframes,
-queries, closures and refusals (``agents.loop.counters``).
+Inputs: every frame's final ``slam/state`` and its ``imaging/features`` (paired by stamp), and
+the ``sensor/rgbd`` frames, whose grey image and depth are kept for keyframes (the image check
+of a closure, :meth:`~cans.slam.odometry.VisualOdometry.match_frames`). The work is
+:class:`~cans.slam.loop.LoopCloser`'s.
 
-Not yet: a realtime process of its own, a ``slam/correction`` topic, moving the map's features
-with their keyframes.
+Outputs:
+
+- ``slam/correction`` (:class:`~cans.agents.runtime.messages.SlamCorrectionMsg`) after each
+  keyframe once a loop has closed: the correction ``C`` of the newest keyframe, which the slam
+  agent passes on in every ``slam/state`` (``correction_*`` fields; corrected pose =
+  ``C · T_online``);
+- ``loops.jsonl``: one record per accepted closure (the two keyframes, their stamps, inliers,
+  residual and the size of the correction);
+- at the end of the run ``trajectory.tum`` becomes ``trajectory_online.tum`` (the poses as
+  published) and ``trajectory.tum`` holds the corrected poses (each frame moved by its
+  keyframe's correction); ``summary.json`` counts keyframes, queries, closures and refusals
+  (``agents.loop.counters``).
+
+Lockstep runs it last in the fixed order; realtime runs it as a process of its own
+(``launch.agents.loop``, enabled when ``slam.loop_closure`` is on), off the frame path: it
+stops after the slam agent, so it has every state when it rewrites ``trajectory.tum``.
+
+Not yet: moving the map's features with their keyframes (the map stays in the online world).
 """
 
 from __future__ import annotations
@@ -25,7 +38,8 @@ from scipy.spatial.transform import Rotation
 from cans.agents.nodes.match import feature_arrays
 from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
-from cans.agents.runtime.run_folder import TrajectoryWriter
+from cans.agents.runtime.messages import SlamCorrectionMsg
+from cans.agents.runtime.run_folder import TrajectoryWriter, append_jsonl
 from cans.slam.evaluation import read_tum_trajectory
 from cans.slam.loop import LoopCloser
 from cans.slam.odometry import VisualOdometry
@@ -45,7 +59,7 @@ class LoopAgent(Agent):
 
     name = "loop"
     inputs = (Topic.STATE, Topic.FEATURES, Topic.RGBD)
-    outputs = ()
+    outputs = (Topic.CORRECTION,)
 
     def __init__(self, bus: Bus, context: RunContext) -> None:
         super().__init__(bus, context)
@@ -54,12 +68,14 @@ class LoopAgent(Agent):
         self._images: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._frames: dict[float, tuple[int, np.ndarray, np.ndarray]] = {}
         self._key_of_stamp: dict[float, int] = {}
+        self._stamp_of_key: dict[int, float] = {}
+        self._newest_s = -np.inf  # the newest stamp seen (source time): what "old" is relative to
         self._vo: VisualOdometry | None = None
 
     def setup(self) -> None:
         self.state_q = self.queue(Topic.STATE, maxlen=64)
         self.feature_q = self.queue(Topic.FEATURES, maxlen=64)
-        self.frame_q = self.queue(Topic.RGBD, maxlen=8)
+        self.frame_q = self.queue(Topic.RGBD, maxlen=16)
 
     def _verify(self, a: int, b: int, guess: np.ndarray):
         ia, ib = self._images.get(a), self._images.get(b)
@@ -105,22 +121,58 @@ class LoopAgent(Agent):
             self._images[key] = (grey, depth)  # before add_frame: the check may need it
             closure = self.closer.add_frame(key, T, c, a, k)
             self._key_of_stamp[stamp] = key
-            if len(self.closer.keyframes) == n_kf:
+            new_keyframe = len(self.closer.keyframes) > n_kf
+            if not new_keyframe:
                 del self._images[key]  # not a keyframe
-            elif len(self._images) > MAX_KEYFRAME_IMAGES:
-                del self._images[min(self._images)]
+            else:
+                self._stamp_of_key[key] = stamp
+                if len(self._images) > MAX_KEYFRAME_IMAGES:
+                    del self._images[min(self._images)]
             if closure is not None:
                 self.counters["closures"] += 1
+                self._record_closure(closure)
+            if new_keyframe and self.closer.closures:
+                self._publish_correction(stamp, key)
             did = True
-        for old in [s for s in self._states if s < now_s - 5.0]:
+        self._newest_s = max([self._newest_s, *self._states, *self._frames])
+        for old in [s for s in self._states if s < self._newest_s - 5.0]:
             del self._states[old]
-        for old in [s for s in self._frames if s < now_s - 5.0]:
+        for old in [s for s in self._frames if s < self._newest_s - 5.0]:
             del self._frames[old]
         self.counters["keyframes"] = len(self.closer.keyframes)
         self.counters["queries"] = self.closer.queries
         self.counters["refused_by_image_check"] = self.closer.unverified
         self.counters["refused_by_correction_gate"] = self.closer.rejected
         return did
+
+    def _record_closure(self, closure) -> None:
+        out = self.context.out_dir
+        if out is None:
+            return
+        append_jsonl(out, "loops.jsonl", [{
+            "key": closure.key,
+            "anchor": closure.anchor,
+            "stamp_s": self._stamp_of_key.get(closure.key),
+            "anchor_stamp_s": self._stamp_of_key.get(closure.anchor),
+            "inliers": closure.inliers,
+            "rms_m": round(closure.rms_m, 6),
+            "correction_m": round(closure.correction_m, 6),
+            "correction_deg": round(closure.correction_deg, 6),
+        }])  # fmt: skip
+
+    def _publish_correction(self, stamp_s: float, key: int) -> None:
+        C = self.closer.correction()
+        self.bus.publish(
+            Topic.CORRECTION,
+            SlamCorrectionMsg(
+                stamp_s=stamp_s,
+                keyframe=key,
+                position_m=C[:3, 3],
+                quat_xyzw=Rotation.from_matrix(C[:3, :3]).as_quat(),
+                closures=len(self.closer.closures),
+            ),
+        )
+        self.counters["corrections"] += 1
 
     def finish(self) -> None:
         out = self.context.out_dir

@@ -60,7 +60,7 @@ class SlamAgent(Agent):
     """Localises the camera against the map (module docstring)."""
 
     name = "slam"
-    inputs = (Topic.RGBD, Topic.IMU, Topic.FEATURES, Topic.MATCHES)
+    inputs = (Topic.RGBD, Topic.IMU, Topic.FEATURES, Topic.MATCHES, Topic.CORRECTION)
     outputs = (Topic.STATE, Topic.BUFFER)
 
     def __init__(self, bus: Bus, context: RunContext) -> None:
@@ -85,6 +85,9 @@ class SlamAgent(Agent):
         self.matches = self.mailbox(Topic.MATCHES)
         self.imu = self.queue(Topic.IMU)
         self.feature_msgs = self.queue(Topic.FEATURES, maxlen=64)
+        # the loop closer's latest correction, passed on in every state (identity until then)
+        self.corrections = self.mailbox(Topic.CORRECTION)
+        self._correction = (np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
         out = self.context.out_dir
         if out is not None:
             self._traj = TrajectoryWriter(out, resume=self.context.resume_trajectory)
@@ -355,6 +358,10 @@ class SlamAgent(Agent):
     # -- output -------------------------------------------------------------------------
     def _publish_state(self) -> None:
         st = self.ukf.state
+        corr = self.corrections.take()
+        if corr is not None:
+            self._correction = (corr.position_m, corr.quat_xyzw)
+            self.counters["corrections"] += 1
         self.bus.publish(
             Topic.STATE,
             SlamStateMsg(
@@ -364,6 +371,8 @@ class SlamAgent(Agent):
                 quat_xyzw=st.quat_xyzw,
                 angular_rate_rps=st.angular_rate_rps,
                 covariance=st.covariance,
+                correction_position_m=self._correction[0],
+                correction_quat_xyzw=self._correction[1],
             ),
         )
 

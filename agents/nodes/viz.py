@@ -11,7 +11,8 @@
 ``world/trajectory/ground_truth``  the ground truth, aligned to the estimate, when known
 ``world/map/ellipsoids``        ellipsoids (``Ellipsoids3D``) labelled with their ids
 ``world/map/prisms``            prisms as boxes (``Boxes3D``) labelled with their ids
-``world/loop_closures``         a segment from each merged feature to the one it merged into
+``world/loop_closures``         a segment between the two keyframes of each loop closure
+``world/map/merges``            a segment from each merged feature to the one it merged into
 ``world/plan``                  the latest planned trajectory (``LineStrips3D``)
 ``world/areas``                 areas of interest (boxes), when a mission gives them
 ``timing/<stage>``              stage times per frame, milliseconds (``Scalars``)
@@ -49,6 +50,7 @@ __all__ = [
     "VizAgent",
     "import_rerun",
     "log_run_folder",
+    "corrected_pose",
     "flush_recording",
     "open_recording",
     "parse_viz_target",
@@ -356,14 +358,27 @@ class RunLogger:
         )
 
     def log_loop_closures(
-        self, segments: Iterable[tuple[Any, Any]], *, static: bool = True
+        self,
+        segments: Iterable[tuple[Any, Any]],
+        labels: Sequence[str] | None = None,
+        *,
+        static: bool = True,
     ) -> None:
-        """Segments between features merged by map upkeep or a loop closure."""
+        """Loop closures: a segment from each closing keyframe's position to its anchor's."""
+        self._segments("world/loop_closures", segments, labels, [250, 180, 0], static)
+
+    def log_merges(self, segments: Iterable[tuple[Any, Any]], *, static: bool = True) -> None:
+        """Segments from each feature the map upkeep merged away to the one it merged into."""
+        self._segments("world/map/merges", segments, None, [160, 160, 255], static)
+
+    def _segments(self, path, segments, labels, colour, static) -> None:
         strips = [np.array([a, b], dtype=np.float64) for a, b in segments]
         if strips:
             self.rec.log(
-                "world/loop_closures",
-                self.rr.LineStrips3D(strips, colors=[[250, 180, 0]]),
+                path,
+                self.rr.LineStrips3D(
+                    strips, colors=[colour], labels=None if labels is None else list(labels)
+                ),
                 static=static,
             )
 
@@ -401,7 +416,8 @@ def log_run_folder(
     recording : rerun.RecordingStream
     run_dir : str or Path
         A ``cans run`` folder (``trajectory.tum`` required; ``map.sqlite``/``map.json``,
-        ``timing.csv``, ``merges.jsonl``, ``groundtruth.txt`` used when present).
+        ``timing.csv``, ``merges.jsonl``, ``loops.jsonl``, ``groundtruth.txt`` used when
+        present).
     gt : cans.slam.evaluation.Trajectory, optional
         Ground truth; aligned to the estimate (Umeyama, as ``cans eval``) before logging.
     image_every : int
@@ -416,7 +432,7 @@ def log_run_folder(
     -------
     dict
         What was logged: ``poses``, ``ellipsoids``, ``prisms``, ``timing_frames``,
-        ``merges``, ``ground_truth`` (poses), ``images`` (frames).
+        ``merges``, ``loop_closures``, ``ground_truth`` (poses), ``images`` (frames).
     """
     from cans.slam.evaluation import associate, read_tum_trajectory, umeyama_alignment
 
@@ -430,6 +446,7 @@ def log_run_folder(
         log.log_pose(k, est.stamps_s[k], est.positions_m[k], est.quat_xyzw[k], path=False)
     log.log_trajectory("estimated", est.positions_m)
     out = {"poses": len(est), "ellipsoids": 0, "prisms": 0, "timing_frames": 0, "merges": 0}
+    out["loop_closures"] = 0
     out["ground_truth"] = 0
     if gt is None and (run / "groundtruth.txt").is_file():
         gt = read_tum_trajectory(run / "groundtruth.txt")
@@ -460,8 +477,9 @@ def log_run_folder(
             pos = rec.get("removed_centroid")
             if b in centroid and (pos is not None or a in centroid):
                 segs.append((pos if pos is not None else centroid[a], centroid[b]))
-        log.log_loop_closures(segs)
+        log.log_merges(segs)
         out["merges"] = len(segs)
+    out["loop_closures"] = _log_loops(log, run / "loops.jsonl", est)
     timing = run / "timing.csv"
     if timing.is_file():
         by_frame: dict[int, dict[str, float]] = {}
@@ -476,6 +494,34 @@ def log_run_folder(
         out["timing_frames"] = len(by_frame)
     out["images"] = _log_source_images(log, run, len(est), image_every, labels, config)
     return out
+
+
+def _log_loops(log: RunLogger, path: Path, est: Any) -> int:
+    """``loops.jsonl``'s closures as segments between the two keyframes' poses in the run's
+    (corrected) trajectory, found by stamp; records without both stamps are skipped."""
+    if not path.is_file() or not len(est):
+        return 0
+    stamps = np.asarray(est.stamps_s, dtype=np.float64)
+
+    def at(t: Any) -> np.ndarray | None:
+        if not isinstance(t, int | float) or not np.isfinite(t):
+            return None
+        i = int(np.argmin(np.abs(stamps - float(t))))
+        return est.positions_m[i] if abs(stamps[i] - float(t)) < 1e-3 else None
+
+    segs, labels = [], []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            rec = json.loads(line)
+            a, b = at(rec["stamp_s"]), at(rec["anchor_stamp_s"])
+            label = f"{int(rec['key'])}→{int(rec['anchor'])}"
+        except (ValueError, KeyError, TypeError):
+            continue
+        if a is not None and b is not None:
+            segs.append((a, b))
+            labels.append(label)
+    log.log_loop_closures(segs, labels)
+    return len(segs)
 
 
 def _log_source_images(
@@ -511,13 +557,26 @@ def _log_source_images(
     return n
 
 
+def corrected_pose(state: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A ``slam/state``'s pose moved by the loop closer's correction it carries:
+    (position (3,) m, quaternion xyzw (4,)) of ``C · T_world_camera``."""
+    from scipy.spatial.transform import Rotation
+
+    # messages hold read-only arrays, which scipy's Cython code refuses: copies
+    Rc = Rotation.from_quat(np.array(state.correction_quat_xyzw))
+    p = Rc.apply(np.array(state.position_m)) + state.correction_position_m
+    return p, (Rc * Rotation.from_quat(np.array(state.quat_xyzw))).as_quat()
+
+
 class VizAgent(Agent):
     """Logs a realtime run to rerun at its own rate (module docstring).
 
     Each step takes the newest frame, state, features and planned trajectory (one-slot
     mailboxes: whatever arrived in between is dropped, counted by the bus, never waited for),
     logs images of every ``image_every``-th step, and the map from the shared store once a
-    second. Settings: ``launch.viz`` (``target``, ``image_every``, ``image_scale``).
+    second. The pose shown is the corrected one (the loop closer's correction that
+    ``slam/state`` carries). Settings: ``launch.viz`` (``target``, ``image_every``,
+    ``image_scale``).
     """
 
     name = "viz"
@@ -548,7 +607,8 @@ class VizAgent(Agent):
             did = True
         state = self._boxes[Topic.STATE].take()
         if state is not None:
-            self.logger.log_pose(self._frame, state.stamp_s, state.position_m, state.quat_xyzw)
+            p, q = corrected_pose(state)
+            self.logger.log_pose(self._frame, state.stamp_s, p, q)
             self.counters["states"] += 1
             did = True
         plan = self._boxes[Topic.TRAJECTORY].take()

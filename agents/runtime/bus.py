@@ -92,6 +92,7 @@ class Topic(enum.StrEnum):
     FEATURES = "imaging/features"
     MATCHES = "match/matches"
     STATE = "slam/state"
+    CORRECTION = "slam/correction"
     BUFFER = "kvdb/buffer"
     QUERY = "kvdb/query"
     GOAL = "planning/goal"

@@ -77,6 +77,7 @@ __all__ = [
     "RGBDFrameMsg",
     "RangeQueryMsg",
     "RangeReplyMsg",
+    "SlamCorrectionMsg",
     "SlamStateMsg",
     "TrajectoryMsg",
     "array_from_wire",
@@ -802,6 +803,11 @@ class SlamStateMsg(BaseMessage):
 
     ``covariance`` is float64 (12, 12) over the error state ``[position_m (3), velocity_mps (3),
     attitude rotation vector (3, rad), angular_rate_rps (3)]``; every value is finite.
+
+    The pose is the filter's online estimate (the odometry's world). ``correction_position_m``
+    and ``correction_quat_xyzw`` are the loop closer's latest correction ``C`` (a
+    :class:`SlamCorrectionMsg` passed on; identity before any closure): the corrected pose is
+    ``C · T_world_camera``.
     """
 
     KIND: ClassVar[str] = "slam_state"
@@ -812,6 +818,37 @@ class SlamStateMsg(BaseMessage):
     quat_xyzw: _arr("float64", 4, finite=True)
     angular_rate_rps: _arr("float64", 3, finite=True)
     covariance: _arr("float64", 12, 12, finite=True)
+    correction_position_m: _arr("float64", 3, finite=True) = Field(
+        default_factory=lambda: np.zeros(3)
+    )
+    correction_quat_xyzw: _arr("float64", 4, finite=True) = Field(
+        default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0])
+    )
+
+    @field_validator("quat_xyzw", "correction_quat_xyzw")
+    @classmethod
+    def _unit(cls, q: np.ndarray) -> np.ndarray:
+        n = math.hypot(*q.tolist())
+        if not 0.99 < n < 1.01:
+            raise ValueError(f"expected a unit quaternion, got norm {n:.4f}")
+        return q
+
+
+class SlamCorrectionMsg(BaseMessage):
+    """A loop closure's correction of the online poses (topic ``slam/correction``), world frame.
+
+    ``C = (quat_xyzw, position_m)`` maps the online world onto the corrected one for the
+    newest keyframe (``keyframe``, its stamp ``stamp_s``) and the frames after it:
+    ``T_corrected = C · T_online``. ``closures`` counts the closures accepted so far.
+    """
+
+    KIND: ClassVar[str] = "slam_correction"
+    kind: Literal["slam_correction"] = "slam_correction"
+    stamp_s: Stamp
+    keyframe: Count
+    position_m: _arr("float64", 3, finite=True)
+    quat_xyzw: _arr("float64", 4, finite=True)
+    closures: Count = 0
 
     @field_validator("quat_xyzw")
     @classmethod
@@ -1429,6 +1466,7 @@ _CLASSES: tuple[type[BaseMessage], ...] = (
     FeaturesMsg,
     MatchesMsg,
     SlamStateMsg,
+    SlamCorrectionMsg,
     BufferEntryMsg,
     RangeQueryMsg,
     RangeReplyMsg,
@@ -1445,6 +1483,7 @@ Message = Annotated[
     | FeaturesMsg
     | MatchesMsg
     | SlamStateMsg
+    | SlamCorrectionMsg
     | BufferEntryMsg
     | RangeQueryMsg
     | RangeReplyMsg
@@ -1466,6 +1505,7 @@ TOPIC_MESSAGES: dict[str, type[BaseMessage]] = {
     "imaging/features": FeaturesMsg,
     "match/matches": MatchesMsg,
     "slam/state": SlamStateMsg,
+    "slam/correction": SlamCorrectionMsg,
     "kvdb/buffer": BufferEntryMsg,
     "kvdb/query": RangeQueryMsg,
     "planning/goal": GoalMsg,

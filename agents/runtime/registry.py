@@ -14,6 +14,7 @@ AGENTS: dict[str, str] = {
     "imaging": "cans.agents.nodes.imaging:ImagingAgent",
     "match": "cans.agents.nodes.match:MatchAgent",
     "slam": "cans.agents.nodes.slam:SlamAgent",
+    "loop": "cans.agents.nodes.loop:LoopAgent",
     "dbutil": "cans.agents.nodes.dbutil:DbUtilAgent",
     "planner": "cans.agents.nodes.planner:PlannerAgent",
     "query": "cans.agents.nodes.query:QueryAgent",

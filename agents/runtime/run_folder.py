@@ -64,6 +64,7 @@ OUTPUT_FILES = (
     "features.jsonl",
     "merges.jsonl",
     "carves.jsonl",
+    "loops.jsonl",
     "agents.json",
     "slam_status.csv",
     "trajectory_online.tum",

@@ -82,6 +82,7 @@ __all__ = [
     "check_agent_endpoints",
     "new_run_id",
     "run_realtime",
+    "with_loop_agent",
 ]
 
 _log = logging.getLogger(__name__)
@@ -256,6 +257,7 @@ class Supervisor:
             raise InputError(f"config: expected a CansConfig, got {type(config).__name__}")
         if rate not in ("1", "max"):
             raise InputError(f"rate: expected '1' or 'max', got {rate!r}")
+        config = with_loop_agent(config)
         validate_manifest(config.launch)
         if run_id is not None:
             from cans.kvdb.shm import segment_prefix
@@ -966,6 +968,16 @@ def _write_map_json(out_dir: Path, config: CansConfig) -> int | None:
         _log.error("map.json not written: %s", exc)
         return None
     return len(store)
+
+
+def with_loop_agent(config: CansConfig) -> CansConfig:
+    """``config`` with the manifest's ``loop`` agent enabled when ``slam.loop_closure`` is on
+    (one switch for both runtimes: lockstep runs the loop agent on the same setting)."""
+    spec = config.launch.agents.get("loop")
+    if not config.slam.loop_closure or spec is None or spec.enabled:
+        return config
+    agents = {**config.launch.agents, "loop": spec.model_copy(update={"enabled": True})}
+    return config.model_copy(update={"launch": config.launch.model_copy(update={"agents": agents})})
 
 
 def run_realtime(

@@ -27,6 +27,7 @@ from cans.config import DataError, InputError, load_config
 from cans.imaging.sources.synthetic import SyntheticSource
 from cans.imaging.sources.tum import tum_pose_line
 from cans.kvdb.store import Store
+from cans.slam.evaluation import read_tum_trajectory
 
 N = 12
 
@@ -326,3 +327,37 @@ def test_connect_to_nothing_is_a_clear_error(tmp_path: Path) -> None:
     rec.log("x", __import__("rerun").Points3D([[0.0, 0.0, 0.0]]))
     with pytest.raises(DataError, match="not reachable"):
         flush_recording(rec, "connect")
+
+
+def test_view_draws_loop_closures_between_the_keyframes_poses(tmp_path: Path, capsys) -> None:
+    run = _run_folder(tmp_path)
+    t = read_tum_trajectory(run / "trajectory.tum")
+    recs = [
+        {"key": 9, "anchor": 1, "stamp_s": float(t.stamps_s[9]),
+         "anchor_stamp_s": float(t.stamps_s[1]), "inliers": 7},
+        {"key": 11, "anchor": 2, "stamp_s": float(t.stamps_s[11]), "anchor_stamp_s": 99.0},
+        {"key": "x"},
+    ]  # fmt: skip
+    (run / "loops.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    rrd = tmp_path / "loops.rrd"
+    assert main(["view", str(run), "--viz", f"save:{rrd}", "--images", "0"]) == 0
+    assert "1 loop closures" in capsys.readouterr().out  # no pose at 99 s; a malformed line
+    rows, last = _rrd(rrd)
+    strips = last["/world/loop_closures"]["LineStrips3D:strips"][0]
+    assert len(strips) == 1
+    np.testing.assert_allclose(strips[0], [t.positions_m[9], t.positions_m[1]], atol=1e-6)
+    assert last["/world/loop_closures"]["LineStrips3D:labels"] == [["9→1"]]
+
+
+def test_the_live_view_shows_the_corrected_pose() -> None:
+    from cans.agents.nodes.viz import corrected_pose
+
+    C = Rotation.from_euler("z", 30, degrees=True)
+    st = SlamStateMsg(
+        stamp_s=1.0, position_m=[1.0, 0.0, 0.0], velocity_mps=np.zeros(3),
+        quat_xyzw=[0.0, 0.0, 0.0, 1.0], angular_rate_rps=np.zeros(3), covariance=np.eye(12),
+        correction_position_m=[0.0, 0.0, 0.5], correction_quat_xyzw=C.as_quat(),
+    )  # fmt: skip
+    p, q = corrected_pose(st)
+    np.testing.assert_allclose(p, [np.cos(np.pi / 6), np.sin(np.pi / 6), 0.5], atol=1e-12)
+    np.testing.assert_allclose(abs(np.dot(q, C.as_quat())), 1.0, atol=1e-12)

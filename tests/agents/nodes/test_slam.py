@@ -133,3 +133,37 @@ def test_buffer_message_equals_the_validated_message():
     ):
         with pytest.raises(InputError, match="buffer_message"):
             buffer_message(2.5, metrics, *args)
+
+
+def test_every_state_carries_the_latest_loop_correction():
+    from cans.agents.runtime.messages import SlamCorrectionMsg
+
+    cfg = load_config(env={})
+    bus = InProcessBus(cfg.bus)
+    slam = SlamAgent(bus, RunContext(config=cfg, store=Store(cfg.kvdb.metrics, cfg.kvdb)))
+    slam.setup()
+    states = []
+    bus.subscribe(Topic.STATE, lambda key, msg: states.append(msg))
+    frames = list(SyntheticSource(3, frames=3, width=160, height=120))
+    q = np.array([0.0, 0.0, np.sin(0.05), np.cos(0.05)])
+    for k, fr in enumerate(frames):
+        if k == 1:  # a closure between frames 0 and 1
+            bus.publish(
+                Topic.CORRECTION,
+                SlamCorrectionMsg(stamp_s=fr.stamp_s, keyframe=0, position_m=[0.1, -0.2, 0.0],
+                                  quat_xyzw=q, closures=1),
+            )  # fmt: skip
+        bus.publish(Topic.RGBD, RGBDFrameMsg.from_frame(fr))
+        bus.publish(Topic.FEATURES, FeaturesMsg.from_features(fr.stamp_s, k, []))
+        slam.step(fr.stamp_s)
+    by_stamp = {}
+    for st in states:  # the last state of a stamp is the frame's final one
+        by_stamp[st.stamp_s] = st
+    first, *later = (by_stamp[fr.stamp_s] for fr in frames)
+    np.testing.assert_array_equal(first.correction_position_m, np.zeros(3))
+    np.testing.assert_array_equal(first.correction_quat_xyzw, [0.0, 0.0, 0.0, 1.0])
+    for st in later:  # kept until the next correction
+        np.testing.assert_array_equal(st.correction_position_m, [0.1, -0.2, 0.0])
+        np.testing.assert_allclose(st.correction_quat_xyzw, q)
+    assert slam.counters["corrections"] == 1
+    slam.finish()

@@ -157,6 +157,19 @@ def slam_msgs(draw: st.DrawFn) -> M.SlamStateMsg:
         quat_xyzw=draw(quats()),
         angular_rate_rps=draw(f64(3)),
         covariance=draw(f64(12, 12)),
+        correction_position_m=draw(f64(3)),
+        correction_quat_xyzw=draw(quats()),
+    )
+
+
+@st.composite
+def correction_msgs(draw: st.DrawFn) -> M.SlamCorrectionMsg:
+    return M.SlamCorrectionMsg(
+        stamp_s=draw(stamps),
+        keyframe=draw(counts),
+        position_m=draw(f64(3)),
+        quat_xyzw=draw(quats()),
+        closures=draw(counts),
     )
 
 
@@ -269,6 +282,7 @@ STRATEGIES = {
     "features": features_msgs(),
     "matches": matches_msgs(),
     "slam_state": slam_msgs(),
+    "slam_correction": correction_msgs(),
     "buffer": buffer_msgs(),
     "range_query": query_msgs(),
     "range_reply": reply_msgs(),

@@ -189,6 +189,13 @@ def real_messages() -> list[m.BaseMessage]:
             angular_rate_rps=np.zeros(3),
             covariance=np.eye(12),
         ),
+        m.SlamCorrectionMsg(
+            stamp_s=0.1,
+            keyframe=3,
+            position_m=np.array([0.01, 0.0, 0.0]),
+            quat_xyzw=np.array([0.0, 0.0, 0.0, 1.0]),
+            closures=1,
+        ),
         m.BufferEntryMsg(stamp_s=0.1, entries=[entry]),
         m.RangeQueryMsg(bounds={"x": [-1.0, None]}, feature_kind="prism", limit=10),
         reply,
