@@ -34,6 +34,20 @@ def test_default_manifest_matches_the_agent_classes():
     assert rep.ok, rep.errors
 
 
+def test_loop_closure_enables_the_loop_agent_in_realtime():
+    from cans.agents.runtime.supervisor import with_loop_agent
+
+    plain = load_config(env={})
+    assert with_loop_agent(plain) is plain and not plain.launch.agents["loop"].enabled
+    on = with_loop_agent(load_config(overrides=["slam.loop_closure=true"], env={}))
+    assert list(on.launch.enabled()) == [
+        "sensor", "imaging", "match", "slam", "loop", "dbutil", "planner", "query",
+    ]  # fmt: skip
+    rep = check_manifest(on.launch)  # slam/correction now has a producer; classes match
+    assert rep.ok, rep.errors
+    assert on.launch.stop_order.index("loop") == on.launch.stop_order.index("slam") + 1
+
+
 @pytest.mark.parametrize(
     ("change", "expected"),
     [
