@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, ValidationError, model_validator
 
@@ -56,6 +56,7 @@ __all__ = [
     "VisitTask",
     "load_mission",
     "parse_mission",
+    "with_mission",
 ]
 
 #: Classes of areas of interest a mission may name (issue 16 item 2's default rules).
@@ -295,3 +296,14 @@ def load_mission(path: str | Path) -> MissionFile:
     except OSError as exc:
         raise ConfigError(f"mission file {str(p)!r}: cannot read ({exc.strerror})") from None
     return parse_mission(text, f"mission file {str(p)!r}")
+
+
+def with_mission(config: Any, mission: MissionFile) -> Any:
+    """``config`` (a :class:`~cans.config.CansConfig`) as a run of ``mission`` needs it:
+    ``planning.duration_s`` from ``mission.plan_duration_s`` when given (both runtimes)."""
+    if not isinstance(mission, MissionFile):
+        raise ConfigError(f"mission: expected a MissionFile, got {type(mission).__name__}")
+    if mission.mission.plan_duration_s is None:
+        return config
+    planning = config.planning.model_copy(update={"duration_s": mission.mission.plan_duration_s})
+    return config.model_copy(update={"planning": planning})

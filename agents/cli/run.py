@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -65,18 +67,10 @@ def _run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     mission = None
     if getattr(args, "mission", None):
-        from cans.config.errors import ConfigError
         from cans.config.mission import load_mission
 
         mission = load_mission(args.mission)  # before DIR is touched
-        if args.mode == "realtime":
-            raise ConfigError(
-                "--mission runs in lockstep only for now (the realtime manifest has the "
-                "mission agent, disabled: docs/mission.md)"
-            )
     if args.mode == "realtime":
-        from pathlib import Path
-
         from cans.agents.runtime.run_folder import prepare_run_dir
         from cans.agents.runtime.supervisor import check_agent_endpoints, run_realtime
         from cans.config import DataError
@@ -91,9 +85,20 @@ def _run(args: argparse.Namespace) -> int:
             path = str(parse_bag_arg(spec.arg or "")[0])
         if spec.scheme in ("tum", "oni", "mat", "bag") and not Path(path).exists():
             raise DataError(f"--source {args.source!r}: {path!r} does not exist")
+        if mission is not None:
+            from cans.agents.runtime.supervisor import with_mission_agent
+
+            cfg = with_mission_agent(cfg, mission)
         check_agent_endpoints(cfg.launch)  # before --force removes anything
-        prepare_run_dir(args.out, resume=args.resume, force=args.force)
-        return run_realtime(cfg, args.source, args.out, args.rate, frames=args.frames)
+        out = prepare_run_dir(args.out, resume=args.resume, force=args.force)
+        if mission is not None:  # the agents read it from the run folder
+            shutil.copyfile(args.mission, Path(out) / "mission.toml")
+        code = run_realtime(cfg, args.source, args.out, args.rate, frames=args.frames)
+        if mission is not None:
+            summary = Path(out) / "summary.json"
+            if summary.is_file():
+                _print_mission(json.loads(summary.read_text(encoding="utf-8")))
+        return code
     from cans.agents.runtime.lockstep import run_lockstep
 
     s = run_lockstep(
@@ -107,13 +112,10 @@ def _run(args: argparse.Namespace) -> int:
         read_ahead=args.read_ahead,
         mission=mission,
     )
-    brief = {k: s[k] for k in ("frames", "wall_s", "fps", "features")}
     if mission is not None:
-        st = s["mission"].get("status", {})
-        brief["mission"] = {"state": st.get("state"), "reason": st.get("reason")}
-        if "active" in s:
-            brief["active"] = {k: s["active"][k] for k in ("collisions", "distance_m")}
-    print(json.dumps(brief, indent=1, sort_keys=True))
+        _print_mission(s)
+    else:
+        print(json.dumps({k: s[k] for k in BRIEF}, indent=1, sort_keys=True))
     if args.viz:
         from cans.agents.nodes.viz import flush_recording, log_run_folder, open_recording
 
@@ -121,3 +123,18 @@ def _run(args: argparse.Namespace) -> int:
         log_run_folder(rec, args.out, image_every=10, config=cfg)
         flush_recording(rec, args.viz)
     return 0
+
+
+#: The summary keys ``cans run`` prints.
+BRIEF = ("frames", "wall_s", "fps", "features")
+
+
+def _print_mission(s: dict) -> None:
+    """The brief summary of a mission run, either runtime: the mission's final state and, on
+    the synthetic world, the robot's collisions and distance."""
+    brief = {k: s.get(k) for k in BRIEF}
+    st = s.get("mission", {}).get("status", {})
+    brief["mission"] = {"state": st.get("state"), "reason": st.get("reason")}
+    if "active" in s:
+        brief["active"] = {k: s["active"].get(k) for k in ("collisions", "distance_m")}
+    print(json.dumps(brief, indent=1, sort_keys=True))

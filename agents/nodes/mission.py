@@ -14,6 +14,7 @@ the robot where it is) and the status every decision. All the logic is in
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -126,6 +127,14 @@ class MissionAgent(Agent):
             ),
         )
         return True
+
+    def finish(self) -> None:
+        """Realtime: write :meth:`run_summary` to ``mission.json`` (the supervisor puts it in
+        ``summary.json``; lockstep does that itself)."""
+        if self.context.runtime == "realtime" and self.context.out_dir is not None:
+            from cans.agents.runtime.run_folder import write_json_atomic
+
+            write_json_atomic(Path(self.context.out_dir) / "mission.json", self.run_summary())
 
     def run_summary(self) -> dict:
         """The final status and the decision times (for ``summary.json``)."""

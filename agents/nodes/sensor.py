@@ -46,6 +46,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Iterable, Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -53,6 +54,7 @@ import numpy as np
 from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
 from cans.agents.runtime.messages import ImuMsg, RGBDFrameMsg
+from cans.agents.runtime.run_folder import write_json_atomic
 from cans.config.errors import DataError, InputError
 from cans.imaging.frames import FrameHandle, RGBDFrame, Source
 
@@ -220,11 +222,20 @@ class SensorAgent(Agent):
         self.flow: FlowGate | None = None
         self._flow_subs: list[Any] = []
         self._flow_producers: list[str] = []
+        self._plans: Any = None  # planning/trajectory queue of a steered (mission) source
         self._held: FrameHandle | None = None  # a due frame waiting for credit
         self._ahead: FrameHandle | None = None  # the next handle, read ahead (not due yet)
 
     def setup(self) -> None:
         src = self.context.frame_source
+        if src is None and self.context.mission is not None:
+            from cans.imaging.sources.synthetic.active import mission_source
+
+            # realtime mission on the synthetic world: the camera follows the plans
+            src = mission_source(self.context.source or "synthetic", self.config,
+                                 self.context.mission)  # fmt: skip
+            if src is not None:
+                self._plans = self.queue(Topic.TRAJECTORY, maxlen=16)
         if src is None:
             from cans.imaging.sources import open_source
 
@@ -339,6 +350,11 @@ class SensorAgent(Agent):
             return False
         if not self._consumers_ready():
             return False
+        if self._plans is not None:  # before the next frame is made: it moves along them
+            for tr in self._plans.drain():
+                self._source.follow(tr.stamp_s, tr.t_s, tr.position_m, tr.velocity_mps,
+                                    tr.success)  # fmt: skip
+                self.counters["plans_followed"] += 1
         while True:
             h = self._held if self._held is not None else self._next_handle()
             self._held = None
@@ -478,6 +494,11 @@ class SensorAgent(Agent):
         self._stop_waiting()
         self._stop_flow()
         if self._source is not None:
+            report = getattr(self._source, "report", None)
+            if (callable(report) and self.context.runtime == "realtime"
+                    and self.context.out_dir is not None):  # fmt: skip
+                # lockstep puts it in summary.json itself; realtime's supervisor reads this
+                write_json_atomic(Path(self.context.out_dir) / "active.json", report())
             self._source.close()
 
     def close(self) -> None:

@@ -117,21 +117,21 @@ def run_lockstep(
     from cans.kvdb.store import Store
 
     cfg = config or CansConfig()
-    if mission is not None and mission.mission.plan_duration_s is not None:
-        planning = cfg.planning.model_copy(update={"duration_s": mission.mission.plan_duration_s})
-        cfg = cfg.model_copy(update={"planning": planning})
+    if mission is not None:
+        from cans.config.mission import with_mission
+
+        cfg = with_mission(cfg, mission)
     if isinstance(read_ahead, bool) or not isinstance(read_ahead, int) or read_ahead < 0:
         raise RunError(f"read_ahead: expected an int >= 0, got {read_ahead!r}")
     if frames is not None and int(frames) < 1:
         raise RunError(f"--frames: expected a positive number, got {frames!r}")
-    if isinstance(source, str) and mission is not None and source.startswith("synthetic"):
-        from cans.imaging.sources import parse_src
-        from cans.imaging.sources.synthetic.active import ActiveSource
+    active = None
+    if isinstance(source, str) and mission is not None:
+        from cans.imaging.sources.synthetic.active import mission_source
 
-        spec = parse_src(source)
-        seed = int(spec.arg) if spec.arg else 0
-        src_name = source
-        src = ActiveSource(seed, cfg, active=mission.active, robot_radius_m=mission.robot.radius_m)
+        active = mission_source(source, cfg, mission)
+    if active is not None:
+        src_name, src = source, active
     elif isinstance(source, str):
         from cans.imaging.sources import open_source
 

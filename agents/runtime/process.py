@@ -715,6 +715,11 @@ def run_agent(
         spec = spec.model_copy(update={"agent_class": agent_class})
     cls = resolve_agent_class(name, spec)
     timer = StepTimer(Path(run_dir) / "logs" / f"timing-{name}.csv")
+    mission = None
+    if (Path(run_dir) / "mission.toml").is_file():  # cans run --mode realtime --mission FILE
+        from cans.config.mission import load_mission
+
+        mission = load_mission(Path(run_dir) / "mission.toml")
     context = RunContext(
         config=config,
         out_dir=Path(run_dir),
@@ -727,6 +732,7 @@ def run_agent(
         timing=timer,
         frames=frames,
         resume_stamp_s=resume_stamp_s,
+        mission=mission,
     )
     kwargs: dict[str, Any] = {}
     try:

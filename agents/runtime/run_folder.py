@@ -68,6 +68,9 @@ OUTPUT_FILES = (
     "agents.json",
     "slam_status.csv",
     "trajectory_online.tum",
+    "mission.toml",
+    "mission.json",
+    "active.json",
 )
 
 #: Keys every ``summary.json`` holds, lockstep or realtime (each runtime adds its own beside):

@@ -83,6 +83,7 @@ __all__ = [
     "new_run_id",
     "run_realtime",
     "with_loop_agent",
+    "with_mission_agent",
 ]
 
 _log = logging.getLogger(__name__)
@@ -949,6 +950,13 @@ class Supervisor:
                 for n, a in self.agents.items()
             },
         }
+        for key in ("mission", "active"):  # what the mission agent and a steered sensor wrote
+            path = self.out_dir / f"{key}.json"
+            if path.is_file():
+                try:
+                    summary[key] = json.loads(path.read_text(encoding="utf-8"))
+                except (OSError, ValueError) as exc:
+                    _log.warning("%s unreadable (%s): not in summary.json", path, exc)
         write_summary(self.out_dir, summary)
 
 
@@ -968,6 +976,21 @@ def _write_map_json(out_dir: Path, config: CansConfig) -> int | None:
         _log.error("map.json not written: %s", exc)
         return None
     return len(store)
+
+
+def with_mission_agent(config: CansConfig, mission: Any) -> CansConfig:
+    """``config`` for a realtime run of ``mission`` (a validated
+    :class:`~cans.config.mission.MissionFile`): the planning settings it asks for
+    (:func:`~cans.config.mission.with_mission`) and the manifest's ``mission`` agent enabled.
+    The agents read the mission from the run folder's ``mission.toml``."""
+    from cans.config.mission import with_mission
+
+    config = with_mission(config, mission)
+    spec = config.launch.agents.get("mission")
+    if spec is None:
+        raise ConfigError("--mission: the manifest has no 'mission' agent (launch.agents)")
+    agents = {**config.launch.agents, "mission": spec.model_copy(update={"enabled": True})}
+    return config.model_copy(update={"launch": config.launch.model_copy(update={"agents": agents})})
 
 
 def with_loop_agent(config: CansConfig) -> CansConfig:

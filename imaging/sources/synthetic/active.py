@@ -43,7 +43,7 @@ from cans.config.mission import ActiveConfig
 from cans.imaging.frames import FrameHandle, RGBDFrame
 from cans.imaging.sources.synthetic.scene import Scene, SyntheticSource, look_at
 
-__all__ = ["ActivePath", "ActiveSource", "scene_collision", "sweep_path"]
+__all__ = ["ActivePath", "ActiveSource", "mission_source", "scene_collision", "sweep_path"]
 
 _DT = 1e-3  # s: the integration step (the IMU's central-difference step)
 _TRACK_TAU_S = 1.0
@@ -368,3 +368,25 @@ class ActiveSource(SyntheticSource):
             "start_m": list(self.active.start_m),
             "final_position_m": P[-1].round(4).tolist() if len(P) else None,
         }
+
+
+def mission_source(source: str, config: Any, mission: Any) -> ActiveSource | None:
+    """The source a mission drives for ``SRC`` = ``synthetic[:SEED]``: an :class:`ActiveSource`
+    with the mission's ``[active]`` settings and robot radius; None for any other source (a
+    recording cannot be steered: the mission then only chooses goals).
+
+    Raises
+    ------
+    InputError
+        ``synthetic:SEED`` with a seed that is not an integer >= 0.
+    """
+    from cans.imaging.sources import parse_src
+
+    spec = parse_src(source)
+    if spec.scheme != "synthetic":
+        return None
+    try:
+        seed = int(spec.arg) if spec.arg else 0
+    except ValueError:
+        raise InputError(f"{source!r}: expected synthetic:SEED with an integer SEED") from None
+    return ActiveSource(seed, config, active=mission.active, robot_radius_m=mission.robot.radius_m)

@@ -96,3 +96,39 @@ def test_status_messages_on_the_bus() -> None:
     assert tasks[0]["state"] == "done" and got[-1].task_index == 1
     np.testing.assert_allclose(goals[-1].position_m, [0.0, 0.0, 0.0])
     bus.close()
+
+
+def test_a_realtime_sensor_steers_the_synthetic_camera_along_the_plans(tmp_path) -> None:
+    """Realtime missions: the sensor opens the mission's active source itself and moves it
+    along each plan on planning/trajectory before making the next frame; it writes the
+    source's report to active.json for the supervisor."""
+    from cans.agents.runtime.messages import TrajectoryMsg
+
+    mf = parse_mission(MISSION)
+    # no consumer processes on an in-process bus: no wait for their tokens, no flow control
+    cfg = _config().model_copy(deep=True)
+    launch = cfg.launch.model_copy(update={"sensor_ready_timeout_s": 0.0,
+                                           "sensor_flow_topic": None})  # fmt: skip
+    cfg = cfg.model_copy(update={"launch": launch})
+    bus = InProcessBus(cfg.bus)
+    ctx = RunContext(config=cfg, mission=mf, source="synthetic:0", out_dir=tmp_path,
+                     runtime="realtime")  # fmt: skip
+    sensor = agent_class("sensor")(bus, ctx)
+    sensor.setup()
+    src = sensor._source
+    assert isinstance(src, ActiveSource)
+    assert sensor.step(0.0)  # frame 0: no plan yet, the robot stands
+    t = np.linspace(0.0, 2.0, 21)
+    plan = TrajectoryMsg(stamp_s=0.0, success=True, t_s=t,
+                         position_m=np.column_stack([0.3 * t, 0 * t, 0 * t]),
+                         velocity_mps=np.tile([0.3, 0.0, 0.0], (21, 1)))  # fmt: skip
+    bus.publish(Topic.TRAJECTORY, plan)
+    for _ in range(10):  # 1 s at 10 Hz
+        assert sensor.step(0.0)
+    assert sensor.counters["plans_followed"] == 1
+    moved = np.linalg.norm(src.positions[-1] - src.positions[0])
+    assert 0.1 < moved < 0.4  # about 0.3 m/s for 1 s, within the acceleration limit
+    sensor.finish()
+    report = json.loads((tmp_path / "active.json").read_text())
+    assert report["collisions"] == 0 and report["distance_m"] > 0.1
+    bus.close()

@@ -192,3 +192,14 @@ def test_launch_refuses_an_agent_endpoint_already_in_use(tmp_path, capsys):
             assert "listen = []" in err
             # refused before --force removed anything
             assert [p.name for p in out.iterdir()] == ["trajectory.tum"]
+
+
+def test_a_realtime_mission_enables_the_mission_agent_and_its_plan_length():
+    from cans.agents.runtime.supervisor import with_mission_agent
+    from cans.config.mission import parse_mission
+
+    mf = parse_mission('[mission]\nplan_duration_s = 4.5\n[[task]]\ntype = "return"\n')
+    cfg = with_mission_agent(load_config(env={}), mf)
+    assert cfg.launch.agents["mission"].enabled and cfg.planning.duration_s == 4.5
+    rep = check_manifest(cfg.launch)
+    assert rep.ok, rep.errors
