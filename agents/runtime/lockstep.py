@@ -85,6 +85,7 @@ def run_lockstep(
     progress: bool = True,
     read_ahead: int = 2,
     mission: Any = None,
+    prewarm_kernels: bool = True,
     observer: Any = None,
 ) -> dict[str, Any]:
     """Run the whole system over a source in lockstep; return the summary (also in the folder).
@@ -111,6 +112,10 @@ def run_lockstep(
     mission : MissionFile, optional
         Run the mission agent after the planner (:mod:`cans.agents.nodes.mission`); a
         ``synthetic[:SEED]`` source becomes the active one (module docstring).
+    prewarm_kernels : bool
+        When numba's cache lacks the kernels (a first run), compile them in two processes
+        before the first frame (:mod:`cans.agents.runtime.prewarm`); the outputs are the same
+        either way.
     observer : callable, optional
         ``observer(frame_index, stamp_s, context)`` after every frame's agents (benchmarks).
     """
@@ -125,6 +130,11 @@ def run_lockstep(
         raise RunError(f"read_ahead: expected an int >= 0, got {read_ahead!r}")
     if frames is not None and int(frames) < 1:
         raise RunError(f"--frames: expected a positive number, got {frames!r}")
+    if prewarm_kernels:
+        from cans.agents.runtime.prewarm import prewarm
+
+        # a first run compiles in two processes before the first frame (one line says so)
+        prewarm(cfg, writable_frames=read_ahead > 0 and mission is None)
     active = None
     if isinstance(source, str) and mission is not None:
         from cans.imaging.sources.synthetic.active import mission_source
