@@ -16,6 +16,10 @@ SIGKILLs the victim and measures:
   kill must still be there at the end. dbutil prunes features seen once on purpose, so the
   runs switch that off (``slam.prune_after_s=0``) unless ``--keep-pruning``; then only the
   confirmed ones (``n_obs >= 2``) are checked (``confirmed_lost``);
+- ``unaccounted``: committed ids (those in ``map.sqlite`` just before the kill) that are
+  neither in the store at the end nor in its removal journal
+  (:func:`cans.kvdb.persist.unaccounted_ids`); it must be empty, pruning on or off, and the
+  harness exits 1 when it is not;
 - ``max_gap_s``: the longest gap between consecutive ``trajectory.tum`` stamps, against the
   frame period and the restart time;
 - the run completing (exit 0 of the supervisor, every agent ``stopped``);
@@ -355,6 +359,12 @@ def fault_run(
             )
             if prune_off:
                 report["committed_lost"] = sorted(f for f in confirmed | tentative if not kept(f))
+            # the store's own audit trail (issue 15 item 6): committed = present ∪ journaled
+            from cans.kvdb.persist import unaccounted_ids
+
+            report["unaccounted"] = [
+                int(i) for i in unaccounted_ids(out / "map.sqlite", sorted(confirmed | tentative))
+            ]
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -497,14 +507,20 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(results, indent=2))
     leaks = [r["victim"] or "garbage" for r in results if r.get("shm_left")]
+    lost = [r["victim"] for r in results if r.get("unaccounted")]
+    if lost:
+        print(
+            f"committed features neither in map.sqlite nor in its removal journal after a kill "
+            f"of: {lost}",
+            file=sys.stderr,
+        )
     if leaks or still:
         print(
             f"shared memory left in /dev/shm after: {leaks or 'none'}; still held at the "
             f"harness's end: {still or 'none'}",
             file=sys.stderr,
         )
-        return 1
-    return 0
+    return 1 if leaks or still or lost else 0
 
 
 def cli(argv: list[str] | None = None) -> int:
