@@ -13,7 +13,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the whole system on the synthetic scene, with figures")
     p.add_argument("--out", default="cans-demo", metavar="DIR", help="output folder (replaced)")
     p.add_argument("--seed", type=int, default=0, help="synthetic scene seed")
-    p.add_argument("--frames", type=int, default=300, help="frames (300 = one loop)")
+    p.add_argument("--frames", type=int, default=300, help="frames per lap (300 = one loop)")
+    p.add_argument(
+        "--laps",
+        type=int,
+        default=1,
+        help="loops around the room (>1: with loop closure, its closures in the top view)",
+    )
     p.add_argument(
         "--mission",
         nargs="?",
@@ -45,7 +51,8 @@ def _demo(args: argparse.Namespace) -> int:
         return 0
     from cans.agents.cli.demo_run import run_demo
 
-    res = run_demo(args.out, seed=args.seed, frames=args.frames, config=config_from_args(args))
+    res = run_demo(args.out, seed=args.seed, frames=args.frames, laps=args.laps,
+                   config=config_from_args(args))  # fmt: skip
     print(json.dumps(res, indent=1, sort_keys=True))
     print(f"figures and run files in {args.out}/")
     return 0

@@ -1,6 +1,7 @@
 """``cans demo``: the whole system on the embedded synthetic scene, evaluated, with figures.
 
-It runs the lockstep runtime over ``synthetic:SEED`` (300 frames: one loop around the table),
+It runs the lockstep runtime over ``synthetic:SEED`` (300 frames: one loop around the table;
+``--laps N``: N loops with the loop closer on),
 writes the ground truth beside the run, evaluates the trajectory (ATE, rotation RMSE, RPE) and
 the map (features per true object, centroid error of the mapped objects), and saves:
 
@@ -63,6 +64,16 @@ def _plots(out: Path, gt: Trajectory, est: Trajectory, R, t, map_doc, objects) -
         ax.plot(*o["centre_m"][:2], "k+", ms=8)
     ax.plot(g_p[:, 0], g_p[:, 1], "b-", label="truth")
     ax.plot(e_p[:, 0], e_p[:, 1], "r--", label="CANS estimate")
+    online = out / "trajectory_online.tum"
+    if online.is_file():  # the loop closer corrected trajectory.tum: show both
+        on = read_tum_trajectory(online)
+        on_p = on.positions_m @ R.T + t
+        ax.plot(on_p[:, 0], on_p[:, 1], ":", color="grey", lw=1, label="online (before closures)")
+    loops = _loop_segments(out / "loops.jsonl", est)
+    for k, (a, b) in enumerate(loops):
+        ab = np.array([a, b]) @ R.T + t
+        ax.plot(ab[:, 0], ab[:, 1], "-", color="tab:green", lw=1.5,
+                label=f"loop closures ({len(loops)})" if k == 0 else None)  # fmt: skip
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
@@ -104,6 +115,20 @@ def _plots(out: Path, gt: Trajectory, est: Trajectory, R, t, map_doc, objects) -
     plt.close(fig)
 
 
+def _loop_segments(path: Path, est: Trajectory) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The closures of ``loops.jsonl`` as (closing keyframe, anchor) positions of ``est``."""
+    if not path.is_file():
+        return []
+    index = {round(float(t), 6): i for i, t in enumerate(est.stamps_s)}
+    segs = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        rec = json.loads(line)
+        a, b = index.get(rec.get("stamp_s")), index.get(rec.get("anchor_stamp_s"))
+        if a is not None and b is not None:
+            segs.append((est.positions_m[a], est.positions_m[b]))
+    return segs
+
+
 def _timing_plot(out: Path) -> None:
     import csv
 
@@ -137,12 +162,22 @@ def _timing_plot(out: Path) -> None:
 
 def run_demo(
     out_dir: str | Path, *, seed: int = 0, frames: int = 300, config: CansConfig | None = None,
-    force: bool = True, progress: bool = True,
+    force: bool = True, progress: bool = True, laps: int = 1,
 ) -> dict[str, Any]:  # fmt: skip
-    """Run, evaluate and plot (module docstring); returns the printed summary."""
+    """Run, evaluate and plot (module docstring); returns the printed summary.
+
+    ``laps`` > 1 runs that many loops (``frames`` × ``laps`` frames) with the loop closer on
+    (``slam.loop_closure``), and the top view shows the closures and the online trajectory.
+    """
+    from cans.config.errors import InputError
     from cans.imaging.sources.synthetic import SyntheticSource
 
+    if isinstance(laps, bool) or not isinstance(laps, int) or laps < 1:
+        raise InputError(f"laps: expected an integer >= 1, got {laps!r}")
     cfg = config or CansConfig()
+    frames *= laps
+    if laps > 1:
+        cfg = cfg.model_copy(update={"slam": cfg.slam.model_copy(update={"loop_closure": True})})
     out = Path(out_dir)
     src = SyntheticSource(seed, cfg, frames=frames)
     summary = run_lockstep(src, out, cfg, force=force, progress=progress)
@@ -170,5 +205,9 @@ def run_demo(
         "map_features": summary["features"],
         "figures": ["demo_topview.png", "demo_states.png", "demo_timing.png"],
     }
+    if (out / "trajectory_online.tum").is_file():
+        on = evaluate_trajectories(gt, read_tum_trajectory(out / "trajectory_online.tum"))
+        result["online_ate_rmse_cm"] = round(on.ate_rmse_m * 100, 3)
+        result["loop_closures"] = len(_loop_segments(out / "loops.jsonl", est))
     (out / "demo.json").write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
     return result

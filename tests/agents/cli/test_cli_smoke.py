@@ -262,6 +262,17 @@ def test_demo_writes_figures_and_summary(tmp_path):
     assert res["rotation_rmse_deg"] == pytest.approx(doc["rotation_rmse_deg"], abs=2e-3)
 
 
+def test_demo_laps_run_the_loop_closer(tmp_path, capsys):
+    out = tmp_path / "laps"
+    code, _, err = _main(capsys, "demo", "--frames", 3, "--laps", 2, "--out", out)
+    assert code == 0, err
+    doc = json.loads((out / "demo.json").read_text())
+    assert doc["frames"] == 6 and doc["loop_closures"] == 0  # too short to revisit anything
+    assert math.isfinite(doc["online_ate_rmse_cm"]) and (out / "trajectory_online.tum").is_file()
+    code, _, err = _main(capsys, "demo", "--laps", 0, "--out", tmp_path / "none")
+    assert code == 2 and "laps" in err and not (tmp_path / "none").exists()
+
+
 def test_demo_refuses_too_few_frames(tmp_path, capsys):
     code, _, err = _main(capsys, "demo", "--frames", 2, "--out", tmp_path / "demo")
     assert code == 2 and err.count("\n") == 1 and "at least 3" in err, err
