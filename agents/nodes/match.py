@@ -18,7 +18,7 @@ from scipy.stats import chi2
 
 from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
-from cans.agents.runtime.convert import feature_arrays, pose_of
+from cans.agents.runtime.convert import feature_arrays, map_pose_of
 from cans.agents.runtime.messages import FeaturesMsg, MatchesMsg, SlamStateMsg
 from cans.config.metrics import GEOMETRY
 from cans.slam.association import associate_arrays, centroid_gate, globalise_values
@@ -96,11 +96,10 @@ class MatchAgent(Agent):
         metrics = list(store.metrics) if store is not None else list(self.config.kvdb.metrics)
         cam = feature_arrays(msg, metrics)
         n = len(cam)
-        T = pose_of(self.state)
+        T, P = map_pose_of(self.state)  # the map lives in the loop closer's corrected world
         gate = None
         sig = cam.sigmas
         if self.state is not None and n:
-            P = self.state.covariance
             sig = inflate_centroid_sigmas(sig, metrics, pose_sigma_m(P, cam.centroid_m))
             r_var = self.config.slam.r_position
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
-from cans.agents.runtime.convert import buffer_message, feature_arrays
+from cans.agents.runtime.convert import buffer_message, correction_matrix, feature_arrays
 from cans.agents.runtime.messages import FeaturesMsg, SlamStateMsg
 from cans.agents.runtime.run_folder import CsvAppender, TrajectoryWriter
 from cans.config.errors import InputError
@@ -88,6 +88,7 @@ class SlamAgent(Agent):
         # the loop closer's latest correction, passed on in every state (identity until then)
         self.corrections = self.mailbox(Topic.CORRECTION)
         self._correction = (np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
+        self._C: np.ndarray | None = None  # the same as a matrix; None: identity
         out = self.context.out_dir
         if out is not None:
             self._traj = TrajectoryWriter(out, resume=self.context.resume_trajectory)
@@ -293,6 +294,9 @@ class SlamAgent(Agent):
             rows = store.get(pairs[:, 1])
             cols = [metrics.index(c) for c in CENTROID]
             maps = rows.values[:, cols]
+            if self._C is not None:  # the map is in the corrected world, the filter is not
+                Ci = np.linalg.inv(self._C)
+                maps = maps @ Ci[:3, :3].T + Ci[:3, 3]
             obs = cam.centroid_m[pairs[:, 0]]
             sig = cam.sigmas[pairs[:, 0]][:, cols]
             st = self.ukf.state
@@ -341,7 +345,8 @@ class SlamAgent(Agent):
         ).astype(np.int64)
         if len(obs) == 0:
             return
-        values = globalise_values(cam.values[obs], metrics, st.T_world_camera)
+        T = st.T_world_camera if self._C is None else self._C @ st.T_world_camera
+        values = globalise_values(cam.values[obs], metrics, T)  # into the map's world
         sig = inflate_centroid_sigmas(cam.sigmas[obs], metrics, pose_sigma_m(st.covariance))
         finite = np.all(np.isfinite(values), axis=1)
         keep = np.flatnonzero(finite & np.all(np.isfinite(sig) & (sig >= 0), axis=1))
@@ -361,6 +366,7 @@ class SlamAgent(Agent):
         corr = self.corrections.take()
         if corr is not None:
             self._correction = (corr.position_m, corr.quat_xyzw)
+            self._C = correction_matrix(corr.position_m, corr.quat_xyzw)
             self.counters["corrections"] += 1
         self.bus.publish(
             Topic.STATE,

@@ -559,13 +559,12 @@ def _log_source_images(
 
 def corrected_pose(state: Any) -> tuple[np.ndarray, np.ndarray]:
     """A ``slam/state``'s pose moved by the loop closer's correction it carries:
-    (position (3,) m, quaternion xyzw (4,)) of ``C · T_world_camera``."""
-    from scipy.spatial.transform import Rotation
+    (position (3,) m, quaternion xyzw (4,)) of ``C · T_world_camera``
+    (:func:`cans.agents.runtime.convert.map_pose_of`)."""
+    from cans.agents.runtime.convert import map_pose_of
 
-    # messages hold read-only arrays, which scipy's Cython code refuses: copies
-    Rc = Rotation.from_quat(np.array(state.correction_quat_xyzw))
-    p = Rc.apply(np.array(state.position_m)) + state.correction_position_m
-    return p, (Rc * Rotation.from_quat(np.array(state.quat_xyzw))).as_quat()
+    T, _ = map_pose_of(state)
+    return T[:3, 3].copy(), _rot_quat(T)
 
 
 class VizAgent(Agent):

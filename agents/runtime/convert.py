@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -16,7 +17,15 @@ from cans.agents.runtime.messages import BufferEntry, BufferEntryMsg, FeaturesMs
 from cans.config.errors import InputError
 from cans.config.metrics import GEOMETRY
 
-__all__ = ["FeatureArrays", "buffer_message", "feature_arrays", "pose_of"]
+__all__ = [
+    "FeatureArrays",
+    "buffer_message",
+    "correction_matrix",
+    "correction_of",
+    "feature_arrays",
+    "map_pose_of",
+    "pose_of",
+]
 
 #: Column of each geometric metric in the fixed part of a feature record.
 _FIXED = {name: j for j, name in enumerate(GEOMETRY)}
@@ -93,6 +102,51 @@ def pose_of(state: SlamStateMsg | None) -> np.ndarray:
         T[:3, :3] = Rotation.from_quat(state.quat_xyzw).as_matrix()
         T[:3, 3] = state.position_m
     return T
+
+
+def correction_matrix(position_m: Any, quat_xyzw: Any) -> np.ndarray | None:
+    """(4, 4) a loop closer's correction ``C`` from its translation (3,) m and rotation
+    (quaternion xyzw), or None when it is the identity (callers then keep the online pose,
+    bit for bit)."""
+    q, t = np.asarray(quat_xyzw, dtype=float), np.asarray(position_m, dtype=float)
+    if not t.any() and q[3] == 1.0 and not q[:3].any():
+        return None
+    from scipy.spatial.transform import Rotation
+
+    C = np.eye(4)
+    C[:3, :3] = Rotation.from_quat(np.array(q)).as_matrix()
+    C[:3, 3] = t
+    return C
+
+
+def correction_of(state: SlamStateMsg | None) -> np.ndarray | None:
+    """:func:`correction_matrix` of the correction a state carries (None: identity or no
+    state)."""
+    if state is None:
+        return None
+    return correction_matrix(state.correction_position_m, state.correction_quat_xyzw)
+
+
+def map_pose_of(state: SlamStateMsg | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """``T_world_camera`` in the map's world and the state covariance expressed there.
+
+    The map is built in the loop closer's corrected world: the pose is ``C · T_online``
+    (:func:`correction_of`), and the covariance's world-frame blocks (position, velocity and
+    the attitude error, a world-frame perturbation) are rotated by ``C``'s rotation (the
+    body-frame rate block is not). Without a correction: :func:`pose_of` and the covariance
+    as they are. ``(T (4, 4), P (12, 12) or None)``.
+    """
+    T = pose_of(state)
+    if state is None:
+        return T, None
+    C = correction_of(state)
+    P = np.asarray(state.covariance)
+    if C is None:
+        return T, P
+    J = np.eye(12)
+    for k in range(3):
+        J[3 * k : 3 * k + 3, 3 * k : 3 * k + 3] = C[:3, :3]
+    return C @ T, J @ P @ J.T
 
 
 def buffer_message(

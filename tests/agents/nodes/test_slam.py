@@ -167,3 +167,34 @@ def test_every_state_carries_the_latest_loop_correction():
         np.testing.assert_allclose(st.correction_quat_xyzw, q)
     assert slam.counters["corrections"] == 1
     slam.finish()
+
+
+def test_map_pose_of_applies_the_correction_and_rotates_the_covariance():
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from cans.agents.runtime.convert import correction_of, map_pose_of, pose_of
+    from cans.agents.runtime.messages import SlamStateMsg
+
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(12, 12))
+    st = SlamStateMsg(
+        stamp_s=1.0, position_m=[1.0, 2.0, 0.5], velocity_mps=[0.1, 0.0, 0.0],
+        quat_xyzw=Rotation.from_euler("x", 20, degrees=True).as_quat(),
+        angular_rate_rps=np.zeros(3), covariance=A @ A.T,
+    )  # fmt: skip
+    T, P = map_pose_of(st)  # no correction: the online pose, bit for bit
+    assert correction_of(st) is None
+    np.testing.assert_array_equal(T, pose_of(st))
+    np.testing.assert_array_equal(P, st.covariance)
+    Rc = Rotation.from_euler("z", 90, degrees=True)
+    c = st.model_copy(update={"correction_position_m": np.array([0.0, 0.0, 1.0]),
+                              "correction_quat_xyzw": Rc.as_quat()})  # fmt: skip
+    T, P = map_pose_of(c)
+    np.testing.assert_allclose(T[:3, 3], [-2.0, 1.0, 1.5], atol=1e-12)  # z-rotation, then +z
+    np.testing.assert_allclose(T[:3, :3], Rc.as_matrix() @ pose_of(st)[:3, :3], atol=1e-12)
+    R = Rc.as_matrix()
+    np.testing.assert_allclose(P[:3, :3], R @ st.covariance[:3, :3] @ R.T, atol=1e-12)
+    np.testing.assert_allclose(P[6:9, 6:9], R @ st.covariance[6:9, 6:9] @ R.T, atol=1e-12)
+    np.testing.assert_allclose(P[9:, 9:], st.covariance[9:, 9:], atol=1e-12)  # body rate
+    np.testing.assert_allclose(np.linalg.eigvalsh(P), np.linalg.eigvalsh(st.covariance))
