@@ -22,7 +22,10 @@ Lockstep runs it last in the fixed order; realtime runs it as a process of its o
 (``launch.agents.loop``, enabled when ``slam.loop_closure`` is on), off the frame path: it
 stops after the slam agent, so it has every state when it rewrites ``trajectory.tum``.
 
-Not yet: moving the map's features with their keyframes (the map stays in the online world).
+Once a loop has closed, the map is built in the corrected world: match associates and slam
+globalises new observations with ``C · T`` (:func:`cans.agents.runtime.convert.map_pose_of`).
+Not yet: moving the features mapped before a closure with the keyframes that saw them, and
+merging the duplicates drift made.
 """
 
 from __future__ import annotations
