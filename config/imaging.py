@@ -7,8 +7,12 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from cans.config.base import Section
+from cans.config.metrics import AREA_CLASSES
 
 __all__ = [
+    "AREA_VARIABLES",
+    "AreaConfig",
+    "AreaRule",
     "ChannelConfig",
     "ChannelLimits",
     "ExtractionConfig",
@@ -451,6 +455,117 @@ class ChannelConfig(Section):
         return self
 
 
+#: What an area rule may test besides the area's GIS metric means (imaging.gis_metrics):
+#: ``tilt_deg``, the angle between the area's normal and the world's up (+z), degrees;
+#: ``a`` and ``b``, its half extents, and ``c``, its half thickness (the RMS distance of its
+#: points from its plane), metres; ``thinness``, ``c / b`` (dimensionless).
+AREA_VARIABLES = ("tilt_deg", "a", "b", "c", "thinness")
+
+
+class AreaRule(Section):
+    """One classification rule of areas of interest: every range must hold (docs/gis.md).
+
+    ``ranges`` maps a variable (one of :data:`AREA_VARIABLES` or a GIS metric of
+    ``imaging.gis_metrics``) to ``[lo, hi]``, inclusive; the mean of a GIS metric over the area
+    is what is tested."""
+
+    area_class: str = Field(description="Class given to an area every range of this rule holds for")
+    ranges: dict[str, tuple[float, float]] = Field(
+        min_length=1, description="Variable -> [lo, hi], inclusive (units of the variable)"
+    )
+
+    @model_validator(mode="after")
+    def _ordered(self) -> AreaRule:
+        bad = sorted(set(self.ranges) - set(AREA_VARIABLES) - set(CHANNEL_NAMES[9:]))
+        if bad:
+            raise ValueError(
+                f"ranges: unknown variables {bad}; known: {', '.join(AREA_VARIABLES)} and the "
+                "GIS metrics of imaging.gis_metrics"
+            )
+        for name, (lo, hi) in self.ranges.items():
+            if not lo <= hi:
+                raise ValueError(f"ranges.{name}: expected lo <= hi, got [{lo}, {hi}]")
+        return self
+
+
+def _default_area_rules() -> list[AreaRule]:
+    # measured on the synthetic room (docs/gis.md "Areas of interest", docs/decisions.md): the
+    # first rule that holds gives the class
+    return [
+        AreaRule(area_class="edge", ranges={"slope_azimuth_homogeneity": (0.0, 0.6)}),
+        AreaRule(area_class="rough", ranges={"thinness": (0.04, 1e9)}),
+        AreaRule(area_class="flat", ranges={"tilt_deg": (0.0, 15.0)}),
+        AreaRule(area_class="steep", ranges={"tilt_deg": (60.0, 180.0)}),
+    ]
+
+
+class AreaConfig(Section):
+    """Areas of interest: surface regions classified from the GIS channels (cans.imaging.areas).
+
+    Each frame, the depth is reduced to a grid of ``cell_px`` blocks; neighbouring blocks
+    whose normals agree within ``max_normal_angle_deg`` and whose points lie within
+    ``max_plane_step_m`` (plus ``plane_step_rel`` x depth) of each other's plane join one
+    region; a region of at least ``min_cells`` blocks becomes an ``area`` feature (centroid,
+    half extents, half thickness, orientation, GIS means), classified in the world frame by the
+    first rule that holds (no rule: not stored). The class is the store metric
+    ``area_class``: its index in ``classes``."""
+
+    enabled: bool = Field(True, description="Extract areas of interest every frame")
+    classes: list[str] = Field(
+        default_factory=lambda: list(AREA_CLASSES),
+        min_length=1,
+        description="Area class names; a class's code (store metric area_class) is its index",
+    )
+    rules: list[AreaRule] = Field(
+        default_factory=_default_area_rules,
+        description="Classification rules, tried in order; the first that holds gives the class",
+    )
+    cell_px: int = Field(8, ge=2, le=64, description="Block size of the area grid, pixels")
+    min_valid_fraction: float = Field(
+        0.75, gt=0, le=1, description="A block needs this fraction of pixels with valid depth"
+    )
+    max_normal_angle_deg: float = Field(
+        12.0, gt=0, lt=90, description="Largest angle between the normals of joined blocks, degrees"
+    )
+    max_plane_step_m: float = Field(
+        0.01, ge=0, description="Largest distance of a block from its neighbour's plane, metres"
+    )
+    plane_step_rel: float = Field(
+        0.01, ge=0, le=1, description="... plus this fraction of the depth (dimensionless)"
+    )
+    min_cells: int = Field(24, ge=3, description="Smallest region kept as an area, blocks")
+    max_areas: int = Field(
+        12, ge=0, le=1000, description="At most this many areas per frame (the largest)"
+    )
+    centroid_view_sigma: float = Field(
+        0.5,
+        ge=0,
+        le=10,
+        description="The visible part of a surface changes with the view: this times the larger "
+        "half extent is added to an area's centroid uncertainty (and to its extents') "
+        "(dimensionless)",
+    )
+
+    @model_validator(mode="after")
+    def _rules_known(self) -> AreaConfig:
+        dup = sorted({c for c in self.classes if self.classes.count(c) > 1})
+        if dup:
+            raise ValueError(f"classes: duplicate names {dup}")
+        for k, rule in enumerate(self.rules):
+            if rule.area_class not in self.classes:
+                raise ValueError(
+                    f"rules[{k}].area_class: unknown class {rule.area_class!r}; known: "
+                    f"{', '.join(self.classes)}"
+                )
+        return self
+
+    def code(self, name: str) -> int:
+        """The ``area_class`` code of class ``name`` (:class:`ValueError` naming the known ones)."""
+        if name not in self.classes:
+            raise ValueError(f"unknown area class {name!r}; known: {', '.join(self.classes)}")
+        return self.classes.index(name)
+
+
 class ImagingConfig(Section):
     """Everything the imaging package is tuned by."""
 
@@ -474,3 +589,23 @@ class ImagingConfig(Section):
         ],
         description="GIS metrics computed per frame (Table III.4 uses these four)",
     )
+    areas: AreaConfig = Field(
+        default_factory=AreaConfig, description="Areas of interest (docs/gis.md)"
+    )
+
+    @model_validator(mode="after")
+    def _area_rules_name_known_variables(self) -> ImagingConfig:
+        # rules given in the configuration may only name GIS metrics that are computed; the
+        # default rules are checked against every GIS channel (AreaRule), and one naming a
+        # metric imaging.gis_metrics leaves out never holds (cans.imaging.areas)
+        if self.areas.rules == _default_area_rules():
+            return self
+        known = (*AREA_VARIABLES, *self.gis_metrics)
+        for k, rule in enumerate(self.areas.rules):
+            bad = sorted(set(rule.ranges) - set(known))
+            if bad:
+                raise ValueError(
+                    f"areas.rules[{k}].ranges: unknown variables {bad}; known: "
+                    f"{', '.join(known)} (a GIS metric must be in imaging.gis_metrics)"
+                )
+        return self

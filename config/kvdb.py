@@ -7,7 +7,7 @@ from typing import Literal
 from pydantic import Field
 
 from cans.config.base import Section
-from cans.config.metrics import AXES, CENTROID, COLOUR, QUAT_XYZW, STORE_DEFAULT
+from cans.config.metrics import AREA_CLASS, AXES, CENTROID, COLOUR, QUAT_XYZW, STORE_DEFAULT
 
 __all__ = ["KvdbConfig"]
 
@@ -19,6 +19,9 @@ def _default_uncertainty() -> dict[str, float]:
     out.update({m: 0.25 for m in AXES})
     out.update({m: 2.0 for m in QUAT_XYZW})
     out.update({m: 130.0 for m in COLOUR})
+    # a class code is exact: a search range of +-0.2 never reaches the next code (association
+    # and the collapse also require equal codes, whatever the range)
+    out[AREA_CLASS] = 0.2
     return out
 
 

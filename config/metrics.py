@@ -10,6 +10,8 @@ imaging configuration (:attr:`cans.config.imaging.ImagingConfig.gis_metrics`).
 from __future__ import annotations
 
 __all__ = [
+    "AREA_CLASS",
+    "AREA_CLASSES",
     "AXES",
     "CENTROID",
     "COLOUR",
@@ -42,5 +44,10 @@ GIS: tuple[str, ...] = (
     "slope_azimuth_homogeneity",
     "surface_roughness",
 )
+#: The class of an area of interest as a code: the index of its name in
+#: ``imaging.areas.classes`` (-1 for ellipsoids and prisms, which have none).
+AREA_CLASS = "area_class"
+#: The default area classes (``imaging.areas.classes``; issue 16 item 2).
+AREA_CLASSES: tuple[str, ...] = ("flat", "rough", "steep", "edge")
 #: The store's columns by default (:attr:`cans.config.kvdb.KvdbConfig.metrics`).
-STORE_DEFAULT: tuple[str, ...] = GEOMETRY + COLOUR + GIS
+STORE_DEFAULT: tuple[str, ...] = GEOMETRY + COLOUR + GIS + (AREA_CLASS,)

@@ -42,6 +42,7 @@ from pydantic import Field, ValidationError, model_validator
 
 from cans.config.base import Section
 from cans.config.errors import ConfigError
+from cans.config.metrics import AREA_CLASSES as _AREA_CLASSES
 
 __all__ = [
     "AREA_CLASSES",
@@ -58,8 +59,8 @@ __all__ = [
     "parse_mission",
 ]
 
-#: Classes of areas of interest a mission may name (issue 16 item 2's default rules).
-AREA_CLASSES = ("flat", "rough", "steep", "edge")
+#: Classes of areas of interest a mission may name (the default imaging.areas.classes).
+AREA_CLASSES = _AREA_CLASSES
 #: Kinds of store features a mission may name.
 FEATURE_KINDS = ("ellipsoid", "prism", "area")
 
