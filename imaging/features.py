@@ -10,9 +10,12 @@ import numpy as np
 from cans.config.errors import InputError
 from cans.config.validation import check_array
 
-__all__ = ["Feature", "FeatureKind"]
+__all__ = ["FEATURE_KINDS", "Feature", "FeatureKind"]
 
-FeatureKind = Literal["ellipsoid", "prism"]
+FeatureKind = Literal["ellipsoid", "prism", "area"]
+#: Every feature kind: ellipsoids (labels of interest), prisms (patches, the planner's
+#: obstacles) and areas of interest (classified surface regions, :mod:`cans.imaging.areas`).
+FEATURE_KINDS: tuple[str, ...] = ("ellipsoid", "prism", "area")
 
 
 @dataclass(frozen=True)
@@ -21,8 +24,11 @@ class Feature:
 
     Attributes
     ----------
-    kind : {"ellipsoid", "prism"}
-        Ellipsoid for labels of interest; prism (oriented box) for patches.
+    kind : {"ellipsoid", "prism", "area"}
+        Ellipsoid for labels of interest; prism (oriented box) for patches; area for an area
+        of interest (a surface region: half extents ``a >= b`` in its plane, ``c`` its half
+        thickness, the third axis its normal; its class code is ``means["area_class"]`` once
+        classified in the world frame, :func:`cans.imaging.areas.classify_areas`).
     centroid_m : numpy.ndarray
         (3,) centroid, metres.
     axes_m : numpy.ndarray
@@ -59,8 +65,10 @@ class Feature:
     label: int = -1
 
     def __post_init__(self) -> None:
-        if self.kind not in ("ellipsoid", "prism"):
-            raise InputError(f"Feature.kind: expected 'ellipsoid' or 'prism', got {self.kind!r}")
+        if self.kind not in FEATURE_KINDS:
+            raise InputError(
+                f"Feature.kind: expected one of {', '.join(FEATURE_KINDS)}, got {self.kind!r}"
+            )
         c = check_array(self.centroid_m, "Feature.centroid_m", shape=(3,), finite=True)
         a = check_array(self.axes_m, "Feature.axes_m", shape=(3,), finite=True)
         if (a < 0).any():
@@ -77,7 +85,8 @@ class Feature:
         """Return the store metrics ``names`` of this feature as a float64 (m,) array.
 
         ``x y z`` are the centroid, ``a b c`` the axes, ``qx qy qz qw`` the quaternion, any other
-        name a channel mean; a channel the feature lacks is NaN.
+        name a channel mean; a channel the feature lacks is NaN. ``area_class`` is -1 for an
+        ellipsoid or a prism (no class).
         """
         fixed = {
             "x": self.centroid_m[0],
@@ -91,6 +100,8 @@ class Feature:
             "qz": self.quat_xyzw[2],
             "qw": self.quat_xyzw[3],
         }
+        if self.kind != "area":
+            fixed["area_class"] = -1.0
         return np.array([fixed.get(n, self.means.get(n, np.nan)) for n in names], dtype=np.float64)
 
 

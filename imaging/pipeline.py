@@ -9,7 +9,10 @@
 3. invalid-depth pixels near a segment (``invalid_radius_px``) are counted to it, so that
    predicate P3 sees how much of the segment's area lacks depth;
 4. predicates P1–P5, ellipsoid extraction and P6–P9, prisms for the patches
-   (:func:`cans.imaging.extraction.extract_features`).
+   (:func:`cans.imaging.extraction.extract_features`);
+5. with ``areas.enabled``, the areas of interest (:func:`cans.imaging.areas.extract_areas`:
+   regions of one surface on a block grid of the points, with their GIS means; classified
+   later, in the world frame).
 
 Features are in the camera optical frame, carrying the mean and spread of every non-geometry
 channel. Stage times are measured with ``time.perf_counter`` and returned in milliseconds.
@@ -25,6 +28,7 @@ import numpy as np
 from cans.config import CansConfig, ImagingConfig, InputError
 from cans.config.metrics import COLOUR
 from cans.imaging._extraction_kernels import count_nearby_invalid
+from cans.imaging.areas import extract_areas
 from cans.imaging.channels import compute_channels
 from cans.imaging.extraction import extract_features
 from cans.imaging.features import Feature
@@ -45,11 +49,11 @@ class ImagingResult:
     Attributes
     ----------
     features : list of Feature
-        Ellipsoids then prisms, camera optical frame.
+        Ellipsoids, prisms, then areas, camera optical frame.
     labels : numpy.ndarray
         int32 (H, W) segment labels, -1 = unlabelled.
     timings_ms : dict of str to float
-        ``channels``, ``segment``, ``extract`` and ``total``, milliseconds.
+        ``channels``, ``segment``, ``extract``, ``areas`` and ``total``, milliseconds.
     """
 
     features: list[Feature]
@@ -144,10 +148,17 @@ class ImagingPipeline:
             patches=self.patches,
         )
         t3 = time.perf_counter()
+        ac = self.config.areas
+        if ac.enabled:
+            features = features + extract_areas(
+                ch, self.config.gis_metrics, ac, focal_px=float(frame.intrinsics.fx)
+            )
+        t4 = time.perf_counter()
         ms = {
             "channels": (t1 - t0) * 1e3,
             "segment": (t2 - t1) * 1e3,
             "extract": (t3 - t2) * 1e3,
-            "total": (t3 - t0) * 1e3,
+            "areas": (t4 - t3) * 1e3,
+            "total": (t4 - t0) * 1e3,
         }
         return ImagingResult(features=features, labels=labels, timings_ms=ms)

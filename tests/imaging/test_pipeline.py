@@ -28,7 +28,7 @@ def small_run():
 
 def _check_clean(res, shape):
     assert res.labels.shape == shape and res.labels.dtype == np.int32
-    assert set(res.timings_ms) == {"channels", "segment", "extract", "total"}
+    assert set(res.timings_ms) == {"channels", "segment", "extract", "areas", "total"}
     assert all(np.isfinite(v) and v >= 0 for v in res.timings_ms.values())
     for f in res.features:
         assert np.isfinite(f.centroid_m).all() and np.isfinite(f.axes_m).all()
@@ -125,9 +125,10 @@ def test_nothing_qualifies_gives_no_ellipsoid(small_run):
         segmentation=SegmentationConfig(min_size=12),
     )
     res = ImagingPipeline(cfg, patches=False).process(frame)
-    assert res.features == []
+    assert [f for f in res.features if f.kind != "area"] == []
     res = ImagingPipeline(cfg).process(frame)
-    assert res.features and all(f.kind == "prism" for f in res.features)
+    objects = [f for f in res.features if f.kind != "area"]
+    assert objects and all(f.kind == "prism" for f in objects)
 
 
 @pytest.mark.parametrize(
