@@ -26,8 +26,9 @@ Collapse
     variance weighted mean (per metric: ``x = sum(x_i / s_i^2) / sum(1 / s_i^2)``,
     ``s = sum(1 / s_i^2) ** -0.5``), observation counts summed and the last-seen time the
     latest. New entries (id -1) stay separate unless they match each other: in buffer order,
-    a new entry joins the first earlier new group of the same kind whose merged estimate lies
-    inside the entry's search range on every bounded metric; otherwise it starts a group.
+    a new entry joins the first earlier new group of the same kind (and, for areas, the same
+    ``area_class``) whose merged estimate lies inside the entry's search range on every
+    bounded metric; otherwise it starts a group.
 
 Shapes
     When the metrics hold ``a b c`` and ``qx qy qz qw``, those seven are not fused one by
@@ -47,6 +48,7 @@ import numpy as np
 
 from cans.config.errors import InputError
 from cans.config.kvdb import KvdbConfig
+from cans.config.metrics import AREA_CLASS
 from cans.config.validation import check_array
 from cans.kvdb.geometry import fuse_shapes
 from cans.kvdb.store import KINDS, Store
@@ -337,6 +339,14 @@ def _fuse_shape_columns(
     out_values[np.ix_(multi, qc)] = q
 
 
+def _exact_class(metrics: Sequence[str], values: np.ndarray) -> None:
+    """Round the ``area_class`` column in place: the fused code of entries of one class is
+    that code up to the last bit of the weighted mean, and codes are compared exactly."""
+    if AREA_CLASS in metrics:
+        j = list(metrics).index(AREA_CLASS)
+        values[:, j] = np.round(values[:, j])
+
+
 def _fuse(values: np.ndarray, sigmas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     inv = 1.0 / np.maximum(sigmas**2, _EPS_VAR)
     tot = inv.sum(axis=0)
@@ -364,6 +374,7 @@ def collapse_buffer(buffer: Buffer, config: KvdbConfig | None = None, weights=No
         _fuse_shape_columns(
             buffer.metrics, values[order], sigmas[order], starts, k_values, k_sigmas
         )
+        _exact_class(buffer.metrics, k_values)
     else:
         k_values = k_sigmas = np.empty((0, m))
         k_n = np.empty(0, np.int64)
@@ -379,17 +390,21 @@ def collapse_buffer(buffer: Buffer, config: KvdbConfig | None = None, weights=No
         lo, hi = define_search_range(values[new], sigmas[new], buffer.metrics, config, weights)
         lo = np.where(np.isnan(lo), -np.inf, lo)
         hi = np.where(np.isnan(hi), np.inf, hi)
+    # areas of different classes never group, whatever the search range (NaN: no class)
+    jc = list(buffer.metrics).index(AREA_CLASS) if AREA_CLASS in buffer.metrics else -1
     for t, i in enumerate(new):
         ng = len(g_members)
+        same = g_kind[:ng] == kinds[i]
+        if jc >= 0:
+            same &= g_val[:ng, jc] == values[i, jc]
         hit = np.flatnonzero(
-            (g_kind[:ng] == kinds[i])
-            & np.all(g_val[:ng] >= lo[t], axis=1)
-            & np.all(g_val[:ng] <= hi[t], axis=1)
+            same & np.all(g_val[:ng] >= lo[t], axis=1) & np.all(g_val[:ng] <= hi[t], axis=1)
         )
         if hit.size:
             g = int(hit[0])
             g_members[g].append(int(i))
             g_val[g], g_sig[g] = _fuse(values[g_members[g]], sigmas[g_members[g]])
+            _exact_class(buffer.metrics, g_val[g : g + 1])
         else:
             g_members.append([int(i)])
             g_val[ng] = values[i]
@@ -443,6 +458,7 @@ def update_database(store: Store, collapsed: Collapsed, *, fuse: bool = True) ->
         pair_s = np.stack([old.sigmas, s], axis=1).reshape(-1, s.shape[1])
         starts = np.arange(0, len(pair_v), 2)
         _fuse_shape_columns(store.metrics, pair_v, pair_s, starts, fused_v, fused_s)
+        _exact_class(store.metrics, fused_v)
         v, s = fused_v, fused_s
     store.update(
         ids,

@@ -2,7 +2,7 @@
 
 Schema (one file per map, e.g. ``map.sqlite`` in a run folder)::
 
-    features(id INTEGER PRIMARY KEY, kind TEXT CHECK (kind IN ('ellipsoid', 'prism')),
+    features(id INTEGER PRIMARY KEY, kind TEXT CHECK (kind IN ('ellipsoid', 'prism', 'area')),
              "<metric>" REAL ..., "<metric>_sigma" REAL ..., n_obs INTEGER, last_seen REAL)
     cans_meta(key TEXT PRIMARY KEY, value TEXT)   -- schema_version, metrics (JSON), next_id
     removals(id INTEGER PRIMARY KEY, reason TEXT, survivor INTEGER, stamp_s REAL, unix_s REAL)
@@ -39,6 +39,7 @@ import numpy as np
 
 from cans.config.errors import InputError
 from cans.config.kvdb import KvdbConfig
+from cans.imaging.features import FEATURE_KINDS
 from cans.kvdb.errors import SchemaError, StoreError
 
 __all__ = [
@@ -55,7 +56,7 @@ __all__ = [
 ]
 
 SCHEMA_VERSION = 1
-_KINDS = ("ellipsoid", "prism")
+_KINDS = FEATURE_KINDS
 #: Reasons a removal is journaled with (``removed``: none given).
 REMOVAL_REASONS = ("prune", "merge", "loop_merge", "removed")
 _REMOVALS_DDL = (
@@ -282,7 +283,7 @@ class SqliteBackend:
         with self._tx():
             self.con.execute(
                 "CREATE TABLE features (id INTEGER PRIMARY KEY, "
-                "kind TEXT NOT NULL CHECK (kind IN ('ellipsoid', 'prism')), "
+                "kind TEXT NOT NULL CHECK (kind IN (" + ", ".join(f"'{k}'" for k in _KINDS) + ")), "
                 f"{cols}, n_obs INTEGER NOT NULL, last_seen REAL NOT NULL)"
             )
             self.con.execute("CREATE TABLE cans_meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")

@@ -15,6 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 from cans.config.errors import InputError
+from cans.kvdb.store import KINDS
 
 __all__ = ["RangeRows", "range_rows"]
 
@@ -27,7 +28,7 @@ class RangeRows(NamedTuple):
     ids : numpy.ndarray
         int64 (k,) feature ids.
     kinds : list of str
-        ``"ellipsoid"`` or ``"prism"`` per row.
+        ``"ellipsoid"``, ``"prism"`` or ``"area"`` per row.
     values : numpy.ndarray
         float64 (k, m) every metric of each row, in the store's order.
     n_obs : numpy.ndarray
@@ -74,8 +75,8 @@ def range_rows(
             raise InputError(f"{name}: expected float64 (1, {m}), got {got}")
     if not isinstance(bounded, np.ndarray) or bounded.dtype != np.int64 or bounded.ndim != 1:
         raise InputError(f"bounded: expected a 1-D int64 array, got {bounded!r}")
-    if not -1 <= int(kind_code) < 2:
-        raise InputError(f"kind_code: expected -1, 0 or 1, got {kind_code!r}")
+    if not -1 <= int(kind_code) < len(KINDS):
+        raise InputError(f"kind_code: expected -1 .. {len(KINDS) - 1}, got {kind_code!r}")
     if int(limit) < 0:
         raise InputError(f"limit: expected >= 0, got {limit!r}")
     _sel, ids, kinds, vals, n_obs, n_match = store._query_rows(

@@ -730,7 +730,7 @@ class StoreView:
             )
         return Rows(
             ids=i.copy(),
-            kinds=tuple(_KIND_NAMES[np.clip(kinds, 0, 1)].tolist()),
+            kinds=tuple(_KIND_NAMES[np.clip(kinds, 0, len(_KIND_NAMES) - 1)].tolist()),
             values=vals,
             sigmas=sigs,
             n_obs=nobs,

@@ -1,7 +1,7 @@
 """The feature store: the Object Set table, its k-vector indices and their upkeep.
 
 Thesis chapter IV. The *Object Set* is a table of rows, one per feature: an int64 id (never
-reused), the kind (``ellipsoid`` or ``prism``), the value and uncertainty of every metric,
+reused), the kind (``ellipsoid``, ``prism`` or ``area``), the value and uncertainty of every metric,
 the observation count and the last-seen time. Rows are appended in id order, so the id column
 is sorted and an id is found by binary search. The *Sorting Indices* are one
 :class:`~cans.kvdb.kvector.KVector` per metric and one
@@ -32,6 +32,7 @@ import numpy as np
 from cans.config.errors import InputError
 from cans.config.kvdb import KvdbConfig
 from cans.config.validation import check_array
+from cans.imaging.features import FEATURE_KINDS
 from cans.kvdb import _kernels as K
 from cans.kvdb.errors import UnknownIdError, UnknownMetricError
 from cans.kvdb.kvector import KVector
@@ -40,7 +41,7 @@ from cans.kvdb.ndindex import NDIndex
 __all__ = ["KINDS", "Rows", "Store", "StoreStats"]
 
 #: Feature kinds and their codes in the table.
-KINDS = ("ellipsoid", "prism")
+KINDS = FEATURE_KINDS
 _KIND_CODE = {k: i for i, k in enumerate(KINDS)}
 _KIND_NAMES = np.array(KINDS, dtype=object)
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
@@ -61,7 +62,7 @@ class Rows:
     ids : numpy.ndarray
         (n,) int64 feature ids.
     kinds : tuple of str
-        ``"ellipsoid"`` or ``"prism"`` per row.
+        ``"ellipsoid"``, ``"prism"`` or ``"area"`` per row.
     values, sigmas : numpy.ndarray
         (n, m) float64 metric values and their uncertainties (one standard deviation), in the
         units of each metric, columns in the order of ``Store.metrics``.
@@ -175,6 +176,7 @@ class Store:
         self._alive = np.zeros(cap, dtype=np.bool_)
         self._n_rows = 0
         self._n_alive = 0
+        self._n_areas = 0  # area rows ever added or loaded (the query's kind shortcut)
         self._next_id = 0
         self.stats = StoreStats()
         self._backend: Any = None
@@ -430,7 +432,7 @@ class Store:
     def _check_kinds(self, kinds, n: int) -> np.ndarray:
         if isinstance(kinds, str):
             if kinds not in _KIND_CODE:
-                raise InputError(f"kinds: expected 'ellipsoid' or 'prism', got {kinds!r}")
+                raise InputError(f"kinds: expected one of {', '.join(KINDS)}, got {kinds!r}")
             return np.full(n, _KIND_CODE[kinds], dtype=np.int8)
         try:
             kl = list(kinds)
@@ -442,7 +444,7 @@ class Store:
             return np.array([_KIND_CODE[k] for k in kl], dtype=np.int8)
         except (KeyError, TypeError):
             bad = next(k for k in kl if k not in _KIND_CODE)
-            raise InputError(f"kinds: expected 'ellipsoid' or 'prism', got {bad!r}") from None
+            raise InputError(f"kinds: expected one of {', '.join(KINDS)}, got {bad!r}") from None
 
     # ================================================================ indices
     def _build_indices(self) -> None:
@@ -817,6 +819,7 @@ class Store:
         self._sigmas[r0 : r0 + n] = s
         self._ids[r0 : r0 + n] = ids
         self._kinds[r0 : r0 + n] = kc
+        self._n_areas += int((kc == _KIND_CODE["area"]).sum())
         self._n_obs[r0 : r0 + n] = no
         self._last_seen[r0 : r0 + n] = ls
         self._alive[r0 : r0 + n] = True
@@ -1078,7 +1081,7 @@ class Store:
         elif isinstance(kind, str) and kind in _KIND_CODE:
             code = _KIND_CODE[kind]
         else:
-            raise InputError(f"kind: expected 'ellipsoid', 'prism' or None, got {kind!r}")
+            raise InputError(f"kind: expected one of {', '.join(KINDS)} or None, got {kind!r}")
         if limit is None:
             lim = np.iinfo(np.int64).max
         elif isinstance(limit, (int, np.integer)) and not isinstance(limit, bool) and limit >= 0:
@@ -1133,10 +1136,12 @@ class Store:
             out = K.gather_rows(rows, self._kinds, code, limit, self._ids, vals, self._n_obs)
         values, cols, n_match, n_prism = out
         k = values.shape[0]
-        if n_prism == 0:
-            kinds = [KINDS[0]] * k
+        if code >= 0:
+            kinds = [KINDS[code]] * k
         elif n_prism == k:
             kinds = [KINDS[1]] * k
+        elif n_prism == 0 and not self._n_areas:  # (the kernel counts prisms only)
+            kinds = [KINDS[0]] * k
         else:
             kinds = _KIND_NAMES[cols[2]].tolist()
         return cols[3], cols[0], kinds, values, cols[1], int(n_match)
@@ -1477,6 +1482,7 @@ class Store:
         self._sigmas[:n] = sigmas
         self._ids[:n] = ids
         self._kinds[:n] = kinds
+        self._n_areas = int((kinds == _KIND_CODE["area"]).sum())
         self._n_obs[:n] = n_obs
         self._last_seen[:n] = last_seen
         self._alive[:n] = True

@@ -14,7 +14,8 @@ import numpy as np
 
 from cans.agents.runtime.messages import BufferEntry, BufferEntryMsg, FeaturesMsg, SlamStateMsg
 from cans.config.errors import InputError
-from cans.config.metrics import GEOMETRY
+from cans.config.metrics import AREA_CLASS, GEOMETRY
+from cans.kvdb.store import KINDS
 
 __all__ = ["FeatureArrays", "buffer_message", "feature_arrays", "pose_of"]
 
@@ -74,6 +75,10 @@ def feature_arrays(msg: FeaturesMsg, metrics) -> FeatureArrays:
         else:
             values[:, j] = means[:, j_other]
             j_other += 1
+    if AREA_CLASS in names:  # ellipsoids and prisms have no class (-1); areas get theirs later
+        kinds = [r.kind for r in recs]
+        if any(k != "area" for k in kinds):
+            values[np.array([k != "area" for k in kinds]), names.index(AREA_CLASS)] = -1.0
     zero = [0.0] * m
     sigmas = np.array([list(map(r.sigmas.get, names, zero)) for r in recs], dtype=float)
     return FeatureArrays(
@@ -124,7 +129,7 @@ def buffer_message(
         or (n and ids.min() < -1)
         or not np.isfinite(vals).all()
         or not (np.isfinite(sigs).all() and (sigs >= 0).all())
-        or any(k not in ("ellipsoid", "prism") for k in kinds)
+        or any(k not in KINDS for k in kinds)
     ):
         raise InputError("buffer_message: inconsistent or non-finite buffer rows")
     vals.flags.writeable = False

@@ -185,7 +185,7 @@ Positive = Annotated[float, BeforeValidator(_np_float), Field(allow_inf_nan=Fals
 MetricName = Annotated[str, Field(pattern=r"^[A-Za-z][A-Za-z0-9_]*$", max_length=64)]
 #: Counter names of :class:`HealthMsg` (``received``, ``decode:schema``, ``sensor/rgbd.dropped``).
 CounterName = Annotated[str, Field(pattern=r"^[A-Za-z0-9_:./\-]+$", max_length=128)]
-FeatureKind = Literal["ellipsoid", "prism"]
+FeatureKind = Literal["ellipsoid", "prism", "area"]
 
 
 def _metric_dict(v: Any) -> Any:
@@ -1179,7 +1179,7 @@ class HealthMsg(BaseMessage):
 # so a refusal always gets the model's wording. A test checks on valid, random and mutated
 # maps that the fast path never accepts what the model refuses and builds equal messages.
 
-_FEATURE_KINDS = frozenset(("ellipsoid", "prism"))
+_FEATURE_KINDS = frozenset(("ellipsoid", "prism", "area"))
 _METRIC_RE = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
 _good_names: set[str] = set()  # names that passed MetricName (bounded, see _metric_name_ok)
 

@@ -111,7 +111,7 @@ def test_range_rows_refuses_bad_arrays():
     with pytest.raises(InputError, match="bounded"):
         range_rows(store, lo, hi, [0], -1, 5)
     with pytest.raises(InputError, match="kind_code"):
-        range_rows(store, lo, hi, cols, 2, 5)
+        range_rows(store, lo, hi, cols, 3, 5)
     with pytest.raises(InputError, match="limit"):
         range_rows(store, lo, hi, cols, -1, -1)
 
