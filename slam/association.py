@@ -8,7 +8,8 @@ For the features of one frame:
 2. *define search range* with :func:`cans.kvdb.ops.define_search_range` (observed uncertainty,
    database uncertainty and metric weights); the centroid uncertainty is first combined with the
    pose uncertainty projected to the feature (position σ plus attitude σ × range);
-3. *search* the store for every box at once, same kind only;
+3. *search* the store for every box at once, same kind only (areas: also the same class,
+   ``area_class``, exactly);
 4. *trim*: order the candidates by the trim distance of :mod:`cans.kvdb.ops` and keep the first
    that passes the innovation gate (squared Mahalanobis distance of the centroid under the
    filter's predicted covariance, below the chi-square quantile of ``gate_probability``);
@@ -27,7 +28,7 @@ import numpy as np
 
 from cans.config.errors import InputError
 from cans.config.kvdb import KvdbConfig
-from cans.config.metrics import CENTROID, QUAT_XYZW
+from cans.config.metrics import AREA_CLASS, CENTROID, QUAT_XYZW
 from cans.config.validation import check_array
 from cans.imaging.features import Feature
 from cans.kvdb.ops import define_search_range
@@ -46,7 +47,11 @@ __all__ = [
 #: Store metrics that change with the frame: the centroid and the orientation quaternion.
 _XYZ = CENTROID
 _QUAT = QUAT_XYZW
-_KIND_CODES = {"ellipsoid": 0, "prism": 1}
+_KIND_CODES = {"ellipsoid": 0, "prism": 1, "area": 2}
+#: Kinds the innovation gate does not apply to: an area's observed centroid is that of the
+#: visible part of its surface, which moves with the view far beyond the pose uncertainty
+#: (its search range carries that, :mod:`cans.imaging.areas`); areas never update the pose.
+_UNGATED = np.array([False, False, True])
 
 
 def _quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -342,16 +347,20 @@ def associate_arrays(
         kinds_u = np.array([_KIND_CODES[k] for k in rows.kinds], dtype=np.int8)
         same = kinds_u[inv] == obs_kind[owner]
         vals_c = rows.values[inv]
+        if AREA_CLASS in metrics:  # areas of different classes never match (NaN: no class)
+            jc = metrics.index(AREA_CLASS)
+            same &= vals_c[:, jc] == vals[owner, jc]
         diff = (vals_c - vals[owner]) * weights[owner]
         diff = np.where(np.isnan(diff), 0.0, diff)
         d2_all = np.einsum("ij,ij->i", diff, diff)
         keep = same.copy()
         if gate is not None and keep.any():
-            sel = np.flatnonzero(keep)
-            m2 = np.asarray(gate(obs_cam[owner[sel]], vals_c[sel][:, xyz]), dtype=float)
-            ok = m2 <= gate_threshold
-            gated = int((~ok).sum())
-            keep[sel[~ok]] = False
+            sel = np.flatnonzero(keep & ~_UNGATED[obs_kind[owner]])
+            if len(sel):
+                m2 = np.asarray(gate(obs_cam[owner[sel]], vals_c[sel][:, xyz]), dtype=float)
+                ok = m2 <= gate_threshold
+                gated = int((~ok).sum())
+                keep[sel[~ok]] = False
         n_cand = int(same.sum())
         sel = np.flatnonzero(keep)
         order = sel[np.lexsort((flat[sel], d2_all[sel], owner[sel]))]

@@ -228,6 +228,7 @@ def carve_visited(
     ids = rows.ids
     vals = rows.values.copy()
     prism = np.array(rows.kinds) == "prism"
+    surface = np.array(rows.kinds) == "area"  # areas of interest are not obstacles: not cut
     R = matrices_from_quats(vals[:, qc])
     r = float(radius_m)
     alive = np.ones(len(ids), bool)
@@ -238,7 +239,7 @@ def carve_visited(
         # cheap prefilter: the ball meets the bounding sphere
         reach = np.where(prism, np.linalg.norm(h, axis=1), h.max(axis=1)) + r
         d2 = ((pos[:, None, :] - c[None]) ** 2).sum(axis=2)  # (P, K)
-        near = (d2 < reach[None] ** 2) & alive[None]
+        near = (d2 < reach[None] ** 2) & (alive & ~surface)[None]
         if not near.any():
             break
         hit_any = False

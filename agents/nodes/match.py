@@ -20,7 +20,8 @@ from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
 from cans.agents.runtime.convert import feature_arrays, pose_of
 from cans.agents.runtime.messages import FeaturesMsg, MatchesMsg, SlamStateMsg
-from cans.config.metrics import GEOMETRY
+from cans.config.metrics import AREA_CLASS, GEOMETRY
+from cans.imaging.areas import classify_areas
 from cans.slam.association import associate_arrays, centroid_gate, globalise_values
 from cans.slam.frontend import inflate_centroid_sigmas, pose_sigma_m
 
@@ -111,8 +112,11 @@ class MatchAgent(Agent):
             pairs = np.zeros((0, 2), np.int64)
             unmatched = np.arange(n, dtype=np.int64)
         else:
+            world = globalise_values(cam.values, metrics, T)
+            if AREA_CLASS in metrics and "area" in cam.kinds:  # the class needs the world's up
+                world = classify_areas(world, cam.kinds, metrics, self.config.imaging.areas)
             res = associate_arrays(
-                globalise_values(cam.values, metrics, T),
+                world,
                 sig,
                 cam.kinds,
                 cam.centroid_m,

@@ -35,7 +35,8 @@ from cans.agents.runtime.convert import buffer_message, feature_arrays
 from cans.agents.runtime.messages import FeaturesMsg, SlamStateMsg
 from cans.agents.runtime.run_folder import CsvAppender, TrajectoryWriter
 from cans.config.errors import InputError
-from cans.config.metrics import CENTROID
+from cans.config.metrics import AREA_CLASS, CENTROID
+from cans.imaging.areas import classify_areas
 from cans.slam.association import centroid_gate, globalise_values
 from cans.slam.frontend import (
     inflate_centroid_sigmas,
@@ -297,6 +298,8 @@ class SlamAgent(Agent):
                 st.T_world_camera, st.covariance, obs, maps, self.config.slam.r_position
             )
             accepted = d2 <= self.ukf.gate_threshold()
+            # an area's centroid is its visible part's: not gated (cans.slam.association)
+            accepted |= np.array([cam.kinds[i] == "area" for i in pairs[:, 0]], dtype=bool)
             self.counters["gated_in_update"] += int((~accepted).sum())
             use = select_update(
                 accepted,
@@ -339,15 +342,22 @@ class SlamAgent(Agent):
         if len(obs) == 0:
             return
         values = globalise_values(cam.values[obs], metrics, st.T_world_camera)
+        kinds = [cam.kinds[i] for i in obs]
+        unclassified = np.zeros(len(obs), bool)
+        if AREA_CLASS in metrics and "area" in kinds:
+            # the class needs the world's up; an area no rule holds for is not stored
+            values = classify_areas(values, kinds, metrics, self.config.imaging.areas)
+            unclassified = np.isnan(values[:, metrics.index(AREA_CLASS)])
+            self.counters["areas_unclassified"] += int(unclassified.sum())
         sig = inflate_centroid_sigmas(cam.sigmas[obs], metrics, pose_sigma_m(st.covariance))
         finite = np.all(np.isfinite(values), axis=1)
         keep = np.flatnonzero(finite & np.all(np.isfinite(sig) & (sig >= 0), axis=1))
-        if not finite.all():
-            self.counters["buffer_skipped_missing_metric"] += int((~finite).sum())
+        if not (finite | unclassified).all():
+            self.counters["buffer_skipped_missing_metric"] += int((~finite & ~unclassified).sum())
         if len(keep) < finite.sum():
             self.counters["buffer_skipped_bad_sigma"] += int(finite.sum() - len(keep))
         if len(keep):
-            msg = buffer_message(fm.stamp_s, metrics, fids[keep], [cam.kinds[i] for i in obs[keep]],
+            msg = buffer_message(fm.stamp_s, metrics, fids[keep], [kinds[i] for i in keep],
                                  values[keep], sig[keep])  # fmt: skip
             self.bus.publish(Topic.BUFFER, msg)
             self.counters["buffer_entries"] += len(keep)
