@@ -26,6 +26,7 @@ from cans.planning.obstacles import Obstacle
 __all__ = ["load_map"]
 
 _KIND_IDS = {0: "ellipsoid", 1: "prism"}
+_AREA = ("area", 2)  # areas of interest (a surface, not an obstacle): skipped
 
 
 def _kind(value: Any, where: str) -> str:
@@ -64,6 +65,8 @@ def _load_json(path: Path) -> list[Obstacle]:
         missing = [k for k in ("kind", "centroid", "axes") if k not in f]
         if missing:
             raise DataError(f"{where}: missing keys {missing}")
+        if f["kind"] in _AREA:
+            continue
         quat = f.get("quat_xyzw", [0.0, 0.0, 0.0, 1.0])
         out.append(_obstacle(f["kind"], f["centroid"], f["axes"], quat, f.get("id", i), where))
     return out
@@ -73,6 +76,8 @@ def _load_sqlite(path: Path) -> list[Obstacle]:
     out = []
     for r in read_feature_rows(path, GEOMETRY):
         where = f"{path}: feature id={r[0]}"
+        if r[1] in _AREA:
+            continue
         if any(v is None for v in r[2:]):
             raise DataError(f"{where}: NULL metric")
         out.append(_obstacle(r[1], r[2:5], r[5:8], r[8:12], r[0], where))
@@ -80,7 +85,8 @@ def _load_sqlite(path: Path) -> list[Obstacle]:
 
 
 def load_map(path: str | Path) -> list[Obstacle]:
-    """Read the obstacles of a ``.json`` or ``.sqlite`` map (world frame).
+    """Read the obstacles of a ``.json`` or ``.sqlite`` map (world frame): its ellipsoids and
+    prisms (areas of interest are surfaces, not obstacles, and are left out).
 
     Raises
     ------

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from cans.config.errors import InputError
+from cans.config.metrics import AREA_CLASS, AREA_CLASSES
 from cans.config.mission import (
     ExploreTask,
     InspectTask,
@@ -118,12 +119,20 @@ class MapSnapshot:
 
     @classmethod
     def from_rows(
-        cls, rows: Any, metrics: Sequence[str], *, free: FreeSpace | None = None
+        cls,
+        rows: Any,
+        metrics: Sequence[str],
+        *,
+        free: FreeSpace | None = None,
+        classes: Sequence[str] = AREA_CLASSES,
     ) -> MapSnapshot:
         """A snapshot from store rows (:class:`cans.kvdb.store.Rows`: ``ids``, ``kinds``,
-        ``values``, ``n_obs``) with metrics ``x y z a b c qx qy qz qw`` (and ``area_class``
-        as a code when the store has areas)."""
+        ``values``, ``n_obs``) with metrics ``x y z a b c qx qy qz qw`` (and ``area_class``,
+        the index of an area's class in ``classes``, ``imaging.areas.classes``, when the store
+        has areas). An area without a valid code is left out."""
         names = list(metrics)
+        class_names = list(classes)
+        jc = names.index(AREA_CLASS) if AREA_CLASS in names else -1
         need = ["x", "y", "z", "a", "b", "c", "qx", "qy", "qz", "qw"]
         missing = [n for n in need if n not in names]
         if missing:
@@ -139,12 +148,9 @@ class MapSnapshot:
             if not np.isfinite(v[:6]).all():
                 continue
             if kind == "area":
-                cls_name = (
-                    str(getattr(rows, "classes", {}).get(fid, ""))
-                    if hasattr(rows, "classes")
-                    else ""
-                )
-                areas.append(Area(fid, cls_name, v[:3].copy(), int(counts[j])))
+                code = vals[j, jc] if jc >= 0 else math.nan
+                if math.isfinite(code) and 0 <= int(code) < len(class_names):
+                    areas.append(Area(fid, class_names[int(code)], v[:3].copy(), int(counts[j])))
                 continue
             if kind not in ("ellipsoid", "prism"):
                 continue

@@ -235,6 +235,8 @@ class StoreSource:
         for j, i in enumerate(ids.tolist()):
             row = values[j, self.cols]
             kind = kinds[j] if kinds is not None else self.kinds.get(i, "ellipsoid")
+            if kind == "area":  # an area of interest is a surface, not an obstacle
+                continue
             out.append(Obstacle.from_metrics(str(kind), row[:3], row[3:6], row[6:10], id=i))
         return out
 

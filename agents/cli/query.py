@@ -111,7 +111,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="METRIC=LO:HI",
         help="bounds on one metric, e.g. x=-1:1, z=:2 (repeatable)",
     )
-    p.add_argument("--kind", choices=["ellipsoid", "prism"], help="only features of this kind")
+    p.add_argument(
+        "--kind", choices=["ellipsoid", "prism", "area"], help="only features of this kind"
+    )
+    p.add_argument(
+        "--class",
+        dest="area_class",
+        metavar="NAME",
+        help="only areas of interest of this class (imaging.areas.classes, e.g. flat; implies "
+        "--kind area): the range area_class=CODE:CODE",
+    )
     p.add_argument("--limit", type=int, default=1000, help="most features returned (1000)")
     p.add_argument("--timeout", type=float, default=2.0, metavar="S", help="seconds (2)")
     p.add_argument("--json", action="store_true", help='print {"features": [...]} as JSON')
@@ -141,18 +150,30 @@ def main(args: argparse.Namespace) -> int:
         if name in bounds:
             raise InputError(f"--range: metric {name!r} given twice")
         bounds[name] = [lo, hi]
+    config = config_from_args(args)
+    kind = args.kind
+    if args.area_class is not None:
+        if kind not in (None, "area"):
+            raise InputError(f"--class: only areas have a class, not --kind {kind}")
+        if "area_class" in bounds:
+            raise InputError("--class and --range area_class=...: give one of them")
+        try:
+            code = float(config.imaging.areas.code(args.area_class))
+        except ValueError as exc:
+            raise InputError(f"--class: {exc}") from None
+        bounds["area_class"] = [code, code]
+        kind = args.kind = "area"
     if not 1 <= args.limit <= MAX_QUERY_LIMIT:
         raise InputError(f"--limit: expected 1 .. {MAX_QUERY_LIMIT}, got {args.limit}")
     if not args.timeout > 0:
         raise InputError(f"--timeout: expected seconds > 0, got {args.timeout}")
     try:
-        request = RangeQueryMsg(bounds=bounds, feature_kind=args.kind, limit=args.limit)
+        request = RangeQueryMsg(bounds=bounds, feature_kind=kind, limit=args.limit)
     except ValueError as exc:
         raise InputError(f"invalid query: {exc}") from None
     if args.local is not None:
         features, truncated = _local(args, bounds)
         return _print(args, features, truncated)
-    config = config_from_args(args)
     with client_bus(args, config, direct=Topic.QUERY) as bus:
         key = key_expr(bus.robot, Topic.QUERY)
         if not bus.wait_for_queryable(Topic.QUERY, args.timeout):

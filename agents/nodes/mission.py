@@ -87,7 +87,10 @@ class MissionAgent(Agent):
         self.last_s = now_s
         store = self.context.store
         if store is not None:
-            snap = MapSnapshot.from_rows(store.rows(), store.metrics, free=self.free)
+            snap = MapSnapshot.from_rows(
+                store.rows(), store.metrics, free=self.free,
+                classes=self.config.imaging.areas.classes,
+            )  # fmt: skip
         else:
             snap = MapSnapshot(free=self.free)
         dec = self.mission.step(now_s, self.state.position_m, snap, self.feedback)
