@@ -56,6 +56,19 @@ class KvdbConfig(Section):
         default_factory=lambda: ["x", "y", "z"],
         description="Metrics of the N-D k-vector (the spatial ones)",
     )
+    area_max_angle_deg: float = Field(
+        15.0,
+        gt=0,
+        lt=90,
+        description="Areas of interest are parts of one surface (associated, fused) only when "
+        "their normals agree within this angle, degrees",
+    )
+    area_max_offset_m: float = Field(
+        0.08,
+        gt=0,
+        description="... and each centroid lies within this distance of the other's plane, metres "
+        "(and their rectangles overlap in the plane)",
+    )
     commit_every_cycle: bool = Field(True, description="Commit to SQLite every dbutil cycle")
     nd_load: float = Field(
         1.0, gt=0, le=64, description="Target rows per cell of the N-D k-vector (rows/cell)"

@@ -39,6 +39,8 @@ __all__ = [
     "SIGNED_PERMUTATIONS",
     "align_shapes",
     "canonical_shapes",
+    "planes_overlap",
+    "union_in_plane",
     "fuse_shapes",
     "matrices_from_quats",
     "project_to_rotations",
@@ -250,3 +252,124 @@ def fuse_shapes(
     sm = 1.0 / np.sqrt(tot)
     hm, Rm, sm = canonical_shapes(hm, Rm, sm)
     return hm, sm, quats_from_matrices(Rm)
+
+
+def planes_overlap(
+    c_a: np.ndarray,
+    h_a: np.ndarray,
+    q_a: np.ndarray,
+    c_b: np.ndarray,
+    h_b: np.ndarray,
+    q_b: np.ndarray,
+    max_angle_deg: float,
+    max_offset_m: float,
+) -> np.ndarray:
+    """Whether pairs of planar areas are parts of one surface: normals within
+    ``max_angle_deg`` (either sign), each centroid within ``max_offset_m`` of the other's plane,
+    and the two rectangles overlapping (or touching) in the plane of ``b``.
+
+    An area is a centroid ``c`` (3,), half extents ``h = (a, b, c)`` (its third axis, the
+    normal, the thinnest) and an orientation ``q`` (x y z w): the columns of its matrix are the
+    two in-plane axes and the normal. Each argument is (k, 3) or (k, 4), one row per pair;
+    returns a bool (k,) array. Used by the association and the collapse of areas of interest
+    (:mod:`cans.imaging.areas`).
+    """
+    Ra = matrices_from_quats(q_a)
+    Rb = matrices_from_quats(q_b)
+    na, nb = Ra[:, :, 2], Rb[:, :, 2]
+    cos = np.abs(np.einsum("ij,ij->i", na, nb))
+    d = np.asarray(c_a, dtype=np.float64) - np.asarray(c_b, dtype=np.float64)
+    off = np.maximum(np.abs(np.einsum("ij,ij->i", d, nb)), np.abs(np.einsum("ij,ij->i", d, na)))
+    ok = (cos >= np.cos(np.radians(max_angle_deg))) & (off <= max_offset_m)
+    ha = np.asarray(h_a, dtype=np.float64)
+    hb = np.asarray(h_b, dtype=np.float64)
+    for j in range(2):  # the separating axes of two rectangles: b's in-plane axes, then a's
+        for R_ax in (Rb, Ra):
+            e = R_ax[:, :, j]
+            reach_a = ha[:, 0] * np.abs(np.einsum("ij,ij->i", Ra[:, :, 0], e)) + ha[:, 1] * np.abs(
+                np.einsum("ij,ij->i", Ra[:, :, 1], e)
+            )
+            reach_b = hb[:, 0] * np.abs(np.einsum("ij,ij->i", Rb[:, :, 0], e)) + hb[:, 1] * np.abs(
+                np.einsum("ij,ij->i", Rb[:, :, 1], e)
+            )
+            ok &= np.abs(np.einsum("ij,ij->i", d, e)) <= reach_a + reach_b
+    return ok
+
+
+def union_in_plane(
+    starts: np.ndarray,
+    centroid: np.ndarray,
+    half: np.ndarray,
+    quat_xyzw: np.ndarray,
+    fused_centroid: np.ndarray,
+    fused_quat_xyzw: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The in-plane union of groups of planar areas (the parts of one surface seen so far).
+
+    Along a direction ``e`` of the plane a member reaches ``c·e ± s(e)`` with ``s(e) =
+    sqrt((a e1·e)² + (b e2·e)²)``, the support of the ellipse inscribed in its rectangle: exact
+    along the member's own axes, and short of the rectangle's corners in between (a part's
+    rectangle is the box of the part seen, turned with its shape: its corners overhang the
+    surface, and a union of corners grows with every view). The union's rectangle is the
+    smallest over the in-plane axes of the fused orientation turned in 1° steps over 90°; it
+    gives the in-plane centre, half extents and axes. Along the normal the fused centroid is
+    kept.
+
+    Parameters
+    ----------
+    starts : numpy.ndarray
+        (G,) first member of each group (members sorted by group).
+    centroid, half, quat_xyzw : numpy.ndarray
+        (n, 3), (n, 3), (n, 4) the members (half extents ``a b`` in plane, ``c`` thickness).
+    fused_centroid, fused_quat_xyzw : numpy.ndarray
+        (G, 3), (G, 4) the groups' fused centroids and orientations (normal third).
+
+    Returns
+    -------
+    centroid, half, quat_xyzw : numpy.ndarray
+        (G, 3) centroids, (G, 2) in-plane half extents ``a >= b`` and (G, 4) orientations (the
+        in-plane axes swapped, keeping a right-handed frame, where the union is longer along
+        the second).
+    """
+    n = len(centroid)
+    starts = np.asarray(starts, dtype=np.int64)
+    group = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, n]))
+    R = matrices_from_quats(quat_xyzw)
+    Rf = matrices_from_quats(fused_quat_xyzw)
+    cf = np.asarray(fused_centroid, dtype=np.float64)
+    h = np.asarray(half, dtype=np.float64)
+    G = len(starts)
+    ang = np.radians(np.arange(90.0))
+    ca, sa = np.cos(ang), np.sin(ang)
+    # each member's centre and own axes in the plane basis of its group
+    Rg = Rf[group][:, :, :2]
+    cen = np.einsum("ij,ijk->ik", np.asarray(centroid, dtype=np.float64) - cf[group], Rg)
+    ax1 = np.einsum("ij,ijk->ik", R[:, :, 0], Rg) * h[:, :1]  # a e1, in the plane basis
+    ax2 = np.einsum("ij,ijk->ik", R[:, :, 1], Rg) * h[:, 1:2]
+    mid = np.empty((G, 2))
+    ext = np.empty((G, 2))
+    Rt = Rf.copy()
+    for g in range(G):
+        m = group == g
+        bounds = []
+        for du, dv in ((ca, sa), (-sa, ca)):  # the turned axes u and v, (90,) each
+            proj = cen[m, None, 0] * du + cen[m, None, 1] * dv  # (k, 90)
+            s = np.hypot(ax1[m, None, 0] * du + ax1[m, None, 1] * dv,
+                         ax2[m, None, 0] * du + ax2[m, None, 1] * dv)  # fmt: skip
+            bounds.append(((proj - s).min(0), (proj + s).max(0)))
+        (lo_u, hi_u), (lo_v, hi_v) = bounds
+        t = int(np.argmin((hi_u - lo_u) * (hi_v - lo_v)))
+        e1 = ca[t] * Rf[g, :, 0] + sa[t] * Rf[g, :, 1]
+        e2 = -sa[t] * Rf[g, :, 0] + ca[t] * Rf[g, :, 1]
+        Rt[g, :, 0], Rt[g, :, 1] = e1, e2
+        mu, mv = 0.5 * (lo_u[t] + hi_u[t]), 0.5 * (lo_v[t] + hi_v[t])
+        mid[g] = (mu, mv)
+        ext[g] = (0.5 * (hi_u[t] - lo_u[t]), 0.5 * (hi_v[t] - lo_v[t]))
+    Rf = Rt
+    c_out = cf + Rf[:, :, 0] * mid[:, :1] + Rf[:, :, 1] * mid[:, 1:2]
+    swap = ext[:, 1] > ext[:, 0]
+    Rs = Rf.copy()
+    Rs[swap, :, 0] = Rf[swap, :, 1]
+    Rs[swap, :, 1] = -Rf[swap, :, 0]
+    ext[swap] = ext[swap][:, ::-1]
+    return c_out, ext, quats_from_matrices(Rs)

@@ -30,6 +30,14 @@ Collapse
     ``area_class``) whose merged estimate lies inside the entry's search range on every
     bounded metric; otherwise it starts a group.
 
+Areas of interest
+    An area (kind ``area``) is the part of a surface seen so far. Areas group and fuse only
+    with areas of their own ``area_class`` that are parts of the same surface
+    (:func:`cans.kvdb.geometry.planes_overlap`: normals within ``config.area_max_angle_deg``,
+    planes within ``config.area_max_offset_m``, rectangles overlapping), and the fused area
+    spans the union of the parts in its plane (:func:`cans.kvdb.geometry.union_in_plane`);
+    its thickness, normal offset, class and channel means fuse as above.
+
 Shapes
     When the metrics hold ``a b c`` and ``qx qy qz qw``, those seven are not fused one by
     one (quaternion elements of one rotation differ in sign and by the box's symmetries, and
@@ -50,7 +58,7 @@ from cans.config.errors import InputError
 from cans.config.kvdb import KvdbConfig
 from cans.config.metrics import AREA_CLASS
 from cans.config.validation import check_array
-from cans.kvdb.geometry import fuse_shapes
+from cans.kvdb.geometry import fuse_shapes, planes_overlap, union_in_plane
 from cans.kvdb.store import KINDS, Store
 
 __all__ = [
@@ -339,6 +347,60 @@ def _fuse_shape_columns(
     out_values[np.ix_(multi, qc)] = q
 
 
+_AREA = KINDS.index("area")
+
+
+def _area_columns(metrics: Sequence[str]) -> tuple[list[int], list[int], list[int]] | None:
+    """Columns of ``x y z``, ``a b c`` and ``qx qy qz qw`` (None without all ten)."""
+    names = list(metrics)
+    need = ("x", "y", "z", *_AXES, *_QUAT)
+    if not all(n in names for n in need):
+        return None
+    col = [names.index(n) for n in need]
+    return col[:3], col[3:6], col[6:]
+
+
+def _overlaps(metrics: Sequence[str], a: np.ndarray, b: np.ndarray, config: KvdbConfig):
+    """:func:`cans.kvdb.geometry.planes_overlap` of metric rows ``a`` and ``b`` (k, m)."""
+    cols = _area_columns(metrics)
+    if cols is None:
+        return np.ones(len(a), bool)
+    c, h, q = cols
+    return planes_overlap(
+        a[:, c], a[:, h], a[:, q], b[:, c], b[:, h], b[:, q],
+        config.area_max_angle_deg, config.area_max_offset_m,
+    )  # fmt: skip
+
+
+def _union_area_columns(
+    metrics: Sequence[str],
+    values: np.ndarray,
+    starts: np.ndarray,
+    group_kinds: np.ndarray,
+    out_values: np.ndarray,
+) -> None:
+    """Areas of interest are the parts of a surface seen so far: the fused area of a group of
+    area estimates (``values`` sorted by group) spans their union in its plane
+    (:func:`cans.kvdb.geometry.union_in_plane`), not their mean extent. Overwrites the
+    centroid, ``a``, ``b`` and the orientation of the area groups of ``out_values``."""
+    cols = _area_columns(metrics)
+    sel = np.flatnonzero(np.asarray(group_kinds) == _AREA)
+    if cols is None or len(sel) == 0:
+        return
+    c, h, q = cols
+    sizes = np.diff(np.r_[starts, len(values)])
+    take = np.concatenate([np.arange(starts[g], starts[g] + sizes[g]) for g in sel])
+    sub_starts = np.r_[0, np.cumsum(sizes[sel])[:-1]]
+    v = values[take]
+    cen, ext, quat = union_in_plane(
+        sub_starts, v[:, c], v[:, h], v[:, q], out_values[np.ix_(sel, c)],
+        out_values[np.ix_(sel, q)],
+    )  # fmt: skip
+    out_values[np.ix_(sel, c)] = cen
+    out_values[np.ix_(sel, h[:2])] = ext
+    out_values[np.ix_(sel, q)] = quat
+
+
 def _exact_class(metrics: Sequence[str], values: np.ndarray) -> None:
     """Round the ``area_class`` column in place: the fused code of entries of one class is
     that code up to the last bit of the weighted mean, and codes are compared exactly."""
@@ -374,6 +436,7 @@ def collapse_buffer(buffer: Buffer, config: KvdbConfig | None = None, weights=No
         _fuse_shape_columns(
             buffer.metrics, values[order], sigmas[order], starts, k_values, k_sigmas
         )
+        _union_area_columns(buffer.metrics, values[order], starts, k_kind, k_values)
         _exact_class(buffer.metrics, k_values)
     else:
         k_values = k_sigmas = np.empty((0, m))
@@ -400,6 +463,9 @@ def collapse_buffer(buffer: Buffer, config: KvdbConfig | None = None, weights=No
         hit = np.flatnonzero(
             same & np.all(g_val[:ng] >= lo[t], axis=1) & np.all(g_val[:ng] <= hi[t], axis=1)
         )
+        if kinds[i] == _AREA and hit.size:  # parts of one surface only
+            rep = np.repeat(values[i : i + 1], hit.size, axis=0)
+            hit = hit[_overlaps(buffer.metrics, rep, g_val[hit], config)]
         if hit.size:
             g = int(hit[0])
             g_members[g].append(int(i))
@@ -418,6 +484,7 @@ def collapse_buffer(buffer: Buffer, config: KvdbConfig | None = None, weights=No
         _fuse_shape_columns(
             buffer.metrics, values[members], sigmas[members], g_starts, g_val[:ng], g_sig[:ng]
         )
+        _union_area_columns(buffer.metrics, values[members], g_starts, g_kind[:ng], g_val[:ng])
     return Collapsed(
         ids=np.concatenate([kid[starts] if kid.size else np.empty(0, np.int64),
                             np.full(ng, -1, np.int64)]).astype(np.int64),
@@ -458,6 +525,8 @@ def update_database(store: Store, collapsed: Collapsed, *, fuse: bool = True) ->
         pair_s = np.stack([old.sigmas, s], axis=1).reshape(-1, s.shape[1])
         starts = np.arange(0, len(pair_v), 2)
         _fuse_shape_columns(store.metrics, pair_v, pair_s, starts, fused_v, fused_s)
+        codes = np.array([KINDS.index(k) for k in old.kinds], dtype=np.int8)
+        _union_area_columns(store.metrics, pair_v, starts, codes, fused_v)
         _exact_class(store.metrics, fused_v)
         v, s = fused_v, fused_s
     store.update(
