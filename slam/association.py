@@ -9,12 +9,14 @@ For the features of one frame:
    database uncertainty and metric weights); the centroid uncertainty is first combined with the
    pose uncertainty projected to the feature (position σ plus attitude σ × range);
 3. *search* the store for every box at once, same kind only (areas: also the same class,
-   ``area_class``, exactly);
+   ``area_class``, exactly, and parts of the same surface,
+   :func:`cans.kvdb.geometry.planes_overlap`, in place of the innovation gate);
 4. *trim*: order the candidates by the trim distance of :mod:`cans.kvdb.ops` and keep the first
    that passes the innovation gate (squared Mahalanobis distance of the centroid under the
    filter's predicted covariance, below the chi-square quantile of ``gate_probability``);
 5. one-to-one: when two observations pick the same map feature, the closer keeps it and the
-   other tries its next candidate.
+   other tries its next candidate (areas excepted: every part of a surface seen in a frame
+   takes its best map area, several parts the same one).
 
 Observations left without a match become new map features.
 """
@@ -31,6 +33,7 @@ from cans.config.kvdb import KvdbConfig
 from cans.config.metrics import AREA_CLASS, CENTROID, QUAT_XYZW
 from cans.config.validation import check_array
 from cans.imaging.features import Feature
+from cans.kvdb.geometry import planes_overlap
 from cans.kvdb.ops import define_search_range
 from cans.slam.ukf import _quat_from_matrix
 
@@ -52,6 +55,7 @@ _KIND_CODES = {"ellipsoid": 0, "prism": 1, "area": 2}
 #: visible part of its surface, which moves with the view far beyond the pose uncertainty
 #: (its search range carries that, :mod:`cans.imaging.areas`); areas never update the pose.
 _UNGATED = np.array([False, False, True])
+_AREA_COLS = (CENTROID, ("a", "b", "c"), QUAT_XYZW)
 
 
 def _quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -354,6 +358,18 @@ def associate_arrays(
         diff = np.where(np.isnan(diff), 0.0, diff)
         d2_all = np.einsum("ij,ij->i", diff, diff)
         keep = same.copy()
+        area = keep & (obs_kind[owner] == _KIND_CODES["area"])
+        if area.any():
+            # areas: parts of one surface only (their search range is wide, see the notes)
+            sel = np.flatnonzero(area)
+            c, h, q = _AREA_COLS
+            col = [[metrics.index(n) for n in names] for names in (c, h, q)]
+            o, mp = vals[owner[sel]], vals_c[sel]
+            ok = planes_overlap(
+                o[:, col[0]], o[:, col[1]], o[:, col[2]], mp[:, col[0]], mp[:, col[1]],
+                mp[:, col[2]], config.area_max_angle_deg, config.area_max_offset_m,
+            )  # fmt: skip
+            keep[sel[~ok]] = False
         if gate is not None and keep.any():
             sel = np.flatnonzero(keep & ~_UNGATED[obs_kind[owner]])
             if len(sel):
@@ -368,10 +384,24 @@ def associate_arrays(
         start = np.searchsorted(own, np.arange(n + 1))
         rank = np.arange(len(order)) - start[own]
         order = order[rank < max_candidates]
+        area_obs = obs_kind[owner[order]] == _KIND_CODES["area"]
+        if area_obs.any():
+            # several parts of one surface in a frame (split by what stands in front of it)
+            # all belong to its map area: each area takes its best candidate, not one to one
+            a_order = order[area_obs]
+            a_own = owner[a_order]
+            best = np.r_[True, a_own[1:] != a_own[:-1]]
+            area_pairs = list(zip(a_own[best].tolist(), flat[a_order][best].tolist(), strict=True))
+            order = order[~area_obs]
+        else:
+            area_pairs = []
         first = np.searchsorted(owner[order], np.arange(n + 1))
         cand_d2 = d2_all[order]
         cand_id = flat[order]
+    else:
+        area_pairs = []
     pairs = _assign_one_to_one(n, first.tolist(), cand_d2.tolist(), cand_id.tolist())
+    pairs = sorted(pairs + area_pairs)
     matched = np.zeros(n, bool)
     pair_arr = np.array(pairs, dtype=np.int64).reshape(-1, 2)
     matched[pair_arr[:, 0]] = True

@@ -1,4 +1,6 @@
-"""Map upkeep beyond the buffer cycle: merging duplicate ellipsoids.
+"""Map upkeep beyond the buffer cycle: merging duplicate ellipsoids and areas of interest.
+
+:func:`merge_areas` joins stored areas of interest that turned out to be parts of one surface.
 
 A segmenter sometimes splits one object into two segments in some views (two faces of a box,
 a highlight), and views from different sides move the observed centroid of the visible surface
@@ -22,16 +24,19 @@ from __future__ import annotations
 import numpy as np
 
 from cans.config.errors import InputError
-from cans.config.metrics import AXES, CENTROID, QUAT_XYZW
+from cans.config.kvdb import KvdbConfig
+from cans.config.metrics import AREA_CLASS, AXES, CENTROID, QUAT_XYZW
 from cans.kvdb.geometry import (
     align_shapes,
     canonical_shapes,
     matrices_from_quats,
+    planes_overlap,
     project_to_rotations,
     quats_from_matrices,
+    union_in_plane,
 )
 
-__all__ = ["carve_visited", "merge_duplicates"]
+__all__ = ["carve_visited", "merge_areas", "merge_duplicates"]
 
 #: Chromaticity metrics compared (CIE u v do not change with shading, unlike R G B and L).
 _COLOUR = ("u", "v")
@@ -168,6 +173,106 @@ def merge_duplicates(
                 )
             g = sorted(gone)  # journaled in the store file with the id each lives on in
             store.remove(ids[g], reason="merge", survivors=ids[[into[j] for j in g]])
+    return merges
+
+
+def merge_areas(
+    store, config: KvdbConfig | None = None, *, log: list[tuple[int, int]] | None = None
+) -> int:
+    """Merge stored areas of interest that are parts of one surface; returns merges.
+
+    Two areas of the same ``area_class`` whose planes agree and whose rectangles overlap
+    (:func:`cans.kvdb.geometry.planes_overlap` with ``config.area_max_angle_deg`` and
+    ``area_max_offset_m``) are one surface seen in parts that were not yet connected (a floor
+    split by a table in the first views): the one seen more often absorbs the other, its
+    rectangle grown to the union of both (:func:`cans.kvdb.geometry.union_in_plane`, in its
+    own orientation), the other metrics averaged by observation counts, counts summed; the
+    other is removed (journaled as a ``merge``). Repeated until no pair is left, since a grown
+    area may reach another.
+
+    Parameters
+    ----------
+    store : cans.kvdb.store.Store
+        Needs metrics ``x y z a b c qx qy qz qw`` and ``area_class``; without them, or
+        without two areas, nothing is done.
+    config : KvdbConfig, optional
+        Default: ``store.config``.
+    log : list, optional
+        Receives one ``(removed id, kept id)`` pair per merge.
+    """
+    cfg = config if config is not None else store.config
+    if not isinstance(cfg, KvdbConfig):
+        raise InputError(f"config: expected KvdbConfig, got {type(cfg).__name__}")
+    metrics = list(store.metrics)
+    need = [*CENTROID, *AXES, *QUAT_XYZW, AREA_CLASS]
+    if any(n not in metrics for n in need) or len(store) == 0:
+        return 0
+    c, h, q = ([metrics.index(n) for n in names] for names in (CENTROID, AXES, QUAT_XYZW))
+    jc = metrics.index(AREA_CLASS)
+    rows = store.rows()
+    sel = np.flatnonzero(np.array(rows.kinds) == "area")
+    if len(sel) < 2:
+        return 0
+    ids = rows.ids[sel]
+    vals = rows.values[sel].copy()
+    sigs = rows.sigmas[sel].copy()
+    nobs = rows.n_obs[sel].astype(np.int64)
+    last = rows.last_seen[sel].copy()
+    rest = [j for j in range(len(metrics)) if j not in c + h[:2] + q]
+    alive = np.ones(len(sel), bool)
+    changed = np.zeros(len(sel), bool)
+    into: dict[int, int] = {}
+    merges = 0
+    while True:
+        a, b = np.triu_indices(int(len(sel)), 1)
+        pair = alive[a] & alive[b] & (vals[a, jc] == vals[b, jc])
+        a, b = a[pair], b[pair]
+        if len(a):
+            ok = planes_overlap(
+                vals[a][:, c], vals[a][:, h], vals[a][:, q], vals[b][:, c], vals[b][:, h],
+                vals[b][:, q], cfg.area_max_angle_deg, cfg.area_max_offset_m,
+            )  # fmt: skip
+            a, b = a[ok], b[ok]
+        if not len(a):
+            break
+        # the pair with the most observations first; its stronger member absorbs the other
+        t = int(np.argmax(nobs[a] + nobs[b]))
+        k, j = (
+            (a[t], b[t]) if (nobs[a[t]], -ids[a[t]]) >= (nobs[b[t]], -ids[b[t]]) else (b[t], a[t])
+        )
+        w = nobs[k] / (nobs[k] + nobs[j])
+        merged = vals[k].copy()
+        merged[rest] = w * vals[k, rest] + (1 - w) * vals[j, rest]
+        cen, ext, quat = union_in_plane(
+            np.array([0]), vals[[k, j]][:, c], vals[[k, j]][:, h], vals[[k, j]][:, q],
+            merged[c][None], vals[k, q][None],
+        )  # fmt: skip
+        merged[c], merged[h[:2]], merged[q] = cen[0], ext[0], quat[0]
+        merged[jc] = vals[k, jc]
+        vals[k] = merged
+        sigs[k] = np.minimum(sigs[k], sigs[j])
+        nobs[k] += nobs[j]
+        last[k] = max(last[k], last[j])
+        alive[j] = False
+        changed[k] = True
+        into[j] = k
+        merges += 1
+        if log is not None:
+            log.append((int(ids[j]), int(ids[k])))
+    if merges:
+        keep = np.flatnonzero(changed & alive)
+        gone = np.flatnonzero(~alive)
+        root = {}
+        for j in gone.tolist():  # the id each removed area lives on in (through chains)
+            r = into[j]
+            while r in into:
+                r = into[r]
+            root[j] = r
+        with store.deferred():
+            if len(keep):
+                store.update(ids[keep], vals[keep], sigs[keep], n_obs=nobs[keep],
+                             last_seen=last[keep])  # fmt: skip
+            store.remove(ids[gone], reason="merge", survivors=ids[[root[j] for j in gone]])
     return merges
 
 

@@ -22,7 +22,7 @@ from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
 from cans.agents.runtime.run_folder import append_jsonl, write_map_json
 from cans.kvdb.ops import Buffer, dbutil_cycle
-from cans.slam.mapping import carve_visited, merge_duplicates
+from cans.slam.mapping import carve_visited, merge_areas, merge_duplicates
 
 __all__ = ["DbUtilAgent"]
 
@@ -144,6 +144,7 @@ class DbUtilAgent(Agent):
                 merged = merge_duplicates(
                     self.store, reach=reach, colour_tol=self.config.slam.merge_colour_tol, log=pairs
                 )
+            merged += merge_areas(self.store, log=pairs)
             pruned = self._prune(now_s)
             if merged or pruned or n_cut or n_gone:
                 self.store.commit()
