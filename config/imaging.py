@@ -534,16 +534,31 @@ class AreaConfig(Section):
         0.01, ge=0, le=1, description="... plus this fraction of the depth (dimensionless)"
     )
     min_cells: int = Field(24, ge=3, description="Smallest region kept as an area, blocks")
+    planar_fraction: float = Field(
+        0.8,
+        gt=0,
+        le=1,
+        description="A region with this fraction of its blocks within twice the join "
+        "tolerance of its plane is planar: its blocks off the plane are left out",
+    )
     max_areas: int = Field(
         12, ge=0, le=1000, description="At most this many areas per frame (the largest)"
     )
     centroid_view_sigma: float = Field(
-        0.5,
+        1.0,
         ge=0,
         le=10,
         description="The visible part of a surface changes with the view: this times the larger "
         "half extent is added to an area's centroid uncertainty (and to its extents') "
         "(dimensionless)",
+    )
+    search_reach_m: float = Field(
+        1.5,
+        ge=0,
+        le=100,
+        description="... plus this, metres: the search range of an observed area reaches the "
+        "centre of a mapped area this much larger (its part of the surface is then confirmed "
+        "by kvdb.area_max_angle_deg and area_max_offset_m)",
     )
 
     @model_validator(mode="after")

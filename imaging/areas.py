@@ -19,7 +19,8 @@ docs/gis.md "Areas of interest".
    block points), principal axes (``a ≥ b`` in-plane half extents, half the span of the block
    centres plus half a block; ``c`` the RMS distance of the points from their plane, at least
    2 mm), orientation (columns: primary, secondary, normal towards the camera) and the mean and
-   spread of every GIS channel. Its ``area_class`` is not set: the class needs the world's up.
+   spread of every other channel (colour and GIS). Its ``area_class`` is not set: the class
+   needs the world's up.
 
 :func:`classify_areas` (world frame, in the match and SLAM agents after globalisation): the first
 rule of ``imaging.areas.rules`` whose every range holds gives the class code (the index of the
@@ -64,6 +65,46 @@ def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
     return -q if q[3] < 0 else q
 
 
+_ANGLES = np.radians(np.arange(90.0))
+
+
+def _min_area_rect(
+    uv: np.ndarray, R: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The smallest rectangle (in-plane axes turned in 1° steps) holding the in-plane points
+    ``uv`` (k, 2) of the frame ``R`` (columns e1, e2, normal): ``(R turned, lo (2,), hi (2,))``,
+    the bounds in the turned axes."""
+    ca, sa = np.cos(_ANGLES), np.sin(_ANGLES)
+    u = uv[None, :, 0] * ca[:, None] + uv[None, :, 1] * sa[:, None]
+    v = -uv[None, :, 0] * sa[:, None] + uv[None, :, 1] * ca[:, None]
+    t = int(np.argmin((u.max(1) - u.min(1)) * (v.max(1) - v.min(1))))
+    e1 = ca[t] * R[:, 0] + sa[t] * R[:, 1]
+    e2 = -sa[t] * R[:, 0] + ca[t] * R[:, 1]
+    lo = np.array([u[t].min(), v[t].min()])
+    hi = np.array([u[t].max(), v[t].max()])
+    return np.column_stack([e1, e2, R[:, 2]]), lo, hi
+
+
+def _planar_part(pf: np.ndarray, sel: np.ndarray, cfg: AreaConfig) -> np.ndarray | None:
+    """The blocks of a region near its plane, when most are (a plane that region growing
+    carried over a gentle bend or a mixed edge block keeps its plane): blocks within twice
+    the join tolerance of the fitted plane, refitted once; a region with fewer than
+    ``planar_fraction`` of its blocks there is not planar and is kept whole. None: fewer than
+    ``min_cells`` blocks are left."""
+    for _ in range(2):
+        q = pf[sel]
+        c = q.mean(axis=0)
+        d = q - c
+        _, evecs = np.linalg.eigh(d.T @ d / len(q))
+        res = np.abs(d @ evecs[:, 0])
+        tol = 2.0 * (cfg.max_plane_step_m + cfg.plane_step_rel * np.abs(q[:, 2]))
+        near = res <= tol
+        if near.mean() < cfg.planar_fraction or near.all():
+            break
+        sel = sel[near]
+    return sel if len(sel) >= cfg.min_cells else None
+
+
 def _block_normals(p: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals (h, w, 3) of a block-point grid by central differences, pointing towards
     the camera, and their validity (the block and its 4 neighbours valid)."""
@@ -88,7 +129,7 @@ def _block_normals(p: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 def extract_areas(
     channels: Channels,
-    gis_names: Sequence[str] = (),
+    channel_names: Sequence[str] = (),
     config: AreaConfig | ImagingConfig | None = None,
     *,
     focal_px: float,
@@ -99,9 +140,10 @@ def extract_areas(
     ----------
     channels : Channels
         The frame's channels (:func:`cans.imaging.channels.compute_channels`) with ``X Y Z``
-        and every name of ``gis_names``; the points' validity is ``channels.mask("Z")``.
-    gis_names : sequence of str
-        GIS channels averaged over each area (the keys of its ``means`` and ``spreads``).
+        and every name of ``channel_names``; the points' validity is ``channels.mask("Z")``.
+    channel_names : sequence of str
+        Channels averaged over each area's valid pixels (the keys of its ``means`` and
+        ``spreads``): the colour channels and the GIS metrics the store keeps.
     config : AreaConfig or ImagingConfig, optional
     focal_px : float
         Focal length, pixels (> 0): the metric size of a block at its depth.
@@ -115,7 +157,7 @@ def extract_areas(
     cfg = _area_config(config)
     if not isinstance(channels, Channels):
         raise InputError(f"channels: expected Channels, got {type(channels).__name__}")
-    names = list(gis_names)
+    names = list(channel_names)
     missing = [n for n in ("X", "Y", "Z", *names) if n not in channels.names]
     if missing:
         raise InputError(f"channels: lack {missing} (have {list(channels.names)})")
@@ -153,7 +195,9 @@ def extract_areas(
     gwf = gw.reshape(-1, G)
     out = []
     for r in big.tolist():
-        sel = order[first[r] : first[r + 1]]
+        sel = _planar_part(pf, order[first[r] : first[r + 1]], cfg)
+        if sel is None:
+            continue
         q = pf[sel]
         c = q.mean(axis=0)
         d = q - c
@@ -161,9 +205,10 @@ def extract_areas(
         normal = evecs[:, 0] if evecs[:, 0] @ c < 0 else -evecs[:, 0]
         e1 = evecs[:, 2]
         R = np.column_stack([e1, np.cross(normal, e1), normal])
-        u = d @ R[:, :2]
+        R, lo, hi = _min_area_rect(d @ R[:, :2], R)
         half_block = 0.5 * cell * float(c[2]) / float(focal_px)
-        span = 0.5 * (u.max(axis=0) - u.min(axis=0)) + half_block
+        c = c + R[:, :2] @ (0.5 * (lo + hi))
+        span = 0.5 * (hi - lo) + half_block
         if span[1] > span[0]:  # keep a >= b, right-handed
             R = np.column_stack([R[:, 1], -R[:, 0], normal])
             span = span[::-1]
@@ -188,7 +233,7 @@ def extract_areas(
                 quat_xyzw=_quat_from_matrix(R),
                 means=means,
                 spreads=spreads,
-                sigmas=_sigmas(c, axes, len(sel), spreads, cfg.centroid_view_sigma),
+                sigmas=_sigmas(c, axes, len(sel), spreads, cfg),
                 n_pixels=int(round(float(pix[sel].sum()))),
                 n_invalid=0,
                 label=-1,
@@ -198,18 +243,20 @@ def extract_areas(
 
 
 def _sigmas(
-    c: np.ndarray, axes: np.ndarray, n_cells: int, spreads: dict[str, float], view: float
+    c: np.ndarray, axes: np.ndarray, n_cells: int, spreads: dict[str, float], cfg: AreaConfig
 ) -> dict[str, float]:
     """Uncertainty of an area's store metrics: the centroid and the extents move with the
-    visible part of the surface (``view`` × the larger half extent); the thickness and the
-    normal are well defined; the class code is exact (0)."""
+    visible part of the surface (``centroid_view_sigma`` × the larger half extent, plus
+    ``search_reach_m``, so that the search range reaches the centre of a larger area it is a
+    part of); the thickness and the normal are well defined; the class code is exact (0)."""
     z = float(c[2])
     noise = 0.0012 + 0.0019 * (max(z, 0.4) - 0.4) ** 2
     amax = float(axes[0])
-    base = noise + amax / np.sqrt(max(n_cells, 1)) + view * amax
+    wide = cfg.centroid_view_sigma * amax + cfg.search_reach_m
+    base = noise + amax / np.sqrt(max(n_cells, 1)) + wide
     out = {"x": base, "y": base, "z": base}
-    out["a"] = 0.1 * float(axes[0]) + view * amax + 0.005
-    out["b"] = 0.1 * float(axes[1]) + view * amax + 0.005
+    out["a"] = 0.1 * float(axes[0]) + wide + 0.005
+    out["b"] = 0.1 * float(axes[1]) + wide + 0.005
     out["c"] = 0.1 * float(axes[2]) + 0.002
     for name in ("qx", "qy", "qz", "qw"):
         out[name] = 0.5

@@ -151,7 +151,7 @@ class ImagingPipeline:
         ac = self.config.areas
         if ac.enabled:
             features = features + extract_areas(
-                ch, self.config.gis_metrics, ac, focal_px=float(frame.intrinsics.fx)
+                ch, self.feature_channels, ac, focal_px=float(frame.intrinsics.fx)
             )
         t4 = time.perf_counter()
         ms = {
