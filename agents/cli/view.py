@@ -63,7 +63,7 @@ def _view(args: argparse.Namespace) -> int:
     rec.flush()
     print(
         f"{args.viz}: {got['poses']} poses, {got['ellipsoids']} ellipsoids, {got['prisms']} "
-        f"prisms, {got['merges']} merges, {got['timing_frames']} frames of timing, "
+        f"prisms, {got['areas']} areas, {got['merges']} merges, {got['timing_frames']} frames of timing, "
         f"{got['images']} frames of images"
         + (f", ground truth ({got['ground_truth']} poses)" if got["ground_truth"] else "")
     )

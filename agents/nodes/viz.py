@@ -13,7 +13,8 @@
 ``world/map/prisms``            prisms as boxes (``Boxes3D``) labelled with their ids
 ``world/loop_closures``         a segment from each merged feature to the one it merged into
 ``world/plan``                  the latest planned trajectory (``LineStrips3D``)
-``world/areas``                 areas of interest (boxes), when a mission gives them
+``world/areas``                 areas of interest (oriented boxes: in-plane half extents and
+                                half thickness) coloured by class, labelled "<class> <id>"
 ``timing/<stage>``              stage times per frame, milliseconds (``Scalars``)
 ==============================  ===============================================================
 
@@ -321,13 +322,75 @@ class RunLogger:
             )
 
     def log_areas(
-        self, centers_m: np.ndarray, half_sizes_m: np.ndarray, labels: Sequence[str]
+        self,
+        ids: Sequence[int],
+        centers_m: np.ndarray,
+        half_sizes_m: np.ndarray,
+        quats_xyzw: np.ndarray,
+        class_codes: Sequence[float],
+        class_names: Sequence[str],
+        *,
+        static: bool = False,
     ) -> None:
-        """Areas of interest as axis-aligned boxes."""
+        """Areas of interest (``world/areas``): oriented boxes (in-plane half extents and half
+        thickness), coloured by class and labelled ``"<class> <id>"``.
+
+        Parameters
+        ----------
+        ids : sequence of int
+            (n,) feature ids.
+        centers_m, half_sizes_m : numpy.ndarray
+            (n, 3) centroids and half extents ``a b c``, world frame, metres.
+        quats_xyzw : numpy.ndarray
+            (n, 4) orientations (scalar last).
+        class_codes : sequence of float
+            (n,) the ``area_class`` codes: indices into ``class_names``.
+        class_names : sequence of str
+            ``imaging.areas.classes``.
+        """
+        rr = self.rr
+        n = len(ids)
+        if n == 0:
+            self.rec.log("world/areas", rr.Clear(recursive=False), static=static)
+            return
+        names = list(class_names)
+        codes = [int(c) if np.isfinite(c) and 0 <= c < len(names) else -1 for c in class_codes]
+        q = np.asarray(quats_xyzw, dtype=np.float64).reshape(n, 4)
+        q = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
         self.rec.log(
             "world/areas",
-            self.rr.Boxes3D(centers=centers_m, half_sizes=half_sizes_m, labels=list(labels)),
-            static=True,
+            rr.Boxes3D(
+                centers=np.asarray(centers_m, dtype=np.float64).reshape(n, 3),
+                half_sizes=np.maximum(np.abs(np.asarray(half_sizes_m, dtype=np.float64)), 1e-3),
+                quaternions=q,
+                colors=[
+                    _AREA_COLOURS[c % len(_AREA_COLOURS)] if c >= 0 else _NO_CLASS for c in codes
+                ],
+                labels=[
+                    f"{names[c] if c >= 0 else '?'} {int(i)}"
+                    for c, i in zip(codes, ids, strict=True)
+                ],
+                show_labels=True,
+            ),  # fmt: skip
+            static=static,
+        )
+
+    def log_area_rows(self, rows: Any, metrics: Sequence[str], class_names: Sequence[str]) -> None:
+        """:meth:`log_areas` of the ``area`` rows of store rows (or nothing without the
+        ``area_class`` metric)."""
+        col = {n: j for j, n in enumerate(metrics)}
+        need = ("x", "y", "z", "a", "b", "c", "qx", "qy", "qz", "qw", "area_class")
+        if not all(n in col for n in need):
+            return
+        m = np.asarray(rows.kinds) == "area"
+        v = np.asarray(rows.values, dtype=np.float64)[m]
+        self.log_areas(
+            np.asarray(rows.ids)[m],
+            v[:, [col["x"], col["y"], col["z"]]],
+            v[:, [col["a"], col["b"], col["c"]]],
+            v[:, [col["qx"], col["qy"], col["qz"], col["qw"]]],
+            v[:, col["area_class"]],
+            class_names,
         )
 
     def log_timing(self, frame: int, ms_by_stage: dict[str, float]) -> None:
@@ -335,6 +398,12 @@ class RunLogger:
         self._time(frame, None)
         for stage, ms in ms_by_stage.items():
             self.rec.log(f"timing/{stage}", self.rr.Scalars(float(ms)))
+
+
+#: Colours of the area classes by code (flat, rough, steep, edge, then repeating).
+_AREA_COLOURS = ([60, 180, 75], [245, 130, 48], [0, 130, 200], [230, 25, 75], [145, 30, 180],
+                 [70, 240, 240])  # fmt: skip
+_NO_CLASS = [128, 128, 128]
 
 
 def log_run_folder(
@@ -368,7 +437,7 @@ def log_run_folder(
     Returns
     -------
     dict
-        What was logged: ``poses``, ``ellipsoids``, ``prisms``, ``timing_frames``,
+        What was logged: ``poses``, ``ellipsoids``, ``prisms``, ``areas``, ``timing_frames``,
         ``merges``, ``ground_truth`` (poses), ``images`` (frames).
     """
     from cans.slam.evaluation import associate, read_tum_trajectory, umeyama_alignment
@@ -382,7 +451,8 @@ def log_run_folder(
     for k in range(len(est)):
         log.log_pose(k, est.stamps_s[k], est.positions_m[k], est.quat_xyzw[k], path=False)
     log.log_trajectory("estimated", est.positions_m)
-    out = {"poses": len(est), "ellipsoids": 0, "prisms": 0, "timing_frames": 0, "merges": 0}
+    out = {"poses": len(est), "ellipsoids": 0, "prisms": 0, "areas": 0, "timing_frames": 0}
+    out["merges"] = 0
     out["ground_truth"] = 0
     if gt is None and (run / "groundtruth.txt").is_file():
         gt = read_tum_trajectory(run / "groundtruth.txt")
@@ -399,7 +469,22 @@ def log_run_folder(
         ids, feats = load_map_features(run)
         log.log_map(ids, feats, static=True)
         out["ellipsoids"] = sum(f.kind == "ellipsoid" for f in feats)
-        out["prisms"] = len(feats) - out["ellipsoids"]
+        out["prisms"] = sum(f.kind == "prism" for f in feats)
+        areas = [(i, f) for i, f in zip(ids, feats, strict=True) if f.kind == "area"]
+        out["areas"] = len(areas)
+        if areas:
+            from cans.config import CansConfig
+
+            classes = (config if config is not None else CansConfig()).imaging.areas.classes
+            log.log_areas(
+                [i for i, _ in areas],
+                np.array([f.centroid_m for _, f in areas]),
+                np.array([f.axes_m for _, f in areas]),
+                np.array([f.quat_xyzw for _, f in areas]),
+                [f.means.get("area_class", np.nan) for _, f in areas],
+                classes,
+                static=True,
+            )
         centroid = {i: f.centroid_m for i, f in zip(ids, feats, strict=True)}
     merges = run / "merges.jsonl"
     if merges.is_file() and centroid:
@@ -514,6 +599,7 @@ class VizAgent(Agent):
             rows = store.rows()
             if len(rows):
                 self.logger.log_map_rows(rows, store.metrics)
+                self.logger.log_area_rows(rows, store.metrics, self.config.imaging.areas.classes)
             self._last_map_s = now_s
             did = True
         return did

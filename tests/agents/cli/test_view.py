@@ -62,6 +62,13 @@ def _run_folder(tmp_path: Path) -> Path:
             {"id": i, "kind": kind, "centroid": [i * 0.1, 0.0, 0.5], "axes": [0.2, 0.1, 0.05],
              "quat_xyzw": [0.0, 0.0, 0.0, 1.0], "means": {"R": 10.0, "G": 200.0, "B": 30.0}}
         )  # fmt: skip
+    # two areas of interest: a flat one turned 90 degrees about z, a steep one (codes of the
+    # default imaging.areas.classes: flat 0, steep 2)
+    for i, code, quat in ((11, 0.0, [0.0, 0.0, 0.7071068, 0.7071068]), (12, 2.0, [0, 0, 0, 1])):
+        feats.append(
+            {"id": i, "kind": "area", "centroid": [1.0, float(i), 0.0], "axes": [0.8, 0.5, 0.01],
+             "quat_xyzw": quat, "means": {"R": 90.0, "area_class": code}}
+        )  # fmt: skip
     (run / "map.json").write_text(json.dumps({"features": feats}))
     lines = ["frame,stage,ms"] + [
         f"{k},{s},{k + 1}.5" for k in range(N) for s in ("imaging", "total")
@@ -75,7 +82,7 @@ def test_view_saves_a_recording_rerun_reads_back(tmp_path: Path, capsys) -> None
     rrd = tmp_path / "run.rrd"
     assert main(["view", str(run), "--viz", f"save:{rrd}"]) == 0
     out = capsys.readouterr().out
-    assert "12 poses, 2 ellipsoids, 1 prisms" in out and "ground truth (12 poses)" in out
+    assert "12 poses, 2 ellipsoids, 1 prisms, 2 areas" in out and "ground truth (12 poses)" in out
     rows, last = _rrd(rrd)
     assert rows["/world/camera"] == N  # one pose per frame on the frame timeline
     assert rows["/timing/imaging"] == N and rows["/timing/total"] == N
@@ -84,6 +91,14 @@ def test_view_saves_a_recording_rerun_reads_back(tmp_path: Path, capsys) -> None
     assert len(ell["Ellipsoids3D:centers"][0]) == 2
     assert ell["Ellipsoids3D:labels"][0] == ["3", "5"]
     assert last["/world/map/prisms"]["Boxes3D:labels"][0] == ["9"]
+    areas = last["/world/areas"]
+    assert areas["Boxes3D:labels"][0] == ["flat 11", "steep 12"]
+    assert np.allclose(areas["Boxes3D:centers"][0], [[1.0, 11.0, 0.0], [1.0, 12.0, 0.0]])
+    assert np.allclose(areas["Boxes3D:half_sizes"][0], [[0.8, 0.5, 0.01]] * 2)
+    q = np.array(areas["Boxes3D:quaternions"][0])
+    assert np.allclose(np.abs(q[0]), [0, 0, 0.7071068, 0.7071068], atol=1e-6)
+    colours = areas["Boxes3D:colors"][0]
+    assert colours[0] != colours[1]  # one colour per class
     est = last["/world/trajectory/estimated"]["LineStrips3D:strips"][0]
     assert len(est) == 1 and len(est[0]) == N
     gt = np.array(last["/world/trajectory/ground_truth"]["LineStrips3D:strips"][0][0])
