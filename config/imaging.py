@@ -493,7 +493,7 @@ def _default_area_rules() -> list[AreaRule]:
     # first rule that holds gives the class
     return [
         AreaRule(area_class="edge", ranges={"slope_azimuth_homogeneity": (0.0, 0.6)}),
-        AreaRule(area_class="rough", ranges={"thinness": (0.04, 1e9)}),
+        AreaRule(area_class="rough", ranges={"thinness": (0.04, 1e9), "c": (0.008, 1e9)}),
         AreaRule(area_class="flat", ranges={"tilt_deg": (0.0, 15.0)}),
         AreaRule(area_class="steep", ranges={"tilt_deg": (60.0, 180.0)}),
     ]

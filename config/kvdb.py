@@ -64,7 +64,7 @@ class KvdbConfig(Section):
         "their normals agree within this angle, degrees",
     )
     area_max_offset_m: float = Field(
-        0.08,
+        0.05,
         gt=0,
         description="... and each centroid lies within this distance of the other's plane, metres "
         "(and their rectangles overlap in the plane)",
