@@ -69,6 +69,13 @@ class KvdbConfig(Section):
         description="... and each centroid lies within this distance of the other's plane, metres "
         "(and their rectangles overlap in the plane)",
     )
+    area_merge_gap_m: float = Field(
+        0.5,
+        ge=0,
+        description="Map upkeep merges two stored areas of one class and plane also when their "
+        "rectangles are up to this far apart (parts of a surface split by something in front "
+        "of it), metres",
+    )
     commit_every_cycle: bool = Field(True, description="Commit to SQLite every dbutil cycle")
     nd_load: float = Field(
         1.0, gt=0, le=64, description="Target rows per cell of the N-D k-vector (rows/cell)"

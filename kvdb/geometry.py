@@ -263,10 +263,11 @@ def planes_overlap(
     q_b: np.ndarray,
     max_angle_deg: float,
     max_offset_m: float,
+    gap_m: float = 0.0,
 ) -> np.ndarray:
     """Whether pairs of planar areas are parts of one surface: normals within
     ``max_angle_deg`` (either sign), each centroid within ``max_offset_m`` of the other's plane,
-    and the two rectangles overlapping (or touching) in the plane of ``b``.
+    and the two rectangles overlapping (or less than ``gap_m`` apart) in the plane.
 
     An area is a centroid ``c`` (3,), half extents ``h = (a, b, c)`` (its third axis, the
     normal, the thinnest) and an orientation ``q`` (x y z w): the columns of its matrix are the
@@ -292,7 +293,7 @@ def planes_overlap(
             reach_b = hb[:, 0] * np.abs(np.einsum("ij,ij->i", Rb[:, :, 0], e)) + hb[:, 1] * np.abs(
                 np.einsum("ij,ij->i", Rb[:, :, 1], e)
             )
-            ok &= np.abs(np.einsum("ij,ij->i", d, e)) <= reach_a + reach_b
+            ok &= np.abs(np.einsum("ij,ij->i", d, e)) <= reach_a + reach_b + gap_m
     return ok
 
 
@@ -310,10 +311,11 @@ def union_in_plane(
     sqrt((a e1·e)² + (b e2·e)²)``, the support of the ellipse inscribed in its rectangle: exact
     along the member's own axes, and short of the rectangle's corners in between (a part's
     rectangle is the box of the part seen, turned with its shape: its corners overhang the
-    surface, and a union of corners grows with every view). The union's rectangle is the
-    smallest over the in-plane axes of the fused orientation turned in 1° steps over 90°; it
-    gives the in-plane centre, half extents and axes. Along the normal the fused centroid is
-    kept.
+    surface, and a union of corners grows with every view). The union's axes are those of the
+    smallest rectangle holding the members' rectangles, over the in-plane axes of the fused
+    orientation turned in 1° steps over 90° (the ellipses would favour turned axes); along them
+    the ellipse supports give the in-plane centre and half extents. Along the normal the fused
+    centroid is kept.
 
     Parameters
     ----------
@@ -351,14 +353,17 @@ def union_in_plane(
     Rt = Rf.copy()
     for g in range(G):
         m = group == g
-        bounds = []
+        box, ell = [], []
         for du, dv in ((ca, sa), (-sa, ca)):  # the turned axes u and v, (90,) each
             proj = cen[m, None, 0] * du + cen[m, None, 1] * dv  # (k, 90)
-            s = np.hypot(ax1[m, None, 0] * du + ax1[m, None, 1] * dv,
-                         ax2[m, None, 0] * du + ax2[m, None, 1] * dv)  # fmt: skip
-            bounds.append(((proj - s).min(0), (proj + s).max(0)))
-        (lo_u, hi_u), (lo_v, hi_v) = bounds
-        t = int(np.argmin((hi_u - lo_u) * (hi_v - lo_v)))
+            p1 = ax1[m, None, 0] * du + ax1[m, None, 1] * dv
+            p2 = ax2[m, None, 0] * du + ax2[m, None, 1] * dv
+            s_box = np.abs(p1) + np.abs(p2)  # the rectangles' own supports: the turn
+            s_ell = np.hypot(p1, p2)  # the inscribed ellipses': the extents
+            box.append((proj + s_box).max(0) - (proj - s_box).min(0))
+            ell.append(((proj - s_ell).min(0), (proj + s_ell).max(0)))
+        t = int(np.argmin(box[0] * box[1]))
+        (lo_u, hi_u), (lo_v, hi_v) = ell
         e1 = ca[t] * Rf[g, :, 0] + sa[t] * Rf[g, :, 1]
         e2 = -sa[t] * Rf[g, :, 0] + ca[t] * Rf[g, :, 1]
         Rt[g, :, 0], Rt[g, :, 1] = e1, e2

@@ -183,8 +183,8 @@ def merge_areas(
 
     Two areas of the same ``area_class`` whose planes agree and whose rectangles overlap
     (:func:`cans.kvdb.geometry.planes_overlap` with ``config.area_max_angle_deg`` and
-    ``area_max_offset_m``) are one surface seen in parts that were not yet connected (a floor
-    split by a table in the first views): the one seen more often absorbs the other, its
+    ``area_max_offset_m``; rectangles up to ``area_merge_gap_m`` apart) are one surface seen in
+    parts that were not yet connected (a floor split by a table in the first views): the one seen more often absorbs the other, its
     rectangle grown to the union of both (:func:`cans.kvdb.geometry.union_in_plane`, in its
     own orientation), the other metrics averaged by observation counts, counts summed; the
     other is removed (journaled as a ``merge``). Repeated until no pair is left, since a grown
@@ -231,6 +231,7 @@ def merge_areas(
             ok = planes_overlap(
                 vals[a][:, c], vals[a][:, h], vals[a][:, q], vals[b][:, c], vals[b][:, h],
                 vals[b][:, q], cfg.area_max_angle_deg, cfg.area_max_offset_m,
+                cfg.area_merge_gap_m,
             )  # fmt: skip
             a, b = a[ok], b[ok]
         if not len(a):
