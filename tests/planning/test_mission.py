@@ -208,3 +208,35 @@ def test_explore_probes_when_no_frontier_is_far_enough() -> None:
     d = m.step(0.0, [0.05, 0.05, 0.0], MapSnapshot(free=fs))
     assert d.goal_m is not None and "probing" in m.tasks[0].reason
     assert np.hypot(*(d.goal_m[:2] - 0.05)) == pytest.approx(0.8)
+
+
+def test_snapshot_reads_the_stores_areas_and_a_visit_goes_to_the_nearest_of_its_class() -> None:
+    from cans.config.metrics import STORE_DEFAULT
+    from cans.kvdb.store import Store
+
+    m = list(STORE_DEFAULT)
+    jc = m.index("area_class")
+
+    def row(c, code):
+        v = np.zeros(len(m))
+        v[0:3] = c
+        v[3:6] = (0.5, 0.4, 0.01)
+        v[9] = 1.0
+        v[jc] = code
+        return v
+
+    s = Store(m)
+    s.add(np.array([row([2.0, 0, 0], 0), row([1.0, 1.0, 0], 0), row([-1, 0, 0], 2),
+                    row([0, -2, 0], 9), row([0.5, -1.5, 0.0], -1)]), None,
+          ["area", "area", "area", "area", "ellipsoid"])  # fmt: skip
+    snap = MapSnapshot.from_rows(s.rows(), s.metrics)
+    # areas by class name (a code outside imaging.areas.classes is left out); not obstacles
+    assert [(a.id, a.area_class) for a in snap.areas] == [(0, "flat"), (1, "flat"), (2, "steep")]
+    assert [o.id for o in snap.obstacles] == [4]
+    own = MapSnapshot.from_rows(s.rows(), s.metrics, classes=["a", "b", "c"])
+    assert [a.area_class for a in own.areas] == ["a", "a", "c"]
+    mission = _mission('[[task]]\ntype = "visit"\narea_class = "flat"\nstandoff_m = 0.5\n')
+    d = mission.step(0.0, [0.0, 0.0, 0.0], snap)
+    # the nearest flat area is the one at (1, 1, 0): the goal 0.5 m from it, on the robot's side
+    assert np.linalg.norm(d.goal_m - np.array([1.0, 1.0, 0.0])) == pytest.approx(0.5, abs=1e-6)
+    assert np.linalg.norm(d.goal_m) < np.sqrt(2.0)

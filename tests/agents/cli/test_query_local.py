@@ -48,3 +48,36 @@ def test_query_local_reads_the_shared_store():
         cleanup_run(run)
     out = _cans("--local", run, "--range", "x=1:2")
     assert out.returncode == 2 and "no shared store" in out.stderr
+
+
+def test_query_local_class_selects_areas_of_that_class():
+    from cans.config.metrics import STORE_DEFAULT
+
+    m = list(STORE_DEFAULT)
+    jc = m.index("area_class")
+    run = f"qa{os.getpid()}"
+    rng = np.random.default_rng(5)
+    v = rng.uniform(0, 4, (40, len(m)))
+    v[:, jc] = np.r_[np.zeros(10), np.full(10, 2.0), np.zeros(10), np.full(10, -1.0)]
+    s = Store(m)
+    s.add(v, None, ["area"] * 30 + ["prism"] * 10)
+    try:
+        with SharedStoreWriter(run, "dbutil", m) as w:
+            w.publish(s)
+            out = _cans("--local", run, "--class", "flat", "--range", "x=1:3", "--json")
+            assert out.returncode == 0, out.stderr
+            got = [f["id"] for f in json.loads(out.stdout)["features"]]
+            want = [i for i in range(40) if v[i, jc] == 0 and 1 <= v[i, 0] <= 3]
+            assert got == want and want  # flat areas only (code 0), in the range
+            out = _cans("--local", run, "--class", "steep", "--kind", "area", "--json")
+            assert [f["id"] for f in json.loads(out.stdout)["features"]] == list(range(10, 20))
+            for argv, msg in (
+                (["--class", "wet"], "unknown area class 'wet'"),
+                (["--class", "flat", "--kind", "prism"], "only areas have a class"),
+                (["--class", "flat", "--range", "area_class=0:0"], "give one of them"),
+            ):
+                bad = _cans("--local", run, *argv)
+                assert bad.returncode == 2 and msg in bad.stderr, bad.stderr
+                assert bad.stderr.count("\n") == 1
+    finally:
+        cleanup_run(run)
