@@ -271,6 +271,7 @@ def run_lockstep(
             "map_total": len(rows),
             "map_ellipsoids": kinds.count("ellipsoid"),
             "map_prisms": kinds.count("prism"),
+            "map_areas": kinds.count("area"),
             "observed_per_frame_mean": round(float(np.mean(observed)), 3) if observed else 0.0,
         },
         "skipped_frames": {
