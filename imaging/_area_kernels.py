@@ -11,14 +11,16 @@ _OPTS = {"cache": True, "nogil": True, "boundscheck": False}
 
 
 @njit(**_OPTS)
-def block_means(data, xyz, valid, gis, masks, cell):
-    """Means over the valid pixels of each ``cell`` × ``cell`` block, in one pass.
+def block_means(data, xyz, valid, gis, masks, own, cell, sub):
+    """Means over the valid pixels of each ``cell`` × ``cell`` block, in one pass over every
+    ``sub``-th row and column of it.
 
     ``data`` is the (H, W, C) channel stack (any strides), ``xyz`` the three columns of X Y Z,
-    ``valid`` (H, W) the point validity, ``gis`` (G,) columns of GIS channels and ``masks``
-    (H, W, G) their validity. Returns ``(p (h, w, 3) float64 mean points, frac (h, w) valid
-    fraction, gm (h, w, G) GIS means, gw (h, w, G) GIS valid fractions)``; a block without a
-    valid pixel holds 0.
+    ``valid`` (H, W) the point validity, ``gis`` (G,) columns of other channels and ``masks``
+    (K,) tuple of (H, W) the validity of those with ``own[g] = k >= 0`` (``own[g] = -1``: valid with the
+    point, e.g. colour). Returns ``(p (h, w, 3) float64 mean points, frac (h, w) valid
+    fraction, gm (h, w, G) channel means, gw (h, w, G) their valid fractions)``; a block
+    without a valid pixel holds 0.
     """
     H, W = valid.shape
     h, w = H // cell, W // cell
@@ -27,22 +29,25 @@ def block_means(data, xyz, valid, gis, masks, cell):
     frac = np.zeros((h, w))
     gm = np.zeros((h, w, G))
     gw = np.zeros((h, w, G))
-    area = float(cell * cell)
+    off = sub // 2
+    area = float(((cell - off + sub - 1) // sub) ** 2)
     for bi in range(h):
         for bj in range(w):
             n = 0
             sx = 0.0
             sy = 0.0
             sz = 0.0
-            for i in range(bi * cell, bi * cell + cell):
-                for j in range(bj * cell, bj * cell + cell):
-                    if valid[i, j]:
+            for i in range(bi * cell + off, bi * cell + cell, sub):
+                for j in range(bj * cell + off, bj * cell + cell, sub):
+                    ok = valid[i, j]
+                    if ok:
                         n += 1
                         sx += data[i, j, xyz[0]]
                         sy += data[i, j, xyz[1]]
                         sz += data[i, j, xyz[2]]
                     for g in range(G):
-                        if masks[i, j, g]:
+                        k = own[g]
+                        if ok if k < 0 else masks[k][i, j]:
                             gm[bi, bj, g] += data[i, j, gis[g]]
                             gw[bi, bj, g] += 1.0
             if n:

@@ -6,8 +6,8 @@ docs/gis.md "Areas of interest".
 :func:`extract_areas` (camera frame, every frame, in :class:`~cans.imaging.pipeline.ImagingPipeline`):
 
 1. the depth is reduced to a grid of ``cell_px`` × ``cell_px`` blocks: each block with at least
-   ``min_valid_fraction`` valid pixels becomes the mean of its valid points (and of each GIS
-   channel over its valid pixels);
+   ``min_valid_fraction`` valid pixels becomes the mean of its valid points (and of each colour channel over them, each GIS channel over its own valid
+   pixels);
 2. a block's normal is the cross product of the central differences to its four neighbours
    (spanning 2 blocks: 16 px at the default, so Kinect noise averages out);
 3. 4-neighbouring blocks join when their normals agree within ``max_normal_angle_deg`` and each
@@ -36,7 +36,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from cans.config.errors import InputError
-from cans.config.imaging import AreaConfig, ImagingConfig
+from cans.config.imaging import CHANNEL_NAMES, AreaConfig, ImagingConfig
 from cans.config.metrics import AREA_CLASS
 from cans.config.validation import check_array
 from cans.imaging._area_kernels import block_means, join_blocks
@@ -46,6 +46,9 @@ from cans.imaging.features import Feature
 __all__ = ["area_variables", "classify_areas", "extract_areas"]
 
 _MIN_HALF_M = 0.002  # smallest half thickness of an area
+# a block's means over every _SUB-th row and column of it: 2 quarters the kernel's work but
+# moved the table top's fused extent of the lap test from 0.09 to 0.24 m off; kept at 1
+_SUB = 1
 
 
 def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
@@ -68,9 +71,7 @@ def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
 _ANGLES = np.radians(np.arange(90.0))
 
 
-def _min_area_rect(
-    uv: np.ndarray, R: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _min_area_rect(uv: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The smallest rectangle (in-plane axes turned in 1° steps) holding the in-plane points
     ``uv`` (k, 2) of the frame ``R`` (columns e1, e2, normal): ``(R turned, lo (2,), hi (2,))``,
     the bounds in the turned axes."""
@@ -172,10 +173,14 @@ def extract_areas(
         return []
     G = len(names)
     valid = channels.mask("Z")
-    masks = np.stack([channels.mask(n) for n in names], axis=2) if G else np.zeros((H, W, 0), bool)
+    # colour is valid wherever the point is; a GIS metric has its own stencil validity
+    own_mask = [n for n in names if n in CHANNEL_NAMES[9:]]
+    # a tuple of the (H, W) masks as they are (stacking them would copy 4 images)
+    masks = tuple(channels.mask(n) for n in own_mask) or (valid,)
+    own = np.array([own_mask.index(n) if n in own_mask else -1 for n in names], np.int64)
     xyz = np.array([channels.index(n) for n in ("X", "Y", "Z")], np.int64)
     gis = np.array([channels.index(n) for n in names], np.int64)
-    p, frac, gm, gw = block_means(data, xyz, valid, gis, masks, cell)
+    p, frac, gm, gw = block_means(data, xyz, valid, gis, masks, own, cell, _SUB)
     n, good = _block_normals(p, frac >= cfg.min_valid_fraction)
     cos_max = float(np.cos(np.radians(cfg.max_normal_angle_deg)))
     lab, k = join_blocks(p, n, good, cos_max, cfg.max_plane_step_m, cfg.plane_step_rel)
