@@ -416,3 +416,25 @@ def test_the_agent_answers_on_its_own_endpoint_and_cans_query_goes_there_first(c
     finally:
         for bus in (a_bus, b_bus, router):
             bus.close()
+
+
+def test_areas_of_a_class_are_one_more_range_of_a_query():
+    from cans.config.metrics import STORE_DEFAULT
+
+    m = list(STORE_DEFAULT)
+    jc = m.index("area_class")
+    rng = np.random.default_rng(16)
+    v = rng.uniform(-1, 1, (60, len(m)))
+    v[:, jc] = rng.integers(-1, 4, 60)
+    kinds = ["area" if c >= 0 else "prism" for c in v[:, jc]]
+    s = Store(m)
+    s.add(v, None, kinds)
+    flat = CansConfig().imaging.areas.code("flat")
+    req = RangeQueryMsg(bounds={"area_class": [flat, flat], "x": [-0.5, 1.0]},
+                        feature_kind="area", limit=100)  # fmt: skip
+    rep = answer_query(s, req)
+    want = [i for i in range(60) if v[i, jc] == flat and -0.5 <= v[i, 0] <= 1.0]
+    assert rep.ids.tolist() == want and want
+    assert set(rep.kinds) == {"area"}
+    back = RangeReplyMsg.model_validate(rep.model_dump())  # the reply's schema takes "area"
+    assert back.kinds == rep.kinds
