@@ -5,61 +5,76 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["block_means", "join_blocks"]
+__all__ = ["block_mean_masked", "block_means", "join_blocks"]
 
 _OPTS = {"cache": True, "nogil": True, "boundscheck": False}
 
 
 @njit(**_OPTS)
-def block_means(data, xyz, valid, gis, masks, own, cell, sub):
-    """Means over the valid pixels of each ``cell`` × ``cell`` block, in one pass over every
-    ``sub``-th row and column of it.
+def block_means(data, xyz, cols, valid, cell):
+    """Means over the valid pixels of each ``cell`` × ``cell`` block, in one pass.
 
     ``data`` is the (H, W, C) channel stack (any strides), ``xyz`` the three columns of X Y Z,
-    ``valid`` (H, W) the point validity, ``gis`` (G,) columns of other channels and ``masks``
-    (K,) tuple of (H, W) the validity of those with ``own[g] = k >= 0`` (``own[g] = -1``: valid with the
-    point, e.g. colour). Returns ``(p (h, w, 3) float64 mean points, frac (h, w) valid
-    fraction, gm (h, w, G) channel means, gw (h, w, G) their valid fractions)``; a block
-    without a valid pixel holds 0.
+    ``cols`` (G,) columns of other channels averaged over the same pixels (colour), ``valid``
+    (H, W) the point validity. Returns ``(p (h, w, 3) float64 mean points, frac (h, w) valid
+    fraction, cm (h, w, G) channel means)``; a block without a valid pixel holds 0.
     """
     H, W = valid.shape
     h, w = H // cell, W // cell
-    G = gis.shape[0]
+    G = cols.shape[0]
     p = np.zeros((h, w, 3))
     frac = np.zeros((h, w))
-    gm = np.zeros((h, w, G))
-    gw = np.zeros((h, w, G))
-    off = sub // 2
-    area = float(((cell - off + sub - 1) // sub) ** 2)
+    cm = np.zeros((h, w, G))
+    acc = np.zeros(G)
+    area = float(cell * cell)
     for bi in range(h):
         for bj in range(w):
             n = 0
             sx = 0.0
             sy = 0.0
             sz = 0.0
-            for i in range(bi * cell + off, bi * cell + cell, sub):
-                for j in range(bj * cell + off, bj * cell + cell, sub):
-                    ok = valid[i, j]
-                    if ok:
+            acc[:] = 0.0
+            for i in range(bi * cell, bi * cell + cell):
+                for j in range(bj * cell, bj * cell + cell):
+                    if valid[i, j]:
                         n += 1
                         sx += data[i, j, xyz[0]]
                         sy += data[i, j, xyz[1]]
                         sz += data[i, j, xyz[2]]
-                    for g in range(G):
-                        k = own[g]
-                        if ok if k < 0 else masks[k][i, j]:
-                            gm[bi, bj, g] += data[i, j, gis[g]]
-                            gw[bi, bj, g] += 1.0
+                        for g in range(G):
+                            acc[g] += data[i, j, cols[g]]
             if n:
                 p[bi, bj, 0] = sx / n
                 p[bi, bj, 1] = sy / n
                 p[bi, bj, 2] = sz / n
+                for g in range(G):
+                    cm[bi, bj, g] = acc[g] / n
             frac[bi, bj] = n / area
-            for g in range(G):
-                if gw[bi, bj, g] > 0:
-                    gm[bi, bj, g] /= gw[bi, bj, g]
-                gw[bi, bj, g] /= area
-    return p, frac, gm, gw
+    return p, frac, cm
+
+
+@njit(**_OPTS)
+def block_mean_masked(data, col, mask, cell):
+    """Mean of channel ``col`` of the stack over the pixels of ``mask`` (H, W) in each block:
+    ``(mean (h, w), valid fraction (h, w))``, 0 where none is valid."""
+    H, W = mask.shape
+    h, w = H // cell, W // cell
+    mean = np.zeros((h, w))
+    frac = np.zeros((h, w))
+    area = float(cell * cell)
+    for bi in range(h):
+        for bj in range(w):
+            n = 0
+            s = 0.0
+            for i in range(bi * cell, bi * cell + cell):
+                for j in range(bj * cell, bj * cell + cell):
+                    if mask[i, j]:
+                        n += 1
+                        s += data[i, j, col]
+            if n:
+                mean[bi, bj] = s / n
+            frac[bi, bj] = n / area
+    return mean, frac
 
 
 @njit(**_OPTS)

@@ -39,16 +39,13 @@ from cans.config.errors import InputError
 from cans.config.imaging import CHANNEL_NAMES, AreaConfig, ImagingConfig
 from cans.config.metrics import AREA_CLASS
 from cans.config.validation import check_array
-from cans.imaging._area_kernels import block_means, join_blocks
+from cans.imaging._area_kernels import block_mean_masked, block_means, join_blocks
 from cans.imaging.channels import Channels
 from cans.imaging.features import Feature
 
 __all__ = ["area_variables", "classify_areas", "extract_areas"]
 
 _MIN_HALF_M = 0.002  # smallest half thickness of an area
-# a block's means over every _SUB-th row and column of it: 2 quarters the kernel's work but
-# moved the table top's fused extent of the lap test from 0.09 to 0.24 m off; kept at 1
-_SUB = 1
 
 
 def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
@@ -174,13 +171,21 @@ def extract_areas(
     G = len(names)
     valid = channels.mask("Z")
     # colour is valid wherever the point is; a GIS metric has its own stencil validity
-    own_mask = [n for n in names if n in CHANNEL_NAMES[9:]]
-    # a tuple of the (H, W) masks as they are (stacking them would copy 4 images)
-    masks = tuple(channels.mask(n) for n in own_mask) or (valid,)
-    own = np.array([own_mask.index(n) if n in own_mask else -1 for n in names], np.int64)
+    own = [n for n in names if n in CHANNEL_NAMES[9:]]
+    rest = [n for n in names if n not in own]
     xyz = np.array([channels.index(n) for n in ("X", "Y", "Z")], np.int64)
-    gis = np.array([channels.index(n) for n in names], np.int64)
-    p, frac, gm, gw = block_means(data, xyz, valid, gis, masks, own, cell, _SUB)
+    p, frac, cm = block_means(
+        data, xyz, np.array([channels.index(n) for n in rest], np.int64), valid, cell
+    )
+    gm = np.empty(frac.shape + (G,))
+    gw = np.empty(frac.shape + (G,))
+    for j, name in enumerate(names):
+        if name in own:
+            gm[:, :, j], gw[:, :, j] = block_mean_masked(
+                data, channels.index(name), channels.mask(name), cell
+            )
+        else:
+            gm[:, :, j], gw[:, :, j] = cm[:, :, rest.index(name)], frac
     n, good = _block_normals(p, frac >= cfg.min_valid_fraction)
     cos_max = float(np.cos(np.radians(cfg.max_normal_angle_deg)))
     lab, k = join_blocks(p, n, good, cos_max, cfg.max_plane_step_m, cfg.plane_step_rel)
