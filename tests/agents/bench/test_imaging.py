@@ -15,7 +15,7 @@ def test_bench_json_one_frame(capsys):
     assert len(rep["loadavg_start"]) == 3
     (seq,) = rep["sequences"]
     assert seq["sequence"].startswith("synthetic:0") and seq["size"] == [640, 480]
-    assert set(seq["pipeline_ms"]) == {"channels", "segment", "extract", "total"}
+    assert set(seq["pipeline_ms"]) == {"channels", "segment", "extract", "areas", "total"}
     assert seq["skimage_ms"] > 0 and seq["opencv_ms"] is None
     ev = seq["evaluation"]
     assert ev["views"] > 0 and 0 <= ev["whole_pct"] <= 100

@@ -18,7 +18,7 @@ def _run(tmp_path, name, src, *extra):
     return rc, out
 
 
-def _check_outputs(out, n_frames, stages=("channels", "segment", "extract", "total")):
+def _check_outputs(out, n_frames, stages=("channels", "segment", "extract", "areas", "total")):
     lines = (out / "features.jsonl").read_text().splitlines()
     assert len(lines) == n_frames
     recs = [json.loads(x) for x in lines]
@@ -26,7 +26,7 @@ def _check_outputs(out, n_frames, stages=("channels", "segment", "extract", "tot
         assert set(r) == {"stamp", "features"}
         for f in r["features"]:
             assert set(f) == {"kind", "centroid", "axes", "quat_xyzw", "metrics", "n_pixels"}
-            assert f["kind"] in ("ellipsoid", "prism")
+            assert f["kind"] in ("ellipsoid", "prism", "area")
             assert len(f["centroid"]) == 3 and len(f["axes"]) == 3 and len(f["quat_xyzw"]) == 4
             assert f["centroid"][2] > 0  # in front of the camera (optical frame, z forward)
     with open(out / "timing.csv", newline="") as fh:
@@ -42,7 +42,7 @@ def test_synthetic_three_frames_deterministic(tmp_path, capsys):
     recs, rows = _check_outputs(a, 3)
     assert [r["stamp"] for r in recs] == pytest.approx([0.0, 1 / 30, 2 / 30])
     assert sum(f["kind"] == "ellipsoid" for r in recs for f in r["features"]) > 0
-    assert [r["frame"] for r in rows[::4]] == ["0", "1", "2"]
+    assert [r["frame"] for r in rows[::5]] == ["0", "1", "2"]
     for k in range(3):
         lab = read_label_png(a / "labels" / f"{k:06d}.png")
         assert lab.shape == (480, 640) and lab.min() >= -1 and lab.max() > 10
@@ -105,4 +105,4 @@ def test_config_override_reaches_pipeline(tmp_path):
     assert rc == 0
     recs = [json.loads(x) for x in (out / "features.jsonl").read_text().splitlines()]
     kinds = [f["kind"] for f in recs[0]["features"]]
-    assert "ellipsoid" not in kinds and np.all([k == "prism" for k in kinds])
+    assert "ellipsoid" not in kinds and np.all([k in ("prism", "area") for k in kinds])
