@@ -155,7 +155,8 @@ class Obstacle:
 
 
 def to_obstacles(items: Iterable[Any]) -> list[Obstacle]:
-    """Turn a sequence of :class:`Obstacle` or Feature-like records into obstacles."""
+    """Turn a sequence of :class:`Obstacle` or Feature-like records into obstacles (features of
+    kind ``area``, areas of interest, are surfaces, not obstacles: left out)."""
     if items is None:
         return []
     if isinstance(items, Obstacle):
@@ -165,6 +166,8 @@ def to_obstacles(items: Iterable[Any]) -> list[Obstacle]:
         if isinstance(item, Obstacle):
             out.append(item)
         elif hasattr(item, "centroid_m"):
+            if getattr(item, "kind", None) == "area":
+                continue
             out.append(Obstacle.from_feature(item, id=i))
         else:
             raise InputError(

@@ -48,7 +48,7 @@ def test_the_warm_up_frame_has_the_sources_dtypes_and_both_feature_kinds():
     f = warm_up_frame()
     assert f.rgb.dtype == np.uint8 and f.depth_m.dtype == np.float32
     kinds = {x.kind for x in ImagingPipeline(CansConfig()).process(f).features}
-    assert kinds == {"ellipsoid", "prism"}  # extraction runs both fits
+    assert kinds == {"ellipsoid", "prism", "area"}  # extraction runs both fits, and the areas
     g = warm_up_frame(3)
     assert np.array_equal(g.rgb[:, 10:150], f.rgb[:, 7:147])  # the scene moved 3 px right
 
