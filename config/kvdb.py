@@ -7,7 +7,7 @@ from typing import Literal
 from pydantic import Field
 
 from cans.config.base import Section
-from cans.config.metrics import AXES, CENTROID, COLOUR, QUAT_XYZW, STORE_DEFAULT
+from cans.config.metrics import AREA_CLASS, AXES, CENTROID, COLOUR, QUAT_XYZW, STORE_DEFAULT
 
 __all__ = ["KvdbConfig"]
 
@@ -19,6 +19,9 @@ def _default_uncertainty() -> dict[str, float]:
     out.update({m: 0.25 for m in AXES})
     out.update({m: 2.0 for m in QUAT_XYZW})
     out.update({m: 130.0 for m in COLOUR})
+    # a class code is exact: a search range of +-0.2 never reaches the next code (association
+    # and the collapse also require equal codes, whatever the range)
+    out[AREA_CLASS] = 0.2
     return out
 
 
@@ -52,6 +55,26 @@ class KvdbConfig(Section):
     nd_metrics: list[str] = Field(
         default_factory=lambda: ["x", "y", "z"],
         description="Metrics of the N-D k-vector (the spatial ones)",
+    )
+    area_max_angle_deg: float = Field(
+        15.0,
+        gt=0,
+        lt=90,
+        description="Areas of interest are parts of one surface (associated, fused) only when "
+        "their normals agree within this angle, degrees",
+    )
+    area_max_offset_m: float = Field(
+        0.05,
+        gt=0,
+        description="... and each centroid lies within this distance of the other's plane, metres "
+        "(and their rectangles overlap in the plane)",
+    )
+    area_merge_gap_m: float = Field(
+        0.5,
+        ge=0,
+        description="Map upkeep merges two stored areas of one class and plane also when their "
+        "rectangles are up to this far apart (parts of a surface split by something in front "
+        "of it), metres",
     )
     commit_every_cycle: bool = Field(True, description="Commit to SQLite every dbutil cycle")
     nd_load: float = Field(
