@@ -34,6 +34,9 @@ class RangeRows(NamedTuple):
         int64 (k,) observations per feature.
     n_match : int
         How many rows matched (more than k when the limit cut the answer).
+    kind_codes : numpy.ndarray
+        int8 (k,) the kinds as codes: the index in :data:`cans.kvdb.store.KINDS` (a columnar
+        reply sends these, not the names).
     """
 
     ids: np.ndarray
@@ -41,6 +44,7 @@ class RangeRows(NamedTuple):
     values: np.ndarray
     n_obs: np.ndarray
     n_match: int
+    kind_codes: np.ndarray
 
 
 def range_rows(
@@ -78,7 +82,7 @@ def range_rows(
         raise InputError(f"kind_code: expected -1, 0 or 1, got {kind_code!r}")
     if int(limit) < 0:
         raise InputError(f"limit: expected >= 0, got {limit!r}")
-    _sel, ids, kinds, vals, n_obs, n_match = store._query_rows(
+    sel, ids, kinds, vals, n_obs, n_match = store._query_rows(
         np.ascontiguousarray(lo), np.ascontiguousarray(hi), bounded, int(kind_code), int(limit)
     )
-    return RangeRows(ids, kinds, vals, n_obs, int(n_match))
+    return RangeRows(ids, kinds, vals, n_obs, int(n_match), store._kinds[sel])

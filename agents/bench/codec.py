@@ -60,15 +60,8 @@ def _samples() -> dict[str, Any]:
         n_pixels=400,
     )
     n = 1000
-    reply = M.RangeReplyMsg(
-        ids=np.arange(n),
-        kinds=["prism"] * n,
-        centroid_m=rng.normal(size=(n, 3)),
-        axes_m=np.ones((n, 3)),
-        quat_xyzw=np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)),
-        n_obs=np.ones(n, np.int64),
-        metric_names=list("xyzabc"),
-        values=rng.normal(size=(n, 6)),
+    reply = M.RangeReplyMsg.from_table(
+        np.arange(n), ["prism"] * n, np.ones(n, np.int64), list("xyzabc"), rng.normal(size=(n, 6))
     )
     state = M.SlamStateMsg(
         stamp_s=1.0,

@@ -165,6 +165,10 @@ def main(args: argparse.Namespace) -> int:
     features: list[dict] = []
     truncated = False
     for rep in replies:
+        if rep.error is not None and rep.error.startswith("a reply of another version"):
+            raise BusError(
+                f"the query agent at {key} is of another build: {rep.error}; update one of them"
+            )
         if rep.error is not None or rep.message is None:
             raise InputError(f"the query agent refused the query: {rep.error}")
         if rep.message.error is not None:
@@ -177,8 +181,9 @@ def main(args: argparse.Namespace) -> int:
 def _local(args: argparse.Namespace, bounds: dict) -> tuple[list[dict], bool]:
     """The query answered from this host's shared store (``--local``): the features as the
     query agent's reply gives them (``RangeReplyMsg.as_dicts``), and whether cut at --limit."""
-    import math
+    import numpy as np
 
+    from cans.agents.runtime.messages import RangeReplyMsg
     from cans.kvdb.errors import StoreError
     from cans.kvdb.shm import attach, shared_stores
 
@@ -195,28 +200,20 @@ def _local(args: argparse.Namespace, bounds: dict) -> tuple[list[dict], bool]:
     with attach(run) as view:
         ids = view.search_ranges({k: tuple(v) for k, v in bounds.items()})
         rows = view.get(ids)
-    metrics = list(view.metrics)
+        metrics = list(view.metrics)
     keep = [i for i in range(len(rows)) if args.kind is None or rows.kinds[i] == args.kind]
     truncated = len(keep) > args.limit
-    col = {m: j for j, m in enumerate(metrics)}
-
-    def pick(i, names):
-        return [float(rows.values[i, col[n]]) if n in col else math.nan for n in names]
-
-    out = []
-    for i in keep[: args.limit]:
-        d = {
-            "id": int(rows.ids[i]),
-            "kind": rows.kinds[i],
-            "centroid": pick(i, ("x", "y", "z")),
-            "axes": pick(i, ("a", "b", "c")),
-            "quat_xyzw": pick(i, ("qx", "qy", "qz", "qw")),
-            "n_obs": int(rows.n_obs[i]),
-        }
-        for j, name in enumerate(metrics):
-            d[name] = float(rows.values[i, j])
-        out.append(d)
-    return out, truncated
+    keep = np.array(keep[: args.limit], dtype=np.int64)
+    # the same records as a reply over Zenoh (RangeReplyMsg.as_dicts), built the same way
+    reply = RangeReplyMsg.from_table(
+        np.ascontiguousarray(rows.ids[keep], dtype=np.int64),
+        [rows.kinds[i] for i in keep.tolist()],
+        np.ascontiguousarray(rows.n_obs[keep], dtype=np.int64),
+        metrics,
+        np.asarray(rows.values, dtype=np.float64)[keep],
+        truncated=truncated,
+    )
+    return reply.as_dicts(), truncated
 
 
 def _print(args: argparse.Namespace, features: list[dict], truncated: bool) -> int:

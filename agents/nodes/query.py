@@ -42,9 +42,8 @@ import numpy as np
 
 from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
-from cans.agents.runtime.messages import RangeQueryMsg, RangeReplyMsg
+from cans.agents.runtime.messages import FEATURE_KINDS, RangeQueryMsg, RangeReplyMsg
 from cans.config.errors import CansError, InputError
-from cans.config.metrics import AXES, CENTROID, QUAT_XYZW
 from cans.kvdb.live import LiveStore
 from cans.kvdb.query import range_rows
 from cans.kvdb.store import KINDS
@@ -60,91 +59,31 @@ __all__ = [
 _log = logging.getLogger(__name__)
 
 _KIND_CODE = {k: i for i, k in enumerate(KINDS)}  # the store's kind codes
+assert KINDS == FEATURE_KINDS, "the reply's kind codes are the store's"
 
 
 @functools.lru_cache(maxsize=64)
-def _layout(metrics: tuple[str, ...]) -> tuple[dict[str, int], Any, np.ndarray, np.ndarray]:
-    """Column numbers by metric name; how to take ``x y z``, ``a b c`` and ``qx qy qz qw`` out
-    of a row table: a slice when the columns are consecutive, else a list of columns (None if
-    one of them is missing); and the bounds (1, m) of an unbounded query, ``-inf`` and
+def _layout(metrics: tuple[str, ...]) -> tuple[dict[str, int], np.ndarray, np.ndarray]:
+    """Column numbers by metric name and the bounds (1, m) of an unbounded query, ``-inf`` and
     ``+inf`` (read-only templates, copied per query)."""
     col = {n: j for j, n in enumerate(metrics)}
     open_lo = np.full((1, len(metrics)), -math.inf)
     open_hi = np.full((1, len(metrics)), math.inf)
     open_lo.flags.writeable = False
     open_hi.flags.writeable = False
-    try:
-        groups = [[col[n] for n in names] for names in (CENTROID, AXES, QUAT_XYZW)]
-    except KeyError:
-        return col, None, open_lo, open_hi
-    take = tuple(
-        slice(g[0], g[-1] + 1) if g == list(range(g[0], g[0] + len(g))) else g for g in groups
-    )
-    return col, take, open_lo, open_hi
-
-
-def _columns(store: Any, names: tuple[str, ...], values: np.ndarray, fill: list[float]):
-    cols = {n: j for j, n in enumerate(store.metrics)}
-    out = np.empty((values.shape[0], len(names)))
-    for j, (n, f) in enumerate(zip(names, fill, strict=True)):
-        col = cols.get(n)
-        out[:, j] = values[:, col] if col is not None else f
-    return out
-
-
-def _unit_quaternions(q: np.ndarray) -> np.ndarray:
-    """``q`` (n, 4) scaled to unit length in place; NaN rows where the norm is 0 or not finite.
-
-    The store's ``qx qy qz qw`` are running means of the observed quaternions (dbutil's
-    updates and merges average them), so they are not unit length: in a real map 174 of 346
-    were more than 1 % off. ``quat_xyzw`` of a reply is a rotation, so it is normalised here;
-    ``values`` keeps the stored metrics as they are.
-    """
-    norm = np.sqrt(np.einsum("ij,ij->i", q, q))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q /= norm[:, None]
-    bad = ~((norm > 1e-12) & (norm < math.inf))  # NaN compares False: bad too
-    if bad.any():  # rare: skip the masked write (most of the cost) when every row is fine
-        q[bad] = math.nan
-    return q
-
-
-def _geometry(store: Any, take: Any, vals: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Centroid, axes and (unit) quaternion columns of the rows ``vals`` (:func:`_layout`)."""
-    if take is not None:  # the usual metrics: one copy each
-        cen, axe = (np.ascontiguousarray(vals[:, t]) for t in take[:2])
-        qua = np.array(vals[:, take[2]], dtype=np.float64)  # a copy: normalised in place
-        return cen, axe, _unit_quaternions(qua)
-    nan = math.nan
-    return (
-        _columns(store, CENTROID, vals, [nan] * 3),
-        _columns(store, AXES, vals, [nan] * 3),
-        _unit_quaternions(_columns(store, QUAT_XYZW, vals, [0.0, 0.0, 0.0, 1.0])),
-    )
+    return col, open_lo, open_hi
 
 
 def reply_from_store(store: Any, ids: np.ndarray, *, truncated: bool = False) -> RangeReplyMsg:
-    """The :class:`RangeReplyMsg` of features ``ids`` of ``store`` (every metric as a column).
-
-    ``centroid_m``, ``axes_m`` and ``quat_xyzw`` come from the metrics ``x y z``, ``a b c`` and
-    ``qx qy qz qw`` (NaN, or the identity quaternion, when the store lacks them).
-    """
+    """The :class:`RangeReplyMsg` of features ``ids`` of ``store`` (one column per metric)."""
     rows = store.get(np.asarray(ids, dtype=np.int64))
-    vals = np.ascontiguousarray(rows.values, dtype=np.float64)
-    metrics = tuple(store.metrics)
-    _col, take, _lo, _hi = _layout(metrics)
-    cen, axe, qua = _geometry(store, take, vals)
-    # The rows are copies (Store.get), handed over to the reply, which checks them by hand
-    # (ids and counts >= 0, kinds, shapes) instead of through the model: several times faster.
-    return RangeReplyMsg.from_columns(
+    # The rows are copies (Store.get), handed over to the reply (RangeReplyMsg.from_table)
+    return RangeReplyMsg.from_table(
         np.ascontiguousarray(rows.ids, dtype=np.int64),
         list(rows.kinds),
-        cen,
-        axe,
-        qua,
         np.ascontiguousarray(rows.n_obs, dtype=np.int64),
-        list(metrics),
-        vals,
+        list(store.metrics),
+        rows.values,
         truncated=truncated,
     )
 
@@ -196,7 +135,7 @@ def answer_query(store: Any, request: Any) -> RangeReplyMsg:
         got = "no payload" if request is None else type(request).__name__
         raise InputError(f"expected a range_query request, got {got}")
     metrics = store.metrics
-    col, take, open_lo, open_hi = _layout(metrics)
+    col, open_lo, open_hi = _layout(metrics)
     los = open_lo.copy()
     his = open_hi.copy()
     lo_row, hi_row = los[0], his[0]
@@ -221,13 +160,15 @@ def answer_query(store: Any, request: Any) -> RangeReplyMsg:
     kind = request.feature_kind
     code = -1 if kind is None else _KIND_CODE[kind]
     limit = request.limit
-    ids, kinds, vals, n_obs, n_match = range_rows(
-        store, los, his, np.array(bounded, dtype=np.int64), code, limit
-    )
-    cen, axe, qua = _geometry(store, take, vals)
+    rows = range_rows(store, los, his, np.array(bounded, dtype=np.int64), code, limit)
     # the arrays are new (gathered from the table), handed over to the reply
-    return RangeReplyMsg.from_columns(
-        ids, kinds, cen, axe, qua, n_obs, list(metrics), vals, truncated=n_match > limit
+    return RangeReplyMsg.from_table(
+        rows.ids,
+        rows.kind_codes,
+        rows.n_obs,
+        metrics,
+        rows.values,
+        truncated=rows.n_match > limit,
     )
 
 
@@ -312,7 +253,9 @@ class QueryAgent(Agent):
         realtime = self.context.runtime == "realtime"
         if realtime and self._source is not None:
             self._source.start_background()  # new generations indexed off the query's thread
-        self._queryable = self.bus.declare_queryable(Topic.QUERY, self._handle, admit=self._admit)
+        self._queryable = self.bus.declare_queryable(
+            Topic.QUERY, self._handle, admit=self._admit, direct=True
+        )
         if self._listen and realtime:
             self._open_direct()
 
@@ -330,7 +273,9 @@ class QueryAgent(Agent):
         )
         try:
             self._direct = ZenohBus(cfg)
-            self._direct.declare_queryable(Topic.QUERY, self._handle, admit=self._admit)
+            self._direct.declare_queryable(
+                Topic.QUERY, self._handle, admit=self._admit, direct=True
+            )
             # a client connected here sees no other agent: the token tells it the robot name
             # (a liveliness query on cans/*/alive/*) and that the query agent is up
             self._direct.declare_token(self.name)

@@ -616,13 +616,23 @@ class Bus(ABC):
 
     @abstractmethod
     def declare_queryable(
-        self, topic: str, handler: QueryHandler, *, admit: Callable[[], Any] | None = None
+        self,
+        topic: str,
+        handler: QueryHandler,
+        *,
+        admit: Callable[[], Any] | None = None,
+        direct: bool = False,
     ) -> Subscription:
         """Answer queries on ``cans/<robot>/<topic>`` with ``handler(key, request)``.
 
         ``admit``, when given, is called first, before the request is decoded: None lets the
         query through to ``handler``; a message is the reply instead (load shedding that costs
         no decoding; a message returned again and again is encoded once).
+
+        ``direct=True`` runs ``admit`` and ``handler`` on the thread that received the query
+        (Zenoh's network thread) instead of handing each query over to a Python thread: one
+        thread wake-up less per query, for handlers that are short and never block (the query
+        agent's). The in-process bus answers synchronously either way.
         """
 
     def get(
@@ -636,7 +646,9 @@ class Bus(ABC):
         """Query every queryable matching ``cans/<robot>/<topic>`` and return their replies.
 
         ``request`` is encoded with the codec (``None`` sends no payload). Undecodable replies are
-        counted and left out; error replies come back with :attr:`Reply.error` set.
+        counted and left out, except a reply of another schema version, which comes back as
+        an error reply ``a reply of another version (version: ...)`` naming both versions;
+        error replies come back with :attr:`Reply.error` set.
         """
         payload = None if request is None else self._encode(request)
         return self.get_bytes(topic, payload, robot=robot, timeout_s=timeout_s)
@@ -710,6 +722,13 @@ def _parse_liveliness_key(key: str) -> tuple[str, str] | None:
     if len(parts) == 4 and parts[0] == KEY_PREFIX and parts[2] == _ALIVE:
         return parts[1], parts[3]
     return None
+
+
+def _other_version(why: str) -> str:
+    """The error of a reply that decodes but is of another schema version (``why``: the
+    decoder's ``"version: ..."``): kept as an error reply rather than dropped, so the caller
+    learns that it and the answering side are of different builds."""
+    return f"a reply of another version ({why})"[:1000]
 
 
 def _malformed(why: str) -> str:
@@ -790,7 +809,12 @@ class InProcessBus(Bus):
         return self._own(self.network.add("sub", pattern, (self, callback)))
 
     def declare_queryable(
-        self, topic: str, handler: QueryHandler, *, admit: Callable[[], Any] | None = None
+        self,
+        topic: str,
+        handler: QueryHandler,
+        *,
+        admit: Callable[[], Any] | None = None,
+        direct: bool = False,
     ) -> Subscription:
         self._check_open()
         _check_handlers(handler, admit)
@@ -819,6 +843,8 @@ class InProcessBus(Bus):
             if reply.ok:
                 ok, msg = self._decode(reply.key, reply.message, "reply:")
                 if not ok:
+                    if msg.startswith("version:"):  # the answer of another build: say so
+                        replies.append(Reply(reply.key, error=_other_version(msg)))
                     continue
                 reply = Reply(reply.key, msg)
             replies.append(reply)
@@ -1225,7 +1251,12 @@ class ZenohBus(Bus):
         return self._own(pattern, self._session.declare_subscriber(pattern, on_sample))
 
     def declare_queryable(
-        self, topic: str, handler: QueryHandler, *, admit: Callable[[], Any] | None = None
+        self,
+        topic: str,
+        handler: QueryHandler,
+        *,
+        admit: Callable[[], Any] | None = None,
+        direct: bool = False,
     ) -> Subscription:
         self._check_open()
         _check_handlers(handler, admit)
@@ -1263,7 +1294,9 @@ class ZenohBus(Bus):
                     except self._z.ZError:
                         pass
 
-        return self._own(qkey, self._session.declare_queryable(qkey, on_query))
+        # direct: the callback runs on the receiving thread (zenoh-python's indirect=False)
+        target = self._z.handlers.Callback(on_query, indirect=False) if direct else on_query
+        return self._own(qkey, self._session.declare_queryable(qkey, target))
 
     def _serve(self, query: Any, key: str, reply_key: Any, handler: QueryHandler) -> None:
         """Decode, answer and reply to one query; ``reply_key`` is the queryable's own
@@ -1319,6 +1352,8 @@ class ZenohBus(Bus):
                 ok, msg = self._decode(key, r.ok.payload.to_bytes(), "reply:")
                 if ok:
                     replies.append(Reply(key, msg))
+                elif msg.startswith("version:"):  # the answer of another build: say so
+                    replies.append(Reply(key, error=_other_version(msg)))
             else:
                 text = r.err.payload.to_bytes().decode("utf-8", "replace")
                 replies.append(Reply(selector, error=text))

@@ -85,7 +85,7 @@ def check_manifest(launch: LaunchConfig, *, import_classes: bool = True) -> Mani
     import_classes : bool
         Import each enabled agent's class and compare its declared topics.
     """
-    from cans.agents.runtime.messages import MESSAGE_TYPES, SCHEMA_VERSION, TOPIC_MESSAGES
+    from cans.agents.runtime.messages import MESSAGE_TYPES, TOPIC_MESSAGES
     from cans.agents.runtime.registry import AGENTS
 
     if not isinstance(launch, LaunchConfig):
@@ -143,10 +143,10 @@ def check_manifest(launch: LaunchConfig, *, import_classes: bool = True) -> Mani
         if MESSAGE_TYPES.get(cls.KIND) is not cls:
             rep.errors.append(f"topic {t!r}: message class {cls.__name__} is not registered")
         version = cls.model_fields["schema_version"].default
-        if version != SCHEMA_VERSION:
+        if version != cls.VERSION:  # each kind has its own version (docs/wire-format.md)
             rep.errors.append(
                 f"topic {t!r}: {cls.__name__} has schema_version {version}, the bus carries "
-                f"{SCHEMA_VERSION}"
+                f"{cls.KIND} version {cls.VERSION}"
             )
     if import_classes:
         for name, spec in enabled.items():

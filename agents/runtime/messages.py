@@ -29,7 +29,7 @@ import gc
 import math
 import re
 import sys
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from typing import Annotated, Any, ClassVar, Literal
 
 import msgpack
@@ -56,6 +56,8 @@ __all__ = [
     "MAX_OBJECTS",
     "MAX_QUERY_LIMIT",
     "MESSAGE_TYPES",
+    "FEATURE_KINDS",
+    "QUERY_SCHEMA_VERSION",
     "SCHEMA_VERSION",
     "TOPIC_MESSAGES",
     "WIRE_DTYPES",
@@ -84,8 +86,14 @@ __all__ = [
     "encode",
 ]
 
-#: The schema version every message of this build carries and accepts.
+#: The schema version of every message of this build but the range query and its reply.
 SCHEMA_VERSION = 1
+#: The schema version of ``range_query`` and ``range_reply`` (2: the columnar reply). A query
+#: of another version gets an error reply naming both versions, never a reply it misreads.
+QUERY_SCHEMA_VERSION = 2
+#: The kind codes of ``range_reply.kinds``: code ``i`` is ``FEATURE_KINDS[i]`` (the store's
+#: own codes, :data:`cans.kvdb.store.KINDS`).
+FEATURE_KINDS = ("ellipsoid", "prism")
 #: Default largest encoded message :func:`decode` accepts, bytes (as ``bus.max_message_bytes``).
 DEFAULT_MAX_BYTES = 64 * 1024 * 1024
 #: Largest msgpack array or map (entries) :func:`decode` accepts.
@@ -461,20 +469,25 @@ class BaseRecord(BaseModel):
 
 
 class BaseMessage(BaseRecord):
-    """Base of every bus message: a ``schema_version`` and (in subclasses) a literal ``kind``."""
+    """Base of every bus message: a ``schema_version`` and (in subclasses) a literal ``kind``.
+
+    ``VERSION`` is the one version of its kind this build writes and reads
+    (:data:`SCHEMA_VERSION`, or :data:`QUERY_SCHEMA_VERSION` for the range query and reply).
+    """
 
     schema_version: int = Field(
         SCHEMA_VERSION, description="Schema version of the message; this build reads only 1"
     )
 
     KIND: ClassVar[str] = ""
+    VERSION: ClassVar[int] = SCHEMA_VERSION
 
     @field_validator("schema_version")
     @classmethod
     def _version(cls, v: int) -> int:
-        if v != SCHEMA_VERSION:
+        if v != cls.VERSION:
             raise ValueError(
-                f"schema_version {v} is not supported (this build reads {SCHEMA_VERSION})"
+                f"schema_version {v} is not supported (this build reads {cls.VERSION})"
             )
         return v
 
@@ -895,7 +908,11 @@ class RangeQueryMsg(BaseMessage):
     """
 
     KIND: ClassVar[str] = "range_query"
+    VERSION: ClassVar[int] = QUERY_SCHEMA_VERSION
     kind: Literal["range_query"] = "range_query"
+    schema_version: int = Field(
+        QUERY_SCHEMA_VERSION, description="Schema version of the range query; this build reads 2"
+    )
     bounds: Annotated[dict[MetricName, Bound], Field(max_length=64), _bounded(64)] = Field(
         default_factory=dict
     )
@@ -930,76 +947,70 @@ class RangeQueryMsg(BaseMessage):
 
 
 class RangeReplyMsg(BaseMessage):
-    """The answer to a :class:`RangeQueryMsg`: matching features, column by column, or an error.
+    """The answer to a :class:`RangeQueryMsg`: the matching features column by column, or an
+    error (``schema_version`` :data:`QUERY_SCHEMA_VERSION`).
 
     Attributes
     ----------
     error : str or None
         Why the query was refused (unknown metric, ...); no features then.
-    ids : numpy.ndarray
-        int64 (n,) map ids, >= 0.
-    kinds : list of {"ellipsoid", "prism"}
-        (n,) feature kinds.
-    centroid_m, axes_m : numpy.ndarray
-        float64 (n, 3), world frame, metres.
-    quat_xyzw : numpy.ndarray
-        float64 (n, 4).
-    n_obs : numpy.ndarray
-        int64 (n,) observation counts.
-    metric_names : list of str
-        (m,) names of the columns of ``values``.
-    values : numpy.ndarray
-        float64 (n, m) metric values (NaN where a feature lacks a metric).
     truncated : bool
         More features matched than the query's ``limit``.
+    ids : numpy.ndarray
+        int64 (n,) map ids, >= 0, ascending in the query agent's replies.
+    kinds : numpy.ndarray
+        uint8 (n,) kind codes: ``FEATURE_KINDS[code]`` (0 ellipsoid, 1 prism).
+    n_obs : numpy.ndarray
+        int64 (n,) observation counts, >= 0.
+    metric_names : list of str
+        (m,) distinct metric names, the rows of ``columns`` (the store's order).
+    columns : numpy.ndarray
+        float64 (m, n): row ``j`` is metric ``metric_names[j]`` of every feature, values as
+        stored (NaN where a feature lacks the metric; world frame, the metric's units).
+        :meth:`column` gives one by name.
+
+    Notes
+    -----
+    Nothing here is per feature: decoding a reply makes four numpy views of the bytes msgpack
+    unpacked. :attr:`kind_names`, :attr:`values`, :attr:`centroid_m`, :attr:`axes_m`
+    and :attr:`quat_xyzw` are computed from the columns when asked; :meth:`as_dicts` builds
+    the per-feature records a person reads (``cans query --json``).
     """
 
     KIND: ClassVar[str] = "range_reply"
+    VERSION: ClassVar[int] = QUERY_SCHEMA_VERSION
     kind: Literal["range_reply"] = "range_reply"
+    schema_version: int = Field(
+        QUERY_SCHEMA_VERSION, description="Schema version of the range reply; this build reads 2"
+    )
     error: Annotated[str, Field(max_length=4096)] | None = None
+    truncated: bool = False
     ids: _arr("int64", None, nonneg=True) = Field(default_factory=lambda: np.zeros(0, np.int64))
-    kinds: Annotated[
-        list[FeatureKind], Field(max_length=MAX_CONTAINER_LEN), _bounded(MAX_CONTAINER_LEN)
-    ] = Field(default_factory=list)
-    centroid_m: _arr("float64", None, 3) = Field(default_factory=lambda: np.zeros((0, 3)))
-    axes_m: _arr("float64", None, 3) = Field(default_factory=lambda: np.zeros((0, 3)))
-    quat_xyzw: _arr("float64", None, 4) = Field(default_factory=lambda: np.zeros((0, 4)))
+    kinds: _arr("uint8", None) = Field(default_factory=lambda: np.zeros(0, np.uint8))
     n_obs: _arr("int64", None, nonneg=True) = Field(default_factory=lambda: np.zeros(0, np.int64))
     metric_names: Annotated[list[MetricName], Field(max_length=256), _bounded(256)] = Field(
         default_factory=list
     )
-    values: _arr("float64", None, None) = Field(default_factory=lambda: np.zeros((0, 0)))
-    truncated: bool = False
+    columns: _arr("float64", None, None) = Field(default_factory=lambda: np.zeros((0, 0)))
 
     @model_validator(mode="after")
-    def _columns(self) -> RangeReplyMsg:
-        n = self.ids.shape[0]
-        m = len(self.metric_names)
-        if m == 0 and self.values.size == 0 and self.values.shape != (n, 0):
-            empty = np.zeros((n, 0))
+    def _same_length(self) -> RangeReplyMsg:
+        n, m = self.ids.shape[0], len(self.metric_names)
+        if m == 0 and self.columns.size == 0 and self.columns.shape != (0, n):
+            empty = np.zeros((0, n))
             empty.flags.writeable = False
-            object.__setattr__(self, "values", empty)  # no metrics: an (n, 0) table
-        got = {
-            "kinds": (len(self.kinds),),
-            "centroid_m": self.centroid_m.shape,
-            "axes_m": self.axes_m.shape,
-            "quat_xyzw": self.quat_xyzw.shape,
-            "n_obs": self.n_obs.shape,
-            "values": self.values.shape,
-        }
-        want = {
-            "kinds": (n,),
-            "centroid_m": (n, 3),
-            "axes_m": (n, 3),
-            "quat_xyzw": (n, 4),
-            "n_obs": (n,),
-            "values": (n, m),
-        }
+            object.__setattr__(self, "columns", empty)  # no metrics: a (0, n) table
+        got = {"kinds": self.kinds.shape, "n_obs": self.n_obs.shape, "columns": self.columns.shape}
+        want = {"kinds": (n,), "n_obs": (n,), "columns": (m, n)}
         bad = [f"{k} {got[k]} (expected {want[k]})" for k in got if got[k] != want[k]]
         if bad:
             raise ValueError(f"columns disagree with ids ({n},): " + "; ".join(bad))
         if len(set(self.metric_names)) != m:
             raise ValueError(f"metric_names has duplicates: {self.metric_names}")
+        if n and int(self.kinds.max()) >= len(FEATURE_KINDS):
+            raise ValueError(
+                f"kinds: codes are 0 (ellipsoid) or 1 (prism), got {int(self.kinds.max())}"
+            )
         if self.error is not None and (n or self.truncated):
             raise ValueError("an error reply carries no features and is not truncated")
         return self
@@ -1007,82 +1018,169 @@ class RangeReplyMsg(BaseMessage):
     @classmethod
     def failure(cls, error: str) -> RangeReplyMsg:
         """An error reply (its first 4096 characters; ``"error"`` if empty)."""
-        ids, cen, axes, quat, n_obs, values = _EMPTY_ARRAYS
+        ids, kinds, n_obs, cols = _EMPTY_ARRAYS
         text = str(error)[:4096] or "error"
-        return _reply_from_checked(text, ids, [], cen, axes, quat, n_obs, [], values, False)
+        return _reply_from_checked(text, False, ids, kinds, n_obs, [], cols)
 
     @classmethod
-    def from_columns(
+    def from_table(
         cls,
         ids: np.ndarray,
-        kinds: list[str],
-        centroid_m: np.ndarray,
-        axes_m: np.ndarray,
-        quat_xyzw: np.ndarray,
+        kinds: Any,
         n_obs: np.ndarray,
-        metric_names: list[str],
+        metric_names: Sequence[str],
         values: np.ndarray,
         *,
         truncated: bool = False,
     ) -> RangeReplyMsg:
-        """A reply of ``n`` features, validated by hand when the columns are already in the
-        form the model keeps (much faster than the model for the replies of a query server).
+        """A reply of ``n`` features from a row table (what a store search gathers).
 
-        Columns that are C-contiguous native ``int64`` (``ids``, ``n_obs``) and ``float64``
-        arrays of the field's shape, with ``kinds`` and ``metric_names`` lists, are checked
-        like the model checks them (ids and counts >= 0, known kinds, distinct valid names)
-        and **handed over**: they are made read-only in place, not copied, so the caller must
-        not keep writing to them (or to an array they view). Anything else goes through the
-        model (converted and copied, or refused with the model's ``ValidationError``).
+        Parameters
+        ----------
+        ids, n_obs : numpy.ndarray
+            int64 (n,), >= 0.
+        kinds : numpy.ndarray or sequence of str
+            (n,) kind codes (integers 0 or 1) or kind names (``"ellipsoid"``, ``"prism"``).
+        metric_names : sequence of str
+            (m,) distinct metric names, the columns of ``values``.
+        values : numpy.ndarray
+            float64 (n, m), one row per feature.
+        truncated : bool
+            More features matched than were kept.
+
+        Returns
+        -------
+        RangeReplyMsg
+            Its ``columns`` are the rows of one transposed copy of ``values``.
+
+        Notes
+        -----
+        C-contiguous native ``int64`` ids and counts and ``uint8`` codes are checked by hand as
+        the model checks them (>= 0, codes < 2, names distinct and valid, shapes) and **handed
+        over**: made read-only in place, not copied, so the caller must not write to them
+        again. Anything else goes through the model (converted and copied, or refused with its
+        ``ValidationError``).
         """
-        cols = (ids, kinds, centroid_m, axes_m, quat_xyzw, n_obs, metric_names, values)
-        if isinstance(kinds, (list, tuple)) and isinstance(metric_names, (list, tuple)):
-            n, m = len(kinds), len(metric_names)
-            layout = (
-                (ids, _I64N, (n,)),
-                (n_obs, _I64N, (n,)),
-                (centroid_m, _F64N, (n, 3)),
-                (axes_m, _F64N, (n, 3)),
-                (quat_xyzw, _F64N, (n, 4)),
-                (values, _F64N, (n, m)),
-            )
-            if all(
-                type(a) is np.ndarray
-                and a.shape == shape
-                and (a.dtype is dt or a.dtype == dt)
-                and a.flags.c_contiguous
-                for a, dt, shape in layout
-            ):
-                for a, _, _ in layout:
-                    a.setflags(write=False)
-                reply = _reply_from_columns(
-                    None, ids, list(kinds), centroid_m, axes_m, quat_xyzw, n_obs,
-                    list(metric_names), values, truncated,
-                )  # fmt: skip
-                if reply is not None:
-                    return reply
-        names = "ids kinds centroid_m axes_m quat_xyzw n_obs metric_names values truncated".split()
-        return cls(**dict(zip(names, (*cols, truncated), strict=True)))
+        names = list(metric_names)
+        n = len(ids)
+        codes = _kind_codes(kinds, n)
+        if (
+            type(values) is np.ndarray
+            and values.ndim == 2
+            and values.shape == (n, len(names))
+            and values.dtype == _F64N
+            and type(ids) is np.ndarray
+            and type(n_obs) is np.ndarray
+            and type(codes) is np.ndarray
+            and ids.dtype == _I64N
+            and n_obs.dtype == _I64N
+            and codes.dtype == _U8N
+            and ids.shape == n_obs.shape == codes.shape
+            and ids.flags.c_contiguous
+            and n_obs.flags.c_contiguous
+            and codes.flags.c_contiguous
+        ):
+            cols = values.T.copy()  # (m, n), C order: one copy
+            cols.flags.writeable = False
+            ids.flags.writeable = False
+            n_obs.flags.writeable = False
+            codes.flags.writeable = False
+            reply = _reply_from_columns(None, truncated, ids, codes, n_obs, names, cols)
+            if reply is not None:
+                return reply
+        table = np.asarray(values)
+        cols = table.T if table.ndim == 2 else table  # the model words what is wrong
+        return cls(
+            ids=ids, kinds=codes, n_obs=n_obs, metric_names=names, columns=cols, truncated=truncated
+        )
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
 
+    def column(self, name: str) -> np.ndarray:
+        """float64 (n,) the values of metric ``name`` (a view of :attr:`columns`).
+
+        Raises
+        ------
+        InputError
+            The reply has no such metric (the text names the ones it has).
+        """
+        try:
+            return self.columns[self.metric_names.index(name)]
+        except ValueError:
+            raise InputError(
+                f"the reply has no metric {name!r}; it has {', '.join(self.metric_names)}"
+            ) from None
+
+    @property
+    def kind_names(self) -> list[str]:
+        """(n,) ``"ellipsoid"`` or ``"prism"`` per feature."""
+        return [FEATURE_KINDS[c] for c in self.kinds.tolist()]
+
+    @property
+    def values(self) -> np.ndarray:
+        """float64 (n, m) one row per feature (a transposed view of :attr:`columns`)."""
+        return self.columns.T
+
+    def _stack(self, names: tuple[str, ...], fill: tuple[float, ...]) -> np.ndarray:
+        """float64 (n, len(names)) the named columns side by side (``fill`` where absent)."""
+        at = {k: j for j, k in enumerate(self.metric_names)}
+        out = np.empty((len(self), len(names)))
+        for j, (k, f) in enumerate(zip(names, fill, strict=True)):
+            out[:, j] = self.columns[at[k]] if k in at else f
+        return out
+
+    @property
+    def centroid_m(self) -> np.ndarray:
+        """float64 (n, 3) the columns ``x y z`` (NaN where absent): centroids, world, m."""
+        return self._stack(("x", "y", "z"), (math.nan,) * 3)
+
+    @property
+    def axes_m(self) -> np.ndarray:
+        """float64 (n, 3) the columns ``a b c`` (NaN where absent): semi-axes, m."""
+        return self._stack(("a", "b", "c"), (math.nan,) * 3)
+
+    @property
+    def quat_xyzw(self) -> np.ndarray:
+        """float64 (n, 4) the columns ``qx qy qz qw`` scaled to unit length (the identity where
+        absent; NaN rows where the norm is 0 or not finite).
+
+        The stored quaternions are running means of the observed ones (dbutil's updates and
+        merges average them), so they are not unit length: in a real map 174 of 346 were more
+        than 1 % off. A rotation is their direction.
+        """
+        q = self._stack(("qx", "qy", "qz", "qw"), (0.0, 0.0, 0.0, 1.0))
+        norm = np.sqrt(np.einsum("ij,ij->i", q, q))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q /= norm[:, None]
+        q[~((norm > 1e-12) & (norm < math.inf))] = math.nan  # NaN compares False: bad too
+        return q
+
     def as_dicts(self) -> list[dict[str, Any]]:
-        """The features as JSON-ready dicts (``id, kind, centroid, axes, quat_xyzw, n_obs`` and
-        one key per metric, NaN as ``None``), the shape of ``map.json`` entries."""
+        """The features as JSON-ready dicts (``id, kind, centroid, axes, quat_xyzw`` (unit),
+        ``n_obs`` and one key per metric, NaN as ``None``), the shape of ``map.json`` entries:
+        the records of ``cans query --json``."""
+        cols = {
+            k: [None if v != v else v for v in a]  # NaN as None
+            for k, a in zip(self.metric_names, self.columns.tolist(), strict=True)
+        }
+        per = zip(
+            self.ids.tolist(),
+            self.kind_names,
+            self.centroid_m.tolist(),
+            self.axes_m.tolist(),
+            self.quat_xyzw.tolist(),
+            self.n_obs.tolist(),
+            strict=True,
+        )
         out = []
-        for i in range(len(self)):
+        for i, (fid, kind, cen, axe, qua, nob) in enumerate(per):
             d: dict[str, Any] = {
-                "id": int(self.ids[i]),
-                "kind": self.kinds[i],
-                "centroid": self.centroid_m[i].tolist(),
-                "axes": self.axes_m[i].tolist(),
-                "quat_xyzw": self.quat_xyzw[i].tolist(),
-                "n_obs": int(self.n_obs[i]),
-            }
-            for j, name in enumerate(self.metric_names):
-                v = float(self.values[i, j])
-                d[name] = None if math.isnan(v) else v
+                "id": fid, "kind": kind, "centroid": cen, "axes": axe, "quat_xyzw": qua,
+                "n_obs": nob,
+            }  # fmt: skip
+            for k, v in cols.items():
+                d[k] = v[i]
             out.append(d)
         return out
 
@@ -1179,7 +1277,7 @@ class HealthMsg(BaseMessage):
 # so a refusal always gets the model's wording. A test checks on valid, random and mutated
 # maps that the fast path never accepts what the model refuses and builds equal messages.
 
-_FEATURE_KINDS = frozenset(("ellipsoid", "prism"))
+_FEATURE_KINDS = frozenset(FEATURE_KINDS)
 _METRIC_RE = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
 _good_names: set[str] = set()  # names that passed MetricName (bounded, see _metric_name_ok)
 
@@ -1241,7 +1339,7 @@ def _fast_range_query(obj: dict[str, Any]) -> RangeQueryMsg | None:
     return _trusted(
         RangeQueryMsg,
         {
-            "schema_version": SCHEMA_VERSION,
+            "schema_version": QUERY_SCHEMA_VERSION,
             "kind": "range_query",
             "bounds": bounds,
             "feature_kind": kind,
@@ -1253,39 +1351,34 @@ def _fast_range_query(obj: dict[str, Any]) -> RangeQueryMsg | None:
 _REPLY_KEYS = frozenset(("kind", "schema_version", *RangeReplyMsg.model_fields))
 _I64 = np.dtype("<i8")
 _F64 = np.dtype("<f8")
+_U8 = np.dtype("u1")
 
 
-def _fast_array(value: Any, name: str, dt: np.dtype, n: int, k: int | None) -> Any:
-    """The read-only array of a wire map of dtype ``name`` and shape exactly ``(n,)`` (``k``
-    None) or ``(n, k)``, else None."""
+def _fast_array(value: Any, name: str, dt: np.dtype, n: int | None) -> Any:
+    """The read-only 1-D array of a wire map of dtype ``name`` and shape ``(n,)`` (any length
+    when ``n`` is None), else None."""
     if type(value) is not dict or len(value) != 3 or value.get("dtype") != name:
         return None
     s, data = value.get("shape"), value.get("data")
-    if type(s) is not list or type(data) is not bytes:
+    if type(s) is not list or len(s) != 1 or type(data) is not bytes or type(s[0]) is not int:
         return None
-    if k is None:
-        if len(s) != 1 or type(s[0]) is not int or s[0] != n or len(data) != n * dt.itemsize:
-            return None
-        return np.frombuffer(data, dtype=dt)
-    if len(s) != 2 or type(s[0]) is not int or type(s[1]) is not int or s[0] != n or s[1] != k:
+    if (n is not None and s[0] != n) or len(data) != s[0] * dt.itemsize:
         return None
-    if len(data) != n * k * dt.itemsize:
-        return None
-    return np.frombuffer(data, dtype=dt).reshape(n, k)
+    return np.frombuffer(data, dtype=dt)
 
 
 _good_name_lists: set[tuple[str, ...]] = set()  # metric_names that passed (bounded)
 
 
-def _names_ok(names: list[Any]) -> bool:
-    """``names`` are distinct valid metric names."""
+def _names_ok(names: Any) -> bool:
+    """``names`` (an iterable of str) are distinct valid metric names."""
     try:
         key = tuple(names)
         if key in _good_name_lists:
             return True
     except TypeError:  # an unhashable item
         return False
-    if not all(map(_metric_name_ok, names)) or len(set(names)) != len(names):
+    if not all(map(_metric_name_ok, key)) or len(set(key)) != len(key):
         return False
     if len(_good_name_lists) < 1024:
         _good_name_lists.add(key)
@@ -1297,76 +1390,95 @@ def _nonneg_i64(a: np.ndarray) -> bool:
     if not _LITTLE:
         return not (a < 0).any()
     # The sign bit of a little-endian int64 is the top bit of its last byte: every 8th byte
-    # must be below 0x80 (one C-level pass over n bytes, cheaper than a numpy reduction).
-    return memoryview(a).cast("B")[7::8].tobytes().isascii()
+    # must be below 0x80. A copy of the bytes sliced as bytes is several times cheaper than
+    # a numpy reduction or a strided memoryview (0.7 against 2.7 and 6 us for 400 ids).
+    return a.tobytes()[7::8].isascii()
 
 
 _I64N = np.dtype(np.int64)
 _F64N = np.dtype(np.float64)
+_U8N = np.dtype(np.uint8)
+_I8N = np.dtype(np.int8)
+_KIND_CODE = {k: i for i, k in enumerate(FEATURE_KINDS)}
+_CODE_BYTES = bytes(range(len(FEATURE_KINDS)))  # the valid kind codes, as bytes
+
+
+def _codes_ok(codes: np.ndarray) -> bool:
+    """Every entry of the C-contiguous uint8 array ``codes`` is a kind code."""
+    return not memoryview(codes).cast("B").tobytes().translate(None, _CODE_BYTES)
+
+
+def _kind_codes(kinds: Any, n: int) -> Any:
+    """``kinds`` as a uint8 (n,) code array when it is kind names or integer codes that fit,
+    else ``kinds`` itself (for the model to refuse)."""
+    if isinstance(kinds, np.ndarray) and kinds.dtype.kind in "iu":
+        if kinds.dtype == _U8N:
+            return kinds
+        if kinds.dtype == _I8N and kinds.flags.c_contiguous:  # the store's codes
+            return kinds.view(np.uint8)  # a negative code shows as >= 128: refused later
+        if kinds.size and not (0 <= int(kinds.min()) and int(kinds.max()) < len(FEATURE_KINDS)):
+            return kinds
+        return kinds.astype(np.uint8)
+    if isinstance(kinds, (list, tuple)) and len(kinds) == n:
+        if n and kinds.count(kinds[0]) == n and kinds[0] in _KIND_CODE:  # one kind (usual)
+            return np.full(n, _KIND_CODE[kinds[0]], np.uint8)
+        try:
+            return np.fromiter(map(_KIND_CODE.__getitem__, kinds), np.uint8, n)
+        except (KeyError, TypeError):
+            return kinds
+    return kinds
 
 
 def _reply_from_columns(
     error: Any,
-    ids: Any,
-    kinds: Any,
-    cen: Any,
-    axes: Any,
-    quat: Any,
-    n_obs: Any,
-    names: Any,
-    values: Any,
     truncated: Any,
+    ids: np.ndarray,
+    kinds: np.ndarray,
+    n_obs: np.ndarray,
+    names: Any,
+    columns: np.ndarray,
     *,
     signs_ok: bool = False,
 ) -> RangeReplyMsg | None:
     """The reply holding these values when they satisfy :class:`RangeReplyMsg` as they are
     (exact types), else None. The caller has checked that the arrays are read-only,
-    C-contiguous, of the field's dtype and of the shapes the lengths of ``kinds`` and
-    ``names`` give; ``signs_ok``: ``ids`` and ``n_obs`` are known to be >= 0 as well."""
+    C-contiguous, of the field's dtype, ``ids``, ``kinds`` and ``n_obs`` of one shape (n,) and
+    ``columns`` of shape (len(names), n); ``signs_ok``: ``ids`` and ``n_obs`` are known to be
+    >= 0 as well."""
     if error is not None and (type(error) is not str or len(error) > 4096):
         return None
-    if type(truncated) is not bool or type(kinds) is not list or type(names) is not list:
+    if type(truncated) is not bool or type(names) is not list or len(names) > 256:
         return None
-    n, m = len(kinds), len(names)
-    if m > 256 or (error is not None and (n or truncated)):
+    if error is not None and (ids.shape[0] or truncated):
         return None
-    if not (signs_ok or (_nonneg_i64(ids) and _nonneg_i64(n_obs))) or not _names_ok(names):
+    if not (signs_ok or (_nonneg_i64(ids) and _nonneg_i64(n_obs))):
         return None
-    try:
-        if not _FEATURE_KINDS.issuperset(kinds):
-            return None
-    except TypeError:  # an unhashable item
+    if not _codes_ok(kinds) or not _names_ok(names):
         return None
-    return _reply_from_checked(error, ids, kinds, cen, axes, quat, n_obs, names, values, truncated)
+    return _reply_from_checked(error, truncated, ids, kinds, n_obs, names, columns)
 
 
 def _reply_from_checked(
     error: str | None,
+    truncated: bool,
     ids: np.ndarray,
-    kinds: list[str],
-    cen: np.ndarray,
-    axes: np.ndarray,
-    quat: np.ndarray,
+    kinds: np.ndarray,
     n_obs: np.ndarray,
     names: list[str],
-    values: np.ndarray,
-    truncated: bool,
+    columns: np.ndarray,
 ) -> RangeReplyMsg:
     return _trusted(
         RangeReplyMsg,
         {
-            "schema_version": SCHEMA_VERSION,
+            "schema_version": QUERY_SCHEMA_VERSION,
             "kind": "range_reply",
             "error": error,
+            "truncated": truncated,
             "ids": ids,
             "kinds": kinds,
-            "centroid_m": cen,
-            "axes_m": axes,
-            "quat_xyzw": quat,
             "n_obs": n_obs,
             "metric_names": names,
-            "values": values,
-            "truncated": truncated,
+            "columns": columns,
         },
     )
 
@@ -1377,13 +1489,10 @@ def _empty(*shape: int, dtype: Any = np.float64) -> np.ndarray:
     return a
 
 
-# The arrays of an error reply (read-only, so they can be shared): ids, centroid_m, axes_m,
-# quat_xyzw, n_obs, values.
+# The arrays of an error reply (read-only, so they can be shared): ids, kinds, n_obs, columns.
 _EMPTY_ARRAYS = (
     _empty(0, dtype=np.int64),
-    _empty(0, 3),
-    _empty(0, 3),
-    _empty(0, 4),
+    _empty(0, dtype=np.uint8),
     _empty(0, dtype=np.int64),
     _empty(0, 0),
 )
@@ -1394,25 +1503,37 @@ def _fast_range_reply(obj: dict[str, Any]) -> RangeReplyMsg | None:
     ``schema_version`` checked), or None when the model must decide."""
     if len(obj) != len(_REPLY_KEYS) or not _REPLY_KEYS.issuperset(obj) or not _LITTLE:
         return None
-    kinds, names = obj["kinds"], obj["metric_names"]
-    if type(kinds) is not list or type(names) is not list:
+    names = obj["metric_names"]
+    if type(names) is not list:
         return None
-    n, m = len(kinds), len(names)
-    ids = _fast_array(obj["ids"], "int64", _I64, n, None)
-    cen = _fast_array(obj["centroid_m"], "float64", _F64, n, 3)
-    axes = _fast_array(obj["axes_m"], "float64", _F64, n, 3)
-    quat = _fast_array(obj["quat_xyzw"], "float64", _F64, n, 4)
-    n_obs = _fast_array(obj["n_obs"], "int64", _I64, n, None)
-    values = _fast_array(obj["values"], "float64", _F64, n, m)
-    if any(a is None for a in (ids, cen, axes, quat, n_obs, values)):
+    ids = _fast_array(obj["ids"], "int64", _I64, None)
+    if ids is None:
+        return None
+    n = ids.shape[0]
+    kinds = _fast_array(obj["kinds"], "uint8", _U8, n)
+    n_obs = _fast_array(obj["n_obs"], "int64", _I64, n)
+    cols = _fast_table(obj["columns"], len(names), n)
+    if kinds is None or n_obs is None or cols is None:
         return None
     # >= 0 (see _nonneg_i64), on the wire bytes the arrays view
     if not (obj["ids"]["data"][7::8].isascii() and obj["n_obs"]["data"][7::8].isascii()):
         return None
     return _reply_from_columns(
-        obj["error"], ids, kinds, cen, axes, quat, n_obs, names, values, obj["truncated"],
-        signs_ok=True,
-    )  # fmt: skip
+        obj["error"], obj["truncated"], ids, kinds, n_obs, names, cols, signs_ok=True
+    )
+
+
+def _fast_table(value: Any, m: int, n: int) -> Any:
+    """The read-only float64 (m, n) array of a wire map of exactly that dtype and shape, else
+    None."""
+    if type(value) is not dict or len(value) != 3 or value.get("dtype") != "float64":
+        return None
+    s, data = value.get("shape"), value.get("data")
+    if type(s) is not list or type(data) is not bytes or s != [m, n] or len(data) != 8 * m * n:
+        return None
+    if type(s[0]) is not int or type(s[1]) is not int:
+        return None
+    return np.frombuffer(data, dtype=_F64).reshape(m, n)
 
 
 #: Fast decoders by kind (see the notes above).
@@ -1626,10 +1747,14 @@ def _decode(data: Any, max_bytes: int, expect: tuple[type[BaseMessage], ...]) ->
             f"expected {' or '.join(c.KIND for c in expect)}, got kind {kind!r}", "unexpected"
         )
     version = obj.get("schema_version")
-    if type(version) is not int or version != SCHEMA_VERSION:
+    if type(version) is not int or version != cls.VERSION:
+        if "schema_version" not in obj:
+            got = "no schema_version"
+        else:
+            got = f"schema_version {version!r}"[:200] + " is not supported"
         raise DecodeError(
-            f"{kind}: schema_version {version!r}"[:200]
-            + f" is not supported (this build reads {SCHEMA_VERSION})",
+            f"{kind}: {got} (this build reads {kind} version {cls.VERSION}; "
+            "docs/wire-format.md, Versioning)",
             "version",
         )
     fast = _FAST_DECODE.get(kind)

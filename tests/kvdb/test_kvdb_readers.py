@@ -100,6 +100,7 @@ def test_range_rows_equals_brute_force(seed):
         assert all(
             k == kinds[i] for k, i in zip(got.kinds, np.searchsorted(ids, got.ids), strict=True)
         )
+        assert [KINDS[c] for c in got.kind_codes] == list(got.kinds)
 
 
 def test_range_rows_refuses_bad_arrays():

@@ -73,7 +73,8 @@ def test_answers_equal_a_brute_force_filter():
             rows = store.get(rep.ids)
             np.testing.assert_array_equal(rep.values, rows.values)
             np.testing.assert_array_equal(rep.centroid_m, rows.values[:, :3])
-            assert list(rep.kinds) == list(rows.kinds)
+            assert rep.kind_names == list(rows.kinds)
+            assert rep.kinds.dtype == np.uint8 and rep.columns.shape == (len(METRICS), len(rep))
     assert used_index == 300  # every answer came from the k-vector index, not a scan
 
 
@@ -100,7 +101,7 @@ def test_the_agent_replies_with_errors_and_never_dies():
     bus, agent = _agent(store)
     (r,) = bus.get(Topic.QUERY, RangeQueryMsg(bounds={"nope": [0, 1]}))
     assert r.ok and "unknown metric(s) nope" in r.message.error and len(r.message) == 0
-    base = {"kind": "range_query", "schema_version": 1, "feature_kind": None}
+    base = {"kind": "range_query", "schema_version": 2, "feature_kind": None}
     malformed = [
         b"\xc1garbage",
         b"",
@@ -108,13 +109,16 @@ def test_the_agent_replies_with_errors_and_never_dies():
         msgpack.packb({**base, "bounds": {}, "limit": MAX_QUERY_LIMIT + 1}),  # huge limit
         msgpack.packb({**base, "bounds": {"x": [0.0]}, "limit": 10}),  # one bound
         msgpack.packb({**base, "bounds": {}, "limit": 10, "schema_version": 99}),
+        msgpack.packb({**base, "bounds": {}, "limit": 10, "schema_version": 1}),  # an old client
     ]
     for raw in malformed:
         (r,) = bus.get_bytes(Topic.QUERY, raw or None)
         if raw:
             assert not r.ok and "malformed request" in r.error
+    # the old client's error says which version this agent speaks
+    assert "schema_version 1 is not supported (this build reads range_query version 2" in r.error
     assert agent.counters["query_errors"] == 2  # the unknown metric and the empty payload
-    assert bus.dropped_total() == 5
+    assert bus.dropped_total() == 6
     q = RangeQueryMsg(bounds={"x": [-1, 1]}, limit=MAX_QUERY_LIMIT)
     (r,) = bus.get(Topic.QUERY, q)
     np.testing.assert_array_equal(r.message.ids, truth(store, q))
@@ -198,7 +202,9 @@ def test_cans_query_end_to_end_over_shared_memory(tmp_path, capsys):
             ]
             cmd += [str(tmp_path), "--config-file", str(cfg), "--connect", w.endpoint]
             cmd += ["--run-id", run]
-            procs.append(subprocess.Popen(cmd, env=env(), cwd=ROOT))
+            # a session of its own, as the supervisor starts agents: the query agent renices
+            # its session's autogroup (nice 19), which would otherwise be this test's too
+            procs.append(subprocess.Popen(cmd, env=env(), cwd=ROOT, start_new_session=True))
             w.wait_alive(name)
             w.wait(lambda: "mapwriter" in w.health, what="a mapwriter health report")
         n_at_query_start = w.health["mapwriter"].counters.get("features", 0)

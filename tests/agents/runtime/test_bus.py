@@ -702,15 +702,12 @@ def test_zenoh_range_query_with_real_messages(zpair):
             keep &= (col >= lo) & (col <= hi)
         ids = np.flatnonzero(keep)[: q.limit]
         n = len(ids)
-        return RangeReplyMsg(
-            ids=ids.astype(np.int64),
-            kinds=["ellipsoid"] * n,
-            centroid_m=centroids[ids],
-            axes_m=np.ones((n, 3)),
-            quat_xyzw=np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)),
-            n_obs=np.ones(n, np.int64),
-            metric_names=[],
-            values=np.zeros((n, 0)),
+        return RangeReplyMsg.from_table(
+            ids.astype(np.int64),
+            ["ellipsoid"] * n,
+            np.ones(n, np.int64),
+            ["x", "y", "z"],
+            centroids[ids],
             truncated=bool(keep.sum() > q.limit),
         )
 

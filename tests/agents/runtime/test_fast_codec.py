@@ -1,7 +1,7 @@
 """The hand-written fast paths of the range query and reply against the pydantic models.
 
 ``cans.agents.runtime.messages`` decodes ``range_query`` and ``range_reply`` maps with explicit checks
-and builds other replies from columns (``RangeReplyMsg.from_columns``, ``failure``) without
+and builds other replies from a row table (``RangeReplyMsg.from_table``, ``failure``) without
 the model. The model stays the reference: on valid, random and mutated input, a fast path must
 either build the message the model builds (equal values, same types, read-only arrays) or
 leave the decision (and the wording of the refusal) to the model. The tests compare whole
@@ -31,20 +31,26 @@ NAMES = ["x", "y", "z", "a", "qw", "L", "planimetric_curvature", "A" * 64]
 
 
 def _columns(n: int, m: int = 3, seed: int = 0) -> list:
+    """The arguments of ``RangeReplyMsg.from_table``: ids, kinds, n_obs, names, (n, m) rows."""
     rng = np.random.default_rng(seed)
     return [
         rng.integers(0, 1000, n),
         ["prism", "ellipsoid"] * (n // 2) + ["prism"] * (n % 2),
-        rng.normal(size=(n, 3)),
-        rng.normal(size=(n, 3)),
-        rng.normal(size=(n, 4)),
         rng.integers(0, 9, n),
         NAMES[:m],
         rng.normal(size=(n, m)),
     ]
 
 
-FIELDS = "ids kinds centroid_m axes_m quat_xyzw n_obs metric_names values".split()
+def _model(cols: list, **more) -> M.RangeReplyMsg:
+    """The reply of ``_columns`` built by the model (kinds as codes, the table transposed)."""
+    ids, kinds, n_obs, names, values = cols
+    codes = kinds
+    if isinstance(kinds, (list, tuple)):
+        codes = [M.FEATURE_KINDS.index(k) if k in M.FEATURE_KINDS else k for k in kinds]
+    return M.RangeReplyMsg(
+        ids=ids, kinds=codes, n_obs=n_obs, metric_names=names, columns=np.asarray(values).T, **more
+    )
 
 
 def reference(data: bytes):
@@ -128,13 +134,10 @@ def replies(draw: st.DrawFn) -> M.RangeReplyMsg:
 
     return M.RangeReplyMsg(
         ids=rng.integers(0, 2**62, n),
-        kinds=[draw(st.sampled_from(["ellipsoid", "prism"])) for _ in range(n)],
-        centroid_m=real(n, 3),
-        axes_m=real(n, 3),
-        quat_xyzw=real(n, 4),
+        kinds=np.array([draw(st.sampled_from([0, 1])) for _ in range(n)], np.uint8),
         n_obs=rng.integers(0, 50, n),
         metric_names=names,
-        values=real(n, len(names)),
+        columns=real(len(names), n),
         truncated=draw(st.booleans()),
     )
 
@@ -262,12 +265,12 @@ def test_mutated_replies_decode_as_the_model_decides(r, data) -> None:
 @given(body=st.dictionaries(st.sampled_from(sorted(M._REPLY_KEYS | M._QUERY_KEYS)), wire_values))
 def test_random_maps_decode_as_the_model_decides(body) -> None:
     for kind in ("range_query", "range_reply"):
-        obj = {**body, "kind": kind, "schema_version": 1}
+        obj = {**body, "kind": kind, "schema_version": M.QUERY_SCHEMA_VERSION}
         assert_same_outcome(msgpack.packb(obj, use_bin_type=True))
 
 
 def _q(**change) -> bytes:
-    base = {"kind": "range_query", "schema_version": 1, "bounds": {}, "feature_kind": None}
+    base = {"kind": "range_query", "schema_version": 2, "bounds": {}, "feature_kind": None}
     return msgpack.packb({**base, "limit": 10, **change}, use_bin_type=True)
 
 
@@ -300,7 +303,7 @@ def test_bad_queries_get_the_model_error(payload, accepted) -> None:
 
 
 def _r(n: int = 2, **change) -> bytes:
-    obj = msgpack.unpackb(M.encode(M.RangeReplyMsg.from_columns(*_columns(n))))
+    obj = msgpack.unpackb(M.encode(M.RangeReplyMsg.from_table(*_columns(n))))
     for key, value in change.items():
         if isinstance(value, dict) and isinstance(obj.get(key), dict):
             obj[key] = {**obj[key], **value}
@@ -326,15 +329,19 @@ def _i64(*values: int) -> bytes:
         (_r(0, error="e" * 4097), False),
         (_r(0, error="e" * 4096), True),
         (_r(truncated=1), False),
-        (_r(kinds=["prism", "cube"]), False),
-        (_r(kinds=["prism"]), False),
+        (_r(kinds={"data": b"\x01\x02"}), False),  # code 2: no such kind
+        (_r(kinds={"data": b"\x01"}), False),
+        (_r(kinds=["prism", "ellipsoid"]), False),  # names: version 1's form
+        (_r(kinds={"dtype": "int64", "data": _i64(0, 1)}), False),  # lossy: refused
         (_r(metric_names=["x", "x", "y"]), False),
         (_r(metric_names=["x", "y", "x\n"]), False),
+        (_r(metric_names=["x", "y"]), False),
         (_r(ids={"dtype": "int32", "data": np.array([1, 2], "<i4").tobytes()}), True),  # widened
-        (_r(values={"shape": [2, 2]}), False),
-        (_r(centroid_m={"shape": [3, 2]}), False),
-        (_r(axes_m={"data": b"\x00" * 47}), False),
-        (_r(quat_xyzw={"extra": 1}), False),
+        (_r(columns={"shape": [2, 3]}), False),  # rows, not columns
+        (_r(columns={"data": b"\x00" * 47}), False),
+        (_r(columns={"dtype": "float32", "data": b"\x00" * 24}), True),  # widened
+        (_r(columns={"extra": 1}), False),
+        (_r(values=None), False),  # version 1's field
         (_r(extra=None), False),
     ],
 )
@@ -346,7 +353,7 @@ def test_bad_replies_get_the_model_error(payload, accepted) -> None:
 
 
 def test_truncated_payloads_decode_as_the_model_decides() -> None:
-    data = M.encode(M.RangeReplyMsg.from_columns(*_columns(5)))
+    data = M.encode(M.RangeReplyMsg.from_table(*_columns(5)))
     for end in range(len(data)):
         got = assert_same_outcome(data[:end])
         assert isinstance(got, M.DecodeError)
@@ -357,44 +364,47 @@ def test_truncated_payloads_decode_as_the_model_decides() -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def test_from_columns_equals_the_model_and_hands_the_arrays_over() -> None:
+def test_from_table_equals_the_model_and_hands_the_arrays_over() -> None:
     cols = _columns(7)
-    want = M.RangeReplyMsg(**dict(zip(FIELDS, cols, strict=True)), truncated=True)
-    got = M.RangeReplyMsg.from_columns(*cols, truncated=True)
+    want = _model(cols, truncated=True)
+    got = M.RangeReplyMsg.from_table(*cols, truncated=True)
     assert_same_message(got, want)
     assert got.ids is cols[0] and not cols[0].flags.writeable  # not copied, now read-only
-    assert got.kinds is not cols[1]  # lists are copied
+    assert np.array_equal(got.values, cols[4]) and got.kind_names == cols[1]
+    codes = np.array([M.FEATURE_KINDS.index(k) for k in cols[1]], np.int8)  # the store's codes
+    assert_same_message(M.RangeReplyMsg.from_table(cols[0], codes, *cols[2:], truncated=True), want)
 
 
 @pytest.mark.parametrize(
     ("index", "bad", "match"),
     [
         (0, np.array([1, -2, 3, 4, 5, 6, 7]), "expected values >= 0"),
-        (5, np.array([0, 0, 0, -1, 0, 0, 0]), "expected values >= 0"),
+        (2, np.array([0, 0, 0, -1, 0, 0, 0]), "expected values >= 0"),
         (1, ["prism"] * 6 + ["cube"], "kinds"),
-        (6, ["x", "x", "y"], "duplicates"),
-        (6, ["x", "y", "bad name"], "metric_names"),
-        (2, np.zeros((7, 2)), "expected shape"),
-        (7, np.zeros((6, 3)), "columns disagree"),
+        (1, np.array([0, 1, 0, 1, 0, 1, 2], np.int8), "kinds"),
+        (1, np.array([0, 1, 0, 1, 0, 1, -1], np.int8), "kinds"),
+        (3, ["x", "x", "y"], "duplicates"),
+        (3, ["x", "y", "bad name"], "metric_names"),
+        (4, np.zeros((6, 3)), "columns disagree"),
+        (4, np.zeros((7, 2)), "columns disagree"),
         (0, np.arange(7.0), "expected dtype int64"),
     ],
 )
-def test_from_columns_refuses_like_the_model(index, bad, match) -> None:
+def test_from_table_refuses_like_the_model(index, bad, match) -> None:
     cols = _columns(7)
     cols[index] = bad
     with pytest.raises(ValidationError, match=match):
-        M.RangeReplyMsg(**dict(zip(FIELDS, cols, strict=True)))
+        _model(cols)
     with pytest.raises(ValidationError, match=match):
-        M.RangeReplyMsg.from_columns(*cols)
+        M.RangeReplyMsg.from_table(*cols)
 
 
-def test_from_columns_converts_other_inputs_like_the_model() -> None:
+def test_from_table_converts_other_inputs_like_the_model() -> None:
     cols = _columns(4)
     cols[0] = cols[0].astype(np.int32)  # safe widening: the model converts (and copies)
-    cols[2] = np.asfortranarray(cols[2])
+    cols[4] = np.asfortranarray(cols[4]).astype(np.float32)
     cols[1] = tuple(cols[1])
-    want = M.RangeReplyMsg(**dict(zip(FIELDS, cols, strict=True)))
-    assert_same_message(M.RangeReplyMsg.from_columns(*cols), want)
+    assert_same_message(M.RangeReplyMsg.from_table(*cols), _model(cols))
 
 
 @pytest.mark.parametrize("text", ["unknown metric q", "", "é" * 5000])
@@ -410,7 +420,7 @@ def test_trusted_messages_are_what_model_construct_builds(cls) -> None:
     # _trusted mirrors pydantic's model_construct without its per-field work: a pydantic
     # upgrade that changes what an instance holds must show here.
     sample = M.RangeQueryMsg(bounds={"x": [0.0, 1.0]}) if cls is M.RangeQueryMsg else None
-    sample = sample or M.RangeReplyMsg.from_columns(*_columns(3))
+    sample = sample or M.RangeReplyMsg.from_table(*_columns(3))
     fields = dict(sample.__dict__)
     a, b = M._trusted(cls, dict(fields)), cls.model_construct(**fields)
     assert cls.__pydantic_post_init__ is None

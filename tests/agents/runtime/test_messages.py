@@ -207,13 +207,10 @@ def reply_msgs(draw: st.DrawFn) -> M.RangeReplyMsg:
     metric = draw(st.lists(names, unique=True, max_size=4))
     return M.RangeReplyMsg(
         ids=draw(hnp.arrays(np.int64, n, elements=counts)),
-        kinds=draw(st.lists(st.sampled_from(["ellipsoid", "prism"]), min_size=n, max_size=n)),
-        centroid_m=draw(f64(n, 3)),
-        axes_m=draw(f64(n, 3)),
-        quat_xyzw=draw(f64(n, 4)),
+        kinds=draw(hnp.arrays(np.uint8, n, elements=st.integers(0, 1))),
         n_obs=draw(hnp.arrays(np.int64, n, elements=counts)),
         metric_names=metric,
-        values=draw(f64(n, len(metric), elements=any_float)),
+        columns=draw(f64(len(metric), n, elements=any_float)),
         truncated=draw(st.booleans()),
     )
 
@@ -321,7 +318,7 @@ def test_round_trip(kind: str, data: st.DataObject) -> None:
     assert M.encode(out) == wire
     raw = msgpack.unpackb(wire)
     assert list(raw)[:2] == ["kind", "schema_version"]
-    assert raw["kind"] == kind and raw["schema_version"] == M.SCHEMA_VERSION
+    assert raw["kind"] == kind and raw["schema_version"] == M.MESSAGE_TYPES[kind].VERSION
 
 
 def test_nan_fields_survive_bitwise() -> None:
@@ -420,7 +417,7 @@ def test_hand_built_rgbd_frame_decodes_row_major() -> None:
 
 def test_hand_built_query_and_optional_fields_default() -> None:
     payload = msgpack.packb(
-        {"kind": "range_query", "schema_version": 1, "bounds": {"x": [-1.0, 1.0], "z": [None, 2]}}
+        {"kind": "range_query", "schema_version": 2, "bounds": {"x": [-1.0, 1.0], "z": [None, 2]}}
     )
     q = M.decode(payload)
     assert q.intervals() == {"x": (-1.0, 1.0), "z": (-math.inf, 2.0)}
@@ -677,13 +674,10 @@ def _samples() -> list[M.BaseMessage]:
         ),
         M.RangeReplyMsg(
             ids=[4],
-            kinds=["ellipsoid"],
-            centroid_m=[[0.0, 1.0, 2.0]],
-            axes_m=[[0.1, 0.2, 0.3]],
-            quat_xyzw=[[0.0, 0.0, 0.0, 1.0]],
+            kinds=[0],
             n_obs=[3],
-            metric_names=["L"],
-            values=[[55.0]],
+            metric_names=["L", "x"],
+            columns=[[55.0], [0.5]],
             truncated=True,
         ),
         M.ImuMsg(samples=[[0.0, 0.1, 0.2, 0.3, 0.0, 0.0, 9.81], [0.01] + [math.nan] * 6]),
@@ -722,7 +716,7 @@ wire_values = st.recursive(
 @given(wire_values, st.sampled_from(sorted(M.MESSAGE_TYPES)))
 def test_fuzz_random_msgpack_maps_of_known_kinds(body: object, kind: str) -> None:
     obj = dict(body) if isinstance(body, dict) else {"x": body}
-    obj.update({"kind": kind, "schema_version": 1})
+    obj.update({"kind": kind, "schema_version": M.MESSAGE_TYPES[kind].VERSION})
     _decode_or_error(msgpack.packb(obj))
 
 
@@ -959,7 +953,10 @@ _K1 = dict(fx=1.0, fy=1.0, cx=0.0, cy=0.0, width=2, height=1)
         (M.RangeQueryMsg, {"limit": math.nan}, "integer"),
         (M.RangeQueryMsg, {"limit": 10**30}, "less than or equal"),
         (M.RangeQueryMsg, {"feature_kind": "cube"}, "feature_kind"),
-        (M.RangeReplyMsg, {"ids": [1, 2], "kinds": ["prism"]}, "columns disagree"),
+        (M.RangeReplyMsg, {"ids": [1, 2], "kinds": [1]}, "columns disagree"),
+        (M.RangeReplyMsg, {"ids": [1], "kinds": [2], "n_obs": [1]}, "codes are 0"),
+        (M.RangeReplyMsg, {"ids": [1], "kinds": ["prism"]}, "kinds"),
+        (M.RangeReplyMsg, {"metric_names": ["x"], "columns": np.zeros((2, 0))}, "disagree"),
         (M.RangeReplyMsg, {"error": "bad", "truncated": True}, "error reply"),
         (
             M.TrajectoryMsg,
@@ -1145,30 +1142,49 @@ def test_range_query_helpers() -> None:
 def test_range_reply_as_dicts() -> None:
     r = M.RangeReplyMsg(
         ids=[3, 8],
-        kinds=["ellipsoid", "prism"],
-        centroid_m=[[0, 0, 1], [1, 1, 1]],
-        axes_m=[[0.1, 0.1, 0.1], [0.2, 0.2, 0.2]],
-        quat_xyzw=[[0, 0, 0, 1], [0, 0, 0, 1]],
+        kinds=[0, 1],
         n_obs=[1, 5],
-        metric_names=["x", "L"],
-        values=[[0.0, math.nan], [1.0, 40.0]],
+        metric_names=["x", "y", "z", "L", "qw", "qx"],
+        columns=[[0.0, 1.0], [0.0, 1.0], [1.0, 1.0], [math.nan, 40.0], [2.0, 0.0], [0.0, 0.0]],
         truncated=True,
     )
-    d = M.decode(M.encode(r)).as_dicts()
+    back = M.decode(M.encode(r))
+    d = back.as_dicts()
     assert len(r) == 2 and [e["id"] for e in d] == [3, 8]
     assert d[0]["L"] is None and d[1]["L"] == 40.0 and d[1]["n_obs"] == 5
     assert d[1]["centroid"] == [1.0, 1.0, 1.0] and d[0]["kind"] == "ellipsoid"
-    bare = M.RangeReplyMsg(
-        ids=[1],
-        kinds=["prism"],
-        centroid_m=[[1, 2, 3]],
-        axes_m=[[1, 1, 1]],
-        quat_xyzw=[[0, 0, 0, 1]],
-        n_obs=[2],
-    )
+    assert d[1]["kind"] == "prism" and back.kind_names == ["ellipsoid", "prism"]
+    # quaternions from the columns, unit length; qy, qz absent: 0; a zero quaternion: NaN
+    assert d[0]["quat_xyzw"] == [0.0, 0.0, 0.0, 1.0] and all(map(math.isnan, d[1]["quat_xyzw"]))
+    assert all(map(math.isnan, d[0]["axes"]))  # no a b c columns
+    assert np.array_equal(back.column("L"), r.columns[3], equal_nan=True)
+    assert back.values.shape == (2, 6) and back.values[1, 3] == 40.0
+    with pytest.raises(InputError, match="no metric 'R'; it has x, y"):
+        back.column("R")
+    bare = M.RangeReplyMsg(ids=[1], kinds=[1], n_obs=[2])
     assert bare.values.shape == (1, 0) and M.decode(M.encode(bare)) == bare
     fail = M.RangeReplyMsg.failure("unknown metric q")
     assert M.decode(M.encode(fail)).error == "unknown metric q" and len(fail) == 0
+
+
+def test_query_messages_carry_their_own_version_and_refuse_others() -> None:
+    """Version 2 of the range query and reply (the columnar reply); other kinds stay at 1."""
+    assert M.RangeQueryMsg.VERSION == M.RangeReplyMsg.VERSION == M.QUERY_SCHEMA_VERSION == 2
+    assert M.GoalMsg.VERSION == M.SCHEMA_VERSION == 1
+    assert M.RangeQueryMsg().schema_version == 2
+    for kind in ("range_query", "range_reply"):
+        for version, words in ((1, "schema_version 1 is not supported"), (None, "no schema_")):
+            obj = {"kind": kind, "schema_version": version}
+            if version is None:
+                del obj["schema_version"]
+            with pytest.raises(M.DecodeError) as err:
+                M.decode(msgpack.packb(obj))
+            assert err.value.kind == "version"
+            assert words in str(err.value) and f"this build reads {kind} version 2" in str(
+                err.value
+            )
+    with pytest.raises(ValidationError, match="schema_version 1 is not supported"):
+        M.RangeQueryMsg(schema_version=1)
 
 
 def test_topic_table_names_message_classes() -> None:

@@ -255,7 +255,7 @@ def test_garbage_on_every_topic_is_counted_and_no_agent_dies(tmp_path, endpoint,
             sent += 2
         w.bus.publish_bytes(t, good if t != "planning/goal" else b"\xc1")  # wrong kind or bad
         sent += 1
-    base = {"kind": "range_query", "schema_version": 1, "feature_kind": None}
+    base = {"kind": "range_query", "schema_version": 2, "feature_kind": None}
     for raw in (b"\xc1", msgpack.packb({**base, "bounds": {"x": [2.0, 1.0]}, "limit": 1})):
         (r,) = w.bus.get_bytes("kvdb/query", raw, timeout_s=5)
         assert "malformed request" in r.error

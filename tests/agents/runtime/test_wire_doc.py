@@ -55,6 +55,17 @@ def _schema(rows: list[list[str]]) -> dict[str, str]:
     return out
 
 
+def _version_note(kind: str) -> str:
+    """What the page says of the version of ``kind``: its section's text before the first
+    table, and the envelope's rule (the other kinds are at ``schema_version`` 1)."""
+    text = DOC.read_text(encoding="utf-8")
+    section = re.split(r"^### `" + kind + "`", text, flags=re.M)[1].split("| field |")[0]
+    if m.MESSAGE_TYPES[kind].VERSION == 1:
+        assert "`1` for every other kind" in text
+        return section + " `schema_version` 1"
+    return section
+
+
 def doc_schemas() -> dict[str, list[dict[str, str]]]:
     """Per message kind, its field tables (the message's own first, nested records after)."""
     text = DOC.read_text(encoding="utf-8")
@@ -104,7 +115,10 @@ def _check_record(obj: dict, schema: dict[str, str], where: str, envelope: bool)
     keys = list(obj)
     if envelope:
         assert keys[:2] == ["kind", "schema_version"], f"{where}: envelope {keys[:2]}"
-        assert obj["schema_version"] == 1
+        assert obj["schema_version"] == m.MESSAGE_TYPES[obj["kind"]].VERSION
+        assert f"`schema_version` {m.MESSAGE_TYPES[obj['kind']].VERSION}" in _version_note(
+            obj["kind"]
+        ), f"{where}: the page does not give the version of {obj['kind']}"
         keys = keys[2:]
     assert keys == list(schema), f"{where}: sent {keys}, the page lists {list(schema)}"
     for k in keys:
@@ -237,25 +251,62 @@ def test_the_page_says_which_nested_records_carry_kind():
     assert "(no `kind`, no `schema_version`)" not in text
 
 
-def test_reply_quaternions_are_unit_length_as_the_page_says():
+def test_reply_quaternions_are_as_stored_and_the_page_says_to_normalise():
     text = DOC.read_text(encoding="utf-8")
-    row = next(
-        ln for ln in text.splitlines() if ln.startswith("| `quat_xyzw` | array<float64>[n, 4]")
-    )
-    assert "unit length" in row
+    assert "**not unit length**" in text and "normalise a row" in text
     store = _store_with_raw_quaternions()
     raw = store.get(np.arange(len(store))).values
     names = list(store.metrics)
     qcols = [names.index(n) for n in ("qx", "qy", "qz", "qw")]
     assert (np.abs(np.linalg.norm(raw[:, qcols], axis=1) - 1) > 0.01).sum() > 10  # as in a map
     reply = m.decode(m.encode(answer_query(store, m.RangeQueryMsg(limit=1000))))
-    norms = np.linalg.norm(reply.quat_xyzw, axis=1)
-    assert len(norms) == len(store) and np.allclose(norms, 1.0, atol=1e-12)
-    # the stored metrics are sent as they are
-    stored = store.get(np.asarray(reply.ids)).values[:, qcols]
-    assert np.array_equal(reply.values[:, qcols], stored)
+    assert len(reply) == len(store)
+    # the columns are the stored metrics as they are, row j = metric_names[j]
+    stored = store.get(np.asarray(reply.ids)).values
+    assert reply.metric_names == names and np.array_equal(reply.columns, stored.T)
+    norms = np.linalg.norm(reply.quat_xyzw, axis=1)  # the Python view normalises
+    assert np.allclose(norms, 1.0, atol=1e-12)
+    assert np.allclose(
+        reply.quat_xyzw, raw[:, qcols] / np.linalg.norm(raw[:, qcols], axis=1)[:, None]
+    )
     dicts = reply.as_dicts()
     assert all(math.isclose(math.hypot(*d["quat_xyzw"]), 1.0) for d in dicts)
+
+
+def _doc_client() -> str:
+    """The page's client example (the python block that imports msgpack and numpy)."""
+    text = DOC.read_text(encoding="utf-8")
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    (code,) = [b for b in blocks if "import msgpack, numpy as np" in b]
+    return code
+
+
+def test_the_page_s_client_decodes_a_real_reply_exactly():
+    """The client written from the page alone (its own example) against a real reply: the
+    query it builds is one the agent accepts, and what it reads is the truth."""
+    store = _store_with_raw_quaternions()
+    code = _doc_client()
+    scope: dict = {}
+    exec(compile(code.split("# ... zenoh")[0], "doc", "exec"), scope)  # up to the get
+    request = m.decode(scope["query"])  # the page's query is valid as it stands
+    assert isinstance(request, m.RangeQueryMsg) and request.schema_version == 2
+    reply_bytes = m.encode(answer_query(store, request))
+    scope = {"reply_bytes": reply_bytes}
+    exec(compile(code, "doc", "exec"), scope)
+    names = list(store.metrics)
+    vals = store.get(store.search_ranges({"x": (-1.0, 1.0), "y": (0.0, None)})).values
+    want_ids = store.search_ranges({"x": (-1.0, 1.0), "y": (0.0, None)})[: request.limit]
+    assert np.array_equal(scope["ids"], want_ids)
+    assert np.array_equal(
+        scope["centroids"], vals[: len(want_ids)][:, [names.index(c) for c in "xyz"]]
+    )
+    kinds_truth = [store.get(want_ids).kinds[i] for i in range(len(want_ids))]
+    assert [("ellipsoid", "prism")[k] for k in scope["kinds"]] == kinds_truth
+    # a reply of another version: the page's client says so
+    old = msgpack.unpackb(reply_bytes)
+    old["schema_version"] = 1
+    with pytest.raises(RuntimeError, match="range_reply version 1; this client reads 2"):
+        exec(compile(code, "doc", "exec"), {"reply_bytes": msgpack.packb(old)})
 
 
 def test_the_default_robot_name_is_stated():
@@ -280,15 +331,19 @@ def test_a_malformed_request_gets_the_decoder_s_words_as_text():
     ):
         server.declare_queryable("kvdb/query", lambda _k, _r: None)
         assert client.wait_for_queryable("kvdb/query", 10)
-        base = {"kind": "range_query", "schema_version": 1, "feature_kind": None}
+        base = {"kind": "range_query", "schema_version": 2, "feature_kind": None}
         cases = {
             msgpack.packb({**base, "bounds": {"x": [2.0, 1.0]}, "limit": 1}): (
                 "malformed request (schema: ",
                 "lo 2.0 > hi 1.0",
             ),
-            msgpack.packb({**base, "schema_version": 2, "bounds": {}, "limit": 1}): (
+            msgpack.packb({**base, "schema_version": 1, "bounds": {}, "limit": 1}): (
                 "malformed request (version: ",
-                "schema_version 2",
+                "schema_version 1 is not supported (this build reads range_query version 2",
+            ),
+            msgpack.packb({k: v for k, v in base.items() if k != "schema_version"}): (
+                "malformed request (version: ",
+                "no schema_version",
             ),
             msgpack.packb({**base, "bounds": {}, "limit": 100_001}): (
                 "malformed request (schema: ",
