@@ -826,3 +826,17 @@ def test_a_process_that_never_closes_its_buses_still_exits():
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert "leaving without close" in proc.stdout
+
+
+def test_a_reply_of_another_version_is_an_error_reply_not_nothing():
+    """A build answering in another schema version: the caller learns why, it does not see an
+    empty answer (docs/wire-format.md, Versioning)."""
+    from cans.agents.runtime.messages import QUERY_SCHEMA_VERSION
+
+    bus = InProcessBus()
+    old = RangeReplyMsg.model_construct(**{**dict(RangeReplyMsg.failure("x")), "schema_version": 1})
+    bus.declare_queryable(Topic.QUERY, lambda _k, _r: old)
+    (r,) = bus.get(Topic.QUERY, RangeQueryMsg())
+    assert not r.ok and r.error.startswith("a reply of another version (version: range_reply")
+    assert f"this build reads range_reply version {QUERY_SCHEMA_VERSION}" in r.error
+    assert bus.drop_summary()  # and counted
