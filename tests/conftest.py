@@ -35,3 +35,37 @@ def _no_cans_env(monkeypatch: pytest.MonkeyPatch) -> None:
     for name in list(os.environ):
         if name.startswith("CANS_"):
             monkeypatch.delenv(name)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _no_zenoh_segments_left_by_this_process():
+    """Zenoh sessions opened in the test process itself use no shared memory, and the session
+    fails if this process maps a Zenoh segment (``/dev/shm/<n>.zenoh``) when it ends.
+
+    Zenoh leaves the segments of a session with shared memory in ``/dev/shm`` when its process
+    ends, and nothing of a test run would remove them (an agent's are removed by its
+    supervisor, a bench peer's by the bench). So sessions opened here default to
+    ``shared_memory=False`` (:data:`cans.agents.runtime.bus.SHARED_MEMORY_DEFAULT`; agent
+    processes the tests start keep it on), and a segment this process maps at the end, its
+    own or a peer's, is a leak: it is removed (a mapped segment may be unlinked) and the
+    session errors, naming it. Each xdist worker checks itself.
+    """
+    from cans.agents.runtime import bus
+    from cans.agents.runtime.segments import remove_held_only_by, zenoh_segments_of
+
+    saved = bus.SHARED_MEMORY_DEFAULT
+    bus.SHARED_MEMORY_DEFAULT = False
+    try:
+        yield
+    finally:
+        bus.SHARED_MEMORY_DEFAULT = saved
+        for b in list(bus._OPEN_BUSES):  # a bus a test forgot: closed now, as at exit
+            b.close()
+        mine = sorted(zenoh_segments_of([os.getpid()]))
+        if mine:
+            remove_held_only_by(mine, [os.getpid()])
+            raise AssertionError(
+                f"the test process maps Zenoh segments {mine} (removed now): a test opened a "
+                "Zenoh session with shared memory on in this process, whose segments would "
+                "outlive the run; open it with shared_memory=False"
+            )

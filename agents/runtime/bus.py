@@ -44,6 +44,7 @@ from cans.config.errors import CansError, ConfigError, InputError
 
 __all__ = [
     "KEY_PREFIX",
+    "SHARED_MEMORY_DEFAULT",
     "Bus",
     "BusError",
     "Codec",
@@ -1093,6 +1094,10 @@ def _endpoint_list(value: Sequence[str], what: str) -> list[str]:
     return list(value)
 
 
+#: Whether a :class:`ZenohBus` opened without ``shared_memory=`` uses Zenoh's shared memory.
+#: The agents rely on it (frames); the test suite sets it to False for its own process.
+SHARED_MEMORY_DEFAULT = True
+
 #: The Zenoh buses not closed yet (strong references: a forgotten bus is closed at exit).
 _OPEN_BUSES: set[ZenohBus] = set()
 
@@ -1140,8 +1145,11 @@ class ZenohBus(Bus):
         Override the endpoints of ``config`` (see :func:`zenoh_config`).
     codec : Codec, optional
         Message codec; defaults to :mod:`cans.agents.runtime.messages`.
-    shared_memory : bool
-        Zenoh's shared-memory transport (see :func:`zenoh_config`).
+    shared_memory : bool, optional
+        Zenoh's shared-memory transport (see :func:`zenoh_config`); default
+        :data:`SHARED_MEMORY_DEFAULT` (on). A process that opened a session with it leaves
+        that session's segments in ``/dev/shm`` when it ends (Zenoh does not remove them), so
+        the test suite turns the default off for its own process (``tests/conftest.py``).
 
     Notes
     -----
@@ -1165,9 +1173,11 @@ class ZenohBus(Bus):
         listen: Sequence[str] | None = None,
         connect: Sequence[str] | None = None,
         codec: Codec | None = None,
-        shared_memory: bool = True,
+        shared_memory: bool | None = None,
     ) -> None:
         super().__init__(config, codec=codec)
+        if shared_memory is None:
+            shared_memory = SHARED_MEMORY_DEFAULT
         import zenoh
 
         self._z = zenoh

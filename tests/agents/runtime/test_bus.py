@@ -798,8 +798,8 @@ from cans.agents.runtime.bus import ZenohBus
 from cans.config.bus import BusConfig
 
 ep = sys.argv[1]
-router = ZenohBus(BusConfig(mode="router", listen=[ep], connect=[]))
-client = ZenohBus(BusConfig(mode="client", listen=[], connect=[ep]))
+router = ZenohBus(BusConfig(mode="router", listen=[ep], connect=[]), shared_memory=False)
+client = ZenohBus(BusConfig(mode="client", listen=[], connect=[ep]), shared_memory=False)
 router.subscribe("goal", lambda key, msg: None)
 router.subscribe_liveliness(lambda robot, agent, alive: None, history=False)
 router.declare_queryable("kvdb/query", lambda key, request: None)

@@ -39,7 +39,7 @@ WAIT_TOKENS = textwrap.dedent(
             seen.add(agent)
             if need <= seen:
                 ev.set()
-    with ZenohBus(BusConfig(mode="router", listen=[sys.argv[1]])) as bus:
+    with ZenohBus(BusConfig(mode="router", listen=[sys.argv[1]]), shared_memory=False) as bus:
         bus.subscribe_liveliness(on)
         print("ready" if ev.wait(60) else "timeout", sorted(seen), flush=True)
     """
