@@ -37,6 +37,21 @@ def _no_cans_env(monkeypatch: pytest.MonkeyPatch) -> None:
             monkeypatch.delenv(name)
 
 
+def check_no_zenoh_segments_mapped() -> None:
+    """Raise ``AssertionError`` naming the Zenoh segments this process maps, after removing
+    them (a mapped segment may be unlinked: the mapping stays valid until the process ends)."""
+    from cans.agents.runtime.segments import remove_held_only_by, zenoh_segments_of
+
+    mine = sorted(zenoh_segments_of([os.getpid()]))
+    if mine:
+        remove_held_only_by(mine, [os.getpid()])
+        raise AssertionError(
+            f"the test process maps Zenoh segments {mine} (removed now): a test opened a "
+            "Zenoh session with shared memory on in this process, whose segments would "
+            "outlive the run; open it with shared_memory=False"
+        )
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _no_zenoh_segments_left_by_this_process():
     """Zenoh sessions opened in the test process itself use no shared memory, and the session
@@ -47,11 +62,10 @@ def _no_zenoh_segments_left_by_this_process():
     supervisor, a bench peer's by the bench). So sessions opened here default to
     ``shared_memory=False`` (:data:`cans.agents.runtime.bus.SHARED_MEMORY_DEFAULT`; agent
     processes the tests start keep it on), and a segment this process maps at the end, its
-    own or a peer's, is a leak: it is removed (a mapped segment may be unlinked) and the
+    own or a peer's, is a leak: :func:`check_no_zenoh_segments_mapped` removes it and the
     session errors, naming it. Each xdist worker checks itself.
     """
     from cans.agents.runtime import bus
-    from cans.agents.runtime.segments import remove_held_only_by, zenoh_segments_of
 
     saved = bus.SHARED_MEMORY_DEFAULT
     bus.SHARED_MEMORY_DEFAULT = False
@@ -61,11 +75,4 @@ def _no_zenoh_segments_left_by_this_process():
         bus.SHARED_MEMORY_DEFAULT = saved
         for b in list(bus._OPEN_BUSES):  # a bus a test forgot: closed now, as at exit
             b.close()
-        mine = sorted(zenoh_segments_of([os.getpid()]))
-        if mine:
-            remove_held_only_by(mine, [os.getpid()])
-            raise AssertionError(
-                f"the test process maps Zenoh segments {mine} (removed now): a test opened a "
-                "Zenoh session with shared memory on in this process, whose segments would "
-                "outlive the run; open it with shared_memory=False"
-            )
+        check_no_zenoh_segments_mapped()
