@@ -12,15 +12,18 @@ something on a loaded machine:
 - ``features``: throughput of :class:`~cans.agents.runtime.messages.FeaturesMsg` of 30 features,
   encode and decode included, publisher with blocking congestion control (no drops).
 - ``query``: round trip of a :class:`~cans.agents.runtime.messages.RangeQueryMsg` answered by
-  :func:`cans.agents.nodes.query.answer_query` over a 2000-feature store (about 40 matches, an
-  8.8 KB reply), idle and while another process sends a bounded open-loop load
+  :func:`cans.agents.nodes.query.answer_query` over a store of ``--store-size`` features
+  (20 000 by default: about 400 matches, a 72 KB columnar reply; 2000 gives the 40 of issue
+  7), idle and while another process sends a bounded open-loop load
   (``--load-qps`` for ``--load-s`` seconds); p50 and p99 of the answered probes, which go out
   at ``--probe-qps`` (spaced like a client's queries, not back to back). ``zenoh`` is the bare
   handler (its capacity), ``zenoh_query_agent`` the :class:`~cans.agents.nodes.query.QueryAgent`
   whose rate limit refuses the excess at once: refused probes are counted (with their own
   p50), not mixed into the percentiles. ``zenoh_raw`` is the floor in the same run: a bare
   Zenoh queryable returning fixed bytes of the reply's size and a bare ``session.get`` with the
-  encoded query, no codec and no search. The load process shares the machine's cores with the
+  encoded query, no codec and no search; ``zenoh_raw_direct`` the same with its callback on the
+  receiving thread (``indirect=False``), as the query agent's: the ratios are given against
+  both. The load process shares the machine's cores with the
   server and the probe: its CPU use (``loader_cpu``, cores) and the server's (``server_cpu``)
   over the load phase are reported with each variant, and so is the server's and the client's
   CPU time per idle probe (``server_cpu_us`` from ``/proc``, ``client_cpu_us``).
@@ -34,13 +37,18 @@ something on a loaded machine:
   beside the state's latency but is no peer (its steps are of several kinds: odometry on a
   frame, an update on matches). There is no TCP baseline for this part: no TCP pipeline
   exists.
+- ``replay``: range queries of ``--replay-limit`` features (the whole map cut there), one at a
+  time at 20/s, to the query agent's own endpoint during a whole realtime run replaying
+  ``--replay-frames`` frames of ``--replay-source`` (default manifest, ``--rate 1``); the rate
+  through imaging in the same run is printed beside them.
 - ``breakdown``: the steps of that round trip in one process, back to back (process CPU time,
   medians): the query's encode and decode, the answer (``Store.search``, ``Store.get``, the
   reply's columns), the reply's encode and decode, with the pydantic model's decode as the peer
   of the hand-written one. Warm caches make these the floor of each step.
 
 Run ``cans bench bus [--json] [--only query] [--load-qps Q] [--load-s S] [--probe-qps P]
-[--agent-max-qps R] [--e2e-source SRC] [--e2e-frames N]``. Peers are
+[--agent-max-qps R] [--e2e-source SRC] [--e2e-frames N] [--replay-source SRC]
+[--replay-frames N] [--replay-limit K]``. Peers are
 ``python -m cans.agents.bench.bus ROLE ...``.
 """
 
@@ -274,8 +282,20 @@ def _raw_reply_bytes(n: int) -> bytes:
     return messages.encode(answer_query(_store(n), _query(0)))
 
 
-def _peer_zenoh_raw_query(endpoint: str, n: int) -> None:
-    """A bare Zenoh queryable answering every query with the same bytes (no codec, no search)."""
+def _reply_features(n: int) -> float:
+    """Median features in the replies to the 17 queries of :func:`_query` over the benchmark
+    store of ``n`` features."""
+    from cans.agents.nodes.query import answer_query
+
+    store = _store(n)
+    sizes = sorted(len(answer_query(store, _query(i))) for i in range(17))
+    return float(sizes[8])
+
+
+def _peer_zenoh_raw_query(endpoint: str, n: int, direct: bool = False) -> None:
+    """A bare Zenoh queryable answering every query with the same bytes (no codec, no search):
+    zenoh-python's default callback (run on a Python thread it hands each query to), or with
+    ``direct`` on the receiving thread (``indirect=False``, as the query agent's)."""
     import zenoh
 
     data = _raw_reply_bytes(n)
@@ -286,7 +306,7 @@ def _peer_zenoh_raw_query(endpoint: str, n: int) -> None:
             with query:
                 query.reply(key, data)
 
-        s.declare_queryable(key, on)
+        s.declare_queryable(key, zenoh.handlers.Callback(on, indirect=False) if direct else on)
         print("ready", flush=True)
         sys.stdin.readline()
 
@@ -378,16 +398,22 @@ def _peer_zenoh_load(endpoint: str, qps: float, seconds: float) -> None:
         print(json.dumps({"sent": sent, "replies": replies, "qps": sent / elapsed}), flush=True)
 
 
-def _peer_zenoh_probe(endpoint: str, qps: float, seconds: float) -> None:
+def _peer_zenoh_probe(endpoint: str, qps: float, seconds: float, limit: int = 0) -> None:
     """Range queries at ``qps`` through :class:`ZenohBus` (``get`` and the decoded reply), one
     at a time, for ``seconds`` or until a line on stdin; then print the round trips of the
-    answered ones (``p50_us``, ``p99_us``, ``max_us``, ``answered``) and the count of the
-    others (``refused``: an error reply such as ``overloaded`` or ``no map yet``; ``failed``:
-    no reply)."""
+    answered ones (``p50_us``, ``p99_us``, ``max_us``, ``answered``), the median features per
+    answered reply (``features_p50``) and the count of the others (``refused``: an error reply
+    such as ``overloaded`` or ``no map yet``; ``failed``: no reply).
+
+    The queries are the boxes of :func:`_query`, or with ``limit`` > 0 the whole map cut at
+    ``limit`` features (``RangeQueryMsg(limit=limit)``: replies of ``limit`` features once the
+    map holds that many, whatever its extent)."""
     from cans.agents.runtime.bus import ZenohBus
+    from cans.agents.runtime.messages import RangeQueryMsg
     from cans.config.bus import BusConfig
 
-    queries = [_query(i) for i in range(17)]
+    queries = [RangeQueryMsg(limit=limit)] if limit > 0 else [_query(i) for i in range(17)]
+    sizes: list[int] = []
     with ZenohBus(BusConfig(mode="client", listen=[], connect=[endpoint])) as bus:
         stop = _ready_go_stop()
         pacer = _Pacer(qps)
@@ -395,7 +421,7 @@ def _peer_zenoh_probe(endpoint: str, qps: float, seconds: float) -> None:
         t_end = time.monotonic() + seconds
         while not stop.is_set() and time.monotonic() < t_end:
             pacer.wait()
-            probes.append(_bus_probe(bus, queries[len(probes) % 17]))
+            probes.append(_bus_probe(bus, queries[len(probes) % len(queries)], sizes))
     split = _split(probes)
     rtts = split["rtts"]
     res = {
@@ -405,6 +431,7 @@ def _peer_zenoh_probe(endpoint: str, qps: float, seconds: float) -> None:
         "p50_us": round(1e6 * _pct(rtts, 50)) if rtts else None,
         "p99_us": round(1e6 * _pct(rtts, 99)) if rtts else None,
         "max_us": round(1e6 * max(rtts)) if rtts else None,
+        "features_p50": _pct(sizes, 50) if sizes else None,
     }
     print(json.dumps(res), flush=True)
 
@@ -445,11 +472,13 @@ _ROLES = {
     "zenoh-echo": lambda a: _peer_zenoh_echo(a[0], a[1], a[2] == "1"),
     "tcp-echo": lambda a: _peer_tcp_echo(int(a[0])),
     "zenoh-query": lambda a: _peer_zenoh_query(a[0], int(a[1]), a[2] == "1", float(a[3])),
-    "zenoh-raw-query": lambda a: _peer_zenoh_raw_query(a[0], int(a[1])),
+    "zenoh-raw-query": lambda a: _peer_zenoh_raw_query(a[0], int(a[1]), a[2] == "1"),
     "tcp-query": lambda a: _peer_tcp_query(int(a[0]), int(a[1])),
     "zenoh-load": lambda a: _peer_zenoh_load(a[0], float(a[1]), float(a[2])),
     "tcp-load": lambda a: _peer_tcp_load(int(a[0]), float(a[1]), float(a[2])),
-    "zenoh-probe": lambda a: _peer_zenoh_probe(a[0], float(a[1]), float(a[2])),
+    "zenoh-probe": lambda a: _peer_zenoh_probe(
+        a[0], float(a[1]), float(a[2]), int(a[3]) if len(a) > 3 else 0
+    ),
 }
 
 
@@ -677,8 +706,9 @@ def _zenoh_queries(
     server: str = "bus",
     max_qps: float = 0,
 ) -> dict[str, Any]:
-    """Query round trips over Zenoh. ``server``: ``raw`` (fixed bytes, bare ``session.get``),
-    ``bus`` (the bare handler behind :class:`ZenohBus`) or ``agent`` (the QueryAgent)."""
+    """Query round trips over Zenoh. ``server``: ``raw`` (fixed bytes, bare ``session.get``;
+    ``raw_direct`` with the callback on the receiving thread), ``bus`` (the bare handler behind
+    :class:`ZenohBus`) or ``agent`` (the QueryAgent)."""
     import zenoh
 
     from cans.agents.runtime import messages
@@ -688,8 +718,8 @@ def _zenoh_queries(
     ep = f"tcp/127.0.0.1:{_free_port()}"
     out: dict[str, Any] = {}
     with ZenohBus(BusConfig(mode="router", listen=[ep])) as bus:
-        if server == "raw":
-            peer = _Peer("zenoh-raw-query", ep, store_n)
+        if server in ("raw", "raw_direct"):
+            peer = _Peer("zenoh-raw-query", ep, store_n, int(server == "raw_direct"))
         else:
             peer = _Peer("zenoh-query", ep, store_n, int(server == "agent"), max_qps)
         try:
@@ -725,7 +755,7 @@ def _zenoh_queries(
                     probes.append(_bus_probe(bus, queries[i % 17]))
                 return probes
 
-            measure = measure_raw if server == "raw" else measure_bus
+            measure = measure_raw if server.startswith("raw") else measure_bus
             loader = _Peer("zenoh-load", ep, load_qps, load_s)
             _idle_and_load(out, measure, n, loader, load_s, peer.proc.pid)
         finally:
@@ -733,9 +763,10 @@ def _zenoh_queries(
     return out
 
 
-def _bus_probe(bus: Any, query: Any) -> Probe:
+def _bus_probe(bus: Any, query: Any, sizes: list[int] | None = None) -> Probe:
     """One range query through ``bus`` (a :class:`ZenohBus`), timed to the decoded reply, and
-    how it ended: ``ok``, ``refused`` (an error reply such as ``overloaded``) or ``failed``."""
+    how it ended: ``ok``, ``refused`` (an error reply such as ``overloaded``) or ``failed``;
+    the features of an answered reply are appended to ``sizes``."""
     from cans.agents.runtime.bus import Topic
 
     t0 = time.perf_counter()
@@ -743,7 +774,11 @@ def _bus_probe(bus: Any, query: Any) -> Probe:
     dt = time.perf_counter() - t0
     if len(replies) != 1 or not replies[0].ok:
         return dt, "failed"
-    return dt, "refused" if replies[0].message.error is not None else "ok"
+    if replies[0].message.error is not None:
+        return dt, "refused"
+    if sizes is not None:
+        sizes.append(len(replies[0].message))
+    return dt, "ok"
 
 
 def _split(probes: list[Probe]) -> dict[str, Any]:
@@ -825,7 +860,7 @@ def _tcp_queries(
 
 
 #: The parts of the benchmark, for ``--only``.
-PARTS = ("frames", "features", "query", "e2e", "breakdown")
+PARTS = ("frames", "features", "query", "e2e", "breakdown", "replay")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -835,7 +870,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--feature-msgs", type=int, default=3000, help="FeaturesMsg sent per variant"
     )
     parser.add_argument("--queries", type=int, default=500, help="idle query round trips")
-    parser.add_argument("--store-size", type=int, default=2000, help="features in the store")
+    parser.add_argument(
+        "--store-size",
+        type=int,
+        default=20000,
+        help="features in the store (20000: the probes' replies hold about 400 features)",
+    )
     parser.add_argument("--load-qps", type=float, default=2000.0, help="load, queries/s")
     parser.add_argument("--load-s", type=float, default=3.0, help="load duration, s")
     parser.add_argument(
@@ -855,6 +895,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--e2e-source", default="synthetic", help="what the e2e part's run replays (synthetic)"
     )
     parser.add_argument("--e2e-frames", type=int, default=90, help="frames of the e2e run (90)")
+    parser.add_argument(
+        "--replay-source",
+        default="synthetic",
+        help="what the replay part's realtime run replays (synthetic; a TUM folder as tum:DIR)",
+    )
+    parser.add_argument(
+        "--replay-frames", type=int, default=300, help="frames of the replay part's run (300)"
+    )
+    parser.add_argument(
+        "--replay-limit",
+        type=int,
+        default=400,
+        help="features asked by each probe of the replay part (400: the whole map cut at 400)",
+    )
     parser.add_argument(
         "--only",
         action="append",
@@ -929,6 +983,38 @@ def _e2e_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
         res["ratios"]["e2e_features_p50_over_imaging_step"] = feats["p50"] / stages["imaging"]
 
 
+def _replay_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
+    """Range queries of ``--replay-limit`` features, one at a time at 20/s, to the query
+    agent's own endpoint while a whole realtime run (default manifest, ``--rate 1``) replays
+    ``--replay-frames`` frames of ``--replay-source``; the peer in the same run is the rate
+    through imaging (the pipeline the queries share the cores with)."""
+    import tempfile
+    from pathlib import Path
+
+    from cans.agents.bench.faults import fault_run
+
+    with tempfile.TemporaryDirectory(prefix="cans-bench-replay-") as tmp:
+        r = fault_run(
+            Path(tmp) / "run",
+            source=args.replay_source,
+            frames=args.replay_frames,
+            probe_qps=20.0,
+            probe_limit=args.replay_limit,
+        )
+    probe = r.get("probe") or {}
+    if r.get("rc") != 0 or not probe.get("answered"):
+        raise RuntimeError(
+            f"the replay run did not complete (exit {r.get('rc')}, agents {r.get('states')}, "
+            f"probe {probe})"
+        )
+    res["replay"] = {
+        "source": args.replay_source,
+        "frames": args.replay_frames,
+        "fps_while_running": r.get("fps_while_running"),
+        "probe": probe,
+    }
+
+
 def _cpu_us(fn, number: int = 2000, repeat: int = 5) -> float:
     """Median over ``repeat`` rounds of the process CPU time of one ``fn()``, microseconds."""
     rounds = []
@@ -995,11 +1081,13 @@ def _query_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
     common = (args.queries, args.store_size, args.load_qps, args.load_s, _Pacer(args.probe_qps))
     runs = {
         "zenoh_raw": _zenoh_queries(*common, server="raw"),
+        "zenoh_raw_direct": _zenoh_queries(*common, server="raw_direct"),
         "zenoh": _zenoh_queries(*common, server="bus"),
         "zenoh_query_agent": _zenoh_queries(*common, server="agent", max_qps=args.agent_max_qps),
         "tcp_msgpack": _tcp_queries(*common),
     }
     res["query_reply_bytes"] = len(_raw_reply_bytes(args.store_size))
+    res["query_reply_features"] = _reply_features(args.store_size)
     q = res["query_us"] = {
         name: {
             "idle_p50": 1e6 * _pct(r["idle"]["rtts"], 50),
@@ -1029,6 +1117,12 @@ def _query_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
             "query_load_p50_agent_over_raw": (
                 q["zenoh_query_agent"]["load_p50"] / q["zenoh_raw"]["load_p50"]
             ),
+            "query_idle_p50_agent_over_raw_direct": (
+                q["zenoh_query_agent"]["idle_p50"] / q["zenoh_raw_direct"]["idle_p50"]
+            ),
+            "query_load_p50_agent_over_raw_direct": (
+                q["zenoh_query_agent"]["load_p50"] / q["zenoh_raw_direct"]["load_p50"]
+            ),
             "query_idle_p50_zenoh_over_tcp": q["zenoh"]["idle_p50"] / q["tcp_msgpack"]["idle_p50"],
             "query_load_p99_zenoh_over_tcp": q["zenoh"]["load_p99"] / q["tcp_msgpack"]["load_p99"],
             "query_load_p99_agent_over_tcp": (
@@ -1042,7 +1136,7 @@ def main(args: argparse.Namespace) -> int:
     """Run the benchmark; print the figures (or one JSON object with ``--json``)."""
     from cans.config.errors import InputError
 
-    for name in ("frames", "feature_msgs", "queries", "store_size", "e2e_frames"):
+    for name in ("frames", "feature_msgs", "queries", "store_size", "e2e_frames", "replay_frames"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')}: expected >= 1")
     if not (args.load_qps > 0 and args.load_s > 0):
@@ -1062,6 +1156,8 @@ def main(args: argparse.Namespace) -> int:
         _e2e_part(args, res)
     if "breakdown" in parts:
         _breakdown_part(args, res)
+    if "replay" in parts:
+        _replay_part(args, res)
     res["cpus"] = os.cpu_count()
     res["loadavg_1min"] = os.getloadavg()[0]
     if args.json:
@@ -1085,8 +1181,9 @@ def main(args: argparse.Namespace) -> int:
             print(f"  {k:<26} {v:8.1f}")
     if "query_us" in res:
         print(
-            f"Range query on {args.store_size} features (round trip; reply "
-            f"{res['query_reply_bytes']} B; server CPU per idle query; load CPU in cores):"
+            f"Range query on {args.store_size} features (round trip; replies of "
+            f"{res['query_reply_features']:.0f} features, {res['query_reply_bytes']} B; server "
+            "CPU per idle query; load CPU in cores):"
         )
         for k, v in res["query_us"].items():
             ld, pi, pl = v["load"], v["probes"]["idle"], v["probes"]["load"]
@@ -1111,6 +1208,16 @@ def main(args: argparse.Namespace) -> int:
                 f"  frame to {what:<9} p50 {lat['p50']:7.1f} p90 {lat['p90']:7.1f} ms "
                 f"(n {lat['n']}); {agent} step median {e['step_ms_median'][agent]} ms"
             )
+    if "replay" in res:
+        rp = res["replay"]
+        p = rp["probe"]
+        print(
+            f"Range queries during a realtime replay of {rp['frames']} frames of {rp['source']} "
+            f"({rp['fps_while_running']} frames/s through imaging): replies of "
+            f"{p['features_p50']} features, p50 {p['p50_us']} p99 {p['p99_us']} max "
+            f"{p['max_us']} us over {p['answered']} answered ({p['refused']} refused, "
+            f"{p['failed']} failed)"
+        )
     print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in res["ratios"].items()))
     print(f"(load average {res['loadavg_1min']:.1f} on {res['cpus']} CPUs)")
     return 0

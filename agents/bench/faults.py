@@ -236,13 +236,17 @@ def fault_run(
     flood_nice: int = 0,
     query_via: str = "direct",
     probe_qps: float | None = None,
+    probe_limit: int = 0,
     garbage: bool = False,
     rate: str = "1",
     config_file: str | None = None,
     overrides: tuple[str, ...] = (),
     timeout_s: float = 900.0,
 ) -> dict[str, Any]:
-    """One realtime run with at most one kill and an optional query flood (module notes)."""
+    """One realtime run with at most one kill and an optional query flood (module notes).
+
+    ``probe_limit`` > 0 makes the probe ask for the whole map cut at that many features
+    (replies of that size once the map holds them) instead of the benchmark's boxes."""
     import tomli_w
 
     from cans.config import load_config
@@ -287,7 +291,7 @@ def fault_run(
                 set_niceness(flood_nice, pid=loader.proc.pid)
             loader.go()
         if probe_qps:
-            probe = _Peer("zenoh-probe", query_ep[0], probe_qps, timeout_s)
+            probe = _Peer("zenoh-probe", query_ep[0], probe_qps, timeout_s, probe_limit)
             probe.go()
         if garbage:
             report["garbage_sent"] = _inject_garbage(watch, until=proc)

@@ -24,7 +24,7 @@ def test_query_part_accounts_for_every_probe(capsys) -> None:
     res = json.loads(capsys.readouterr().out)
     assert "frame_hop_ms" not in res and "features" not in res  # --only query
     q = res["query_us"]
-    assert set(q) == {"zenoh_raw", "zenoh", "zenoh_query_agent", "tcp_msgpack"}
+    assert set(q) == {"zenoh_raw", "zenoh_raw_direct", "zenoh", "zenoh_query_agent", "tcp_msgpack"}
     for name, v in q.items():
         idle = v["probes"]["idle"]
         assert idle["answered"] + idle["refused"] + idle["failed"] == 8, name
@@ -32,7 +32,8 @@ def test_query_part_accounts_for_every_probe(capsys) -> None:
     # a rate limit of 4 q/s (burst 10) refuses part of the 20 warm-up and 8 idle probes at once
     assert q["zenoh_query_agent"]["probes"]["idle"]["refused"] > 0
     assert q["zenoh"]["probes"]["idle"]["refused"] == 0
-    assert res["query_reply_bytes"] > 0
+    assert res["query_reply_bytes"] > 0 and res["query_reply_features"] > 0
+    assert "query_idle_p50_agent_over_raw_direct" in res["ratios"]
 
 
 def _state(stamp: float):
