@@ -904,6 +904,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--replay-frames", type=int, default=300, help="frames of the replay part's run (300)"
     )
     parser.add_argument(
+        "--replay-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a setting of the replay part's run (repeatable), e.g. launch.agents.query.nice=0",
+    )
+    parser.add_argument(
         "--replay-limit",
         type=int,
         default=400,
@@ -1000,6 +1007,7 @@ def _replay_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
             frames=args.replay_frames,
             probe_qps=20.0,
             probe_limit=args.replay_limit,
+            overrides=tuple(args.replay_set),
         )
     probe = r.get("probe") or {}
     if r.get("rc") != 0 or not probe.get("answered"):
@@ -1008,6 +1016,7 @@ def _replay_part(args: argparse.Namespace, res: dict[str, Any]) -> None:
             f"probe {probe})"
         )
     res["replay"] = {
+        "settings": list(args.replay_set),
         "source": args.replay_source,
         "frames": args.replay_frames,
         "fps_while_running": r.get("fps_while_running"),
@@ -1213,6 +1222,7 @@ def main(args: argparse.Namespace) -> int:
         p = rp["probe"]
         print(
             f"Range queries during a realtime replay of {rp['frames']} frames of {rp['source']} "
+            f"{' '.join(rp['settings'])} "
             f"({rp['fps_while_running']} frames/s through imaging): replies of "
             f"{p['features_p50']} features, p50 {p['p50_us']} p99 {p['p99_us']} max "
             f"{p['max_us']} us over {p['answered']} answered ({p['refused']} refused, "

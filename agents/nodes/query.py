@@ -59,6 +59,9 @@ __all__ = [
 _log = logging.getLogger(__name__)
 
 _KIND_CODE = {k: i for i, k in enumerate(KINDS)}  # the store's kind codes
+#: The share of the wall time the agent may spend answering queries; the admission rate is
+#: capped so that the queries admitted keep it below this (QueryAgent._admit).
+_BUSY_SHARE = 0.5
 assert KINDS == FEATURE_KINDS, "the reply's kind codes are the store's"
 
 
@@ -187,10 +190,13 @@ class TokenBucket:
         self._t = time.monotonic()
         self._lock = threading.Lock()
 
-    def take(self) -> bool:
+    def take(self, rate: float | None = None) -> bool:
+        """One token if there is one; ``rate`` (> 0, at most :attr:`rate`) refills at a lower
+        rate than the configured one from now on (the caller's current capacity)."""
         with self._lock:
             now = time.monotonic()
-            self._tokens = min(self.burst, self._tokens + (now - self._t) * self.rate)
+            r = self.rate if rate is None else min(self.rate, rate)
+            self._tokens = min(self.burst, self._tokens + (now - self._t) * r)
             self._t = now
             if self._tokens >= 1.0:
                 self._tokens -= 1.0
@@ -202,7 +208,8 @@ class QueryAgent(Agent):
     """Answers :class:`RangeQueryMsg` queries on ``kvdb/query`` (module notes).
 
     Counters: ``queries``, ``query_errors`` (refused queries), ``query_overloaded`` (beyond
-    ``max_queries_per_s`` of its manifest entry: an immediate ``overloaded`` error reply),
+    ``max_queries_per_s`` of its manifest entry, or beyond what it answers in half of the
+    time at its recent answer time: an immediate ``overloaded`` error reply),
     ``features_sent``, ``direct_endpoint_failed`` (1 when its own endpoint could not be bound),
     ``direct_bus_dropped`` (malformed requests that came in on its own endpoint).
 
@@ -230,8 +237,13 @@ class QueryAgent(Agent):
         self._listen = [] if spec is None else list(spec.listen)
         rate = 500.0 if spec is None else float(spec.max_queries_per_s)
         self._bucket = TokenBucket(rate, max(10.0, rate / 10))
+        # the wall time of an answer (EWMA, s): queries are admitted at most at the rate
+        # that keeps answering to _BUSY_SHARE of the time (see _admit)
+        self._answer_s = 0.0
+        self._clock = time.perf_counter
         self._overloaded = RangeReplyMsg.failure(
-            f"overloaded: more than {rate:g} queries/s; retry later"
+            f"overloaded: more queries than the agent answers now (at most {rate:g}/s, less "
+            "while answers are slow); retry later"
         )
 
     def setup(self) -> None:
@@ -317,14 +329,33 @@ class QueryAgent(Agent):
 
     def _admit(self) -> RangeReplyMsg | None:
         """The rate limit, before the request is even decoded: None, or the ``overloaded``
-        reply (immutable, so the bus encodes it once)."""
-        if self._bucket.take():
+        reply (immutable, so the bus encodes it once).
+
+        The limit is ``max_queries_per_s``, or less when answers take longer: at most
+        ``_BUSY_SHARE / answer time`` queries a second, the answer time being the wall time
+        of the recent answers (an EWMA), which grows when the cores are short. Queries reach
+        the agent one after the other on each link, so admitting more than it can answer
+        only queues them: under a 2000 q/s flood of 400-feature queries the answered probes
+        waited seconds behind the queue (docs/bus.md, "Query round trip, version 2").
+        """
+        a = self._answer_s
+        if self._bucket.take(_BUSY_SHARE / a if a > 0 else None):
             return None
         with self._lock:
             self.counters["query_overloaded"] += 1
         return self._overloaded
 
     def _handle(self, _key: str, request: Any) -> RangeReplyMsg:
+        t0 = self._clock()
+        try:
+            return self._answer(request)
+        finally:
+            dt = self._clock() - t0
+            self._answer_s = (
+                dt if self._answer_s == 0 else self._answer_s + 0.1 * (dt - self._answer_s)
+            )
+
+    def _answer(self, request: Any) -> RangeReplyMsg:
         with self._lock:
             self.counters["queries"] += 1
             try:

@@ -422,3 +422,35 @@ def test_the_agent_answers_on_its_own_endpoint_and_cans_query_goes_there_first(c
     finally:
         for bus in (a_bus, b_bus, router):
             bus.close()
+
+
+def test_slow_answers_lower_the_admission_rate():
+    """Queries are admitted at most at the rate that keeps answering to half of the time."""
+    import time
+
+    from cans.agents.nodes.query import _BUSY_SHARE, TokenBucket
+    from cans.config.launch import AgentSpec
+
+    b = TokenBucket(1000.0, 10.0)
+    assert all(b.take() for _ in range(10)) and not b.take()  # the burst, then empty
+    time.sleep(0.02)  # 20 tokens at the configured rate (capped at the burst of 10) ...
+    assert not b.take(rate=1e-6)  # ... none at a capacity of one answer a week
+    time.sleep(0.02)
+    assert b.take()  # the configured rate again
+    store = random_store(np.random.default_rng(8), 30)
+    bus = InProcessBus()
+    ctx = RunContext(config=CansConfig(), store=store, agent_spec=AgentSpec(max_queries_per_s=1e4))
+    agent = QueryAgent(bus, ctx)
+    agent.setup()
+    q = RangeQueryMsg(bounds={"x": [-1, 1]})
+    for _ in range(5):
+        assert bus.get(Topic.QUERY, q)[0].message.error is None
+    assert 0 < agent._answer_s < 1.0  # measured from the answers
+    ticks = iter(range(0, 10**9, 10))
+    agent._clock = lambda: float(next(ticks))  # every answer now takes 10 s of wall time
+    replies = [bus.get(Topic.QUERY, q)[0].message for _ in range(2000)]
+    refused = sum(r.error is not None and r.error.startswith("overloaded") for r in replies)
+    # one admitted every 10 / _BUSY_SHARE s: the burst of 1000 tokens at most passes
+    assert refused >= 2000 - 1000 and _BUSY_SHARE == 0.5
+    assert agent._answer_s == pytest.approx(10.0, rel=0.01)
+    assert agent.counters["query_overloaded"] == refused
