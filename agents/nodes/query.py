@@ -33,6 +33,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import os
 import threading
 import time
 from pathlib import Path
@@ -62,6 +63,11 @@ _KIND_CODE = {k: i for i, k in enumerate(KINDS)}  # the store's kind codes
 #: The share of the wall time the agent may spend answering queries; the admission rate is
 #: capped so that the queries admitted keep it below this (QueryAgent._admit).
 _BUSY_SHARE = 0.5
+#: Queries a second (admitted or not) above which a realtime query agent takes its manifest
+#: niceness (19 by default) and below which it runs at niceness 0, checked once a second
+#: (QueryAgent._renice); it stays niced at least _NICE_HOLD_S after the last busy second.
+_FLOOD_QPS = 100.0
+_NICE_HOLD_S = 5.0
 assert KINDS == FEATURE_KINDS, "the reply's kind codes are the store's"
 
 
@@ -207,7 +213,8 @@ class TokenBucket:
 class QueryAgent(Agent):
     """Answers :class:`RangeQueryMsg` queries on ``kvdb/query`` (module notes).
 
-    Counters: ``queries``, ``query_errors`` (refused queries), ``query_overloaded`` (beyond
+    Counters: ``queries``, ``query_errors`` (refused queries), ``renice_flood`` and
+    ``renice_calm`` (the changes of niceness by load, :meth:`_renice`), ``query_overloaded`` (beyond
     ``max_queries_per_s`` of its manifest entry, or beyond what it answers in half of the
     time at its recent answer time: an immediate ``overloaded`` error reply),
     ``features_sent``, ``direct_endpoint_failed`` (1 when its own endpoint could not be bound),
@@ -241,6 +248,12 @@ class QueryAgent(Agent):
         # that keeps answering to _BUSY_SHARE of the time (see _admit)
         self._answer_s = 0.0
         self._clock = time.perf_counter
+        # niceness by load (realtime only, see _renice): the manifest's under a flood, 0 else
+        self._flood_nice = 0 if spec is None else int(spec.nice)
+        self._arrivals = 0
+        self._window_t = time.monotonic()
+        self._niced_until = 0.0
+        self._niced: bool | None = None  # unknown until the first check
         self._overloaded = RangeReplyMsg.failure(
             f"overloaded: more queries than the agent answers now (at most {rate:g}/s, less "
             "while answers are slow); retry later"
@@ -338,12 +351,44 @@ class QueryAgent(Agent):
         only queues them: under a 2000 q/s flood of 400-feature queries the answered probes
         waited seconds behind the queue (docs/bus.md, "Query round trip, version 2").
         """
+        if self._flood_nice and self.context.runtime == "realtime":
+            self._renice()
         a = self._answer_s
         if self._bucket.take(_BUSY_SHARE / a if a > 0 else None):
             return None
         with self._lock:
             self.counters["query_overloaded"] += 1
         return self._overloaded
+
+    def _renice(self) -> None:
+        """Niceness by load, checked once a second from the queries' arrivals: the manifest's
+        niceness (the pipeline first) while more than :data:`_FLOOD_QPS` queries a second
+        arrive and for :data:`_NICE_HOLD_S` after, niceness 0 otherwise.
+
+        At niceness 19 a query waited for the CPU the pipeline left: during a replay on a
+        loaded machine the probes took p50 0.39-1.07 s, against 1.5-7.5 ms at niceness 0; a
+        2000 q/s flood at niceness 0 cost more of the frame rate (docs/bus.md, "Query round
+        trip, version 2"). A client's occasional queries get the first, a flood the second.
+        """
+        with self._lock:
+            self._arrivals += 1
+            now = time.monotonic()
+            dt = now - self._window_t
+            if dt < 1.0 and self._niced is not None:
+                return
+            # the first query finds the runner's niceness and a window of no length: calm
+            busy = self._niced is not None and self._arrivals / max(dt, 1e-3) > _FLOOD_QPS
+            self._arrivals, self._window_t = 0, now
+            if busy:
+                self._niced_until = now + _NICE_HOLD_S
+            want = busy or now < self._niced_until
+            if want == self._niced:
+                return
+            self._niced = want
+            self.counters["renice_flood" if want else "renice_calm"] += 1
+        from cans.agents.runtime.process import set_niceness
+
+        set_niceness(self._flood_nice if want else 0, pid=os.getpid())
 
     def _handle(self, _key: str, request: Any) -> RangeReplyMsg:
         t0 = self._clock()

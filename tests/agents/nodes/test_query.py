@@ -454,3 +454,34 @@ def test_slow_answers_lower_the_admission_rate():
     assert refused >= 2000 - 1000 and _BUSY_SHARE == 0.5
     assert agent._answer_s == pytest.approx(10.0, rel=0.01)
     assert agent.counters["query_overloaded"] == refused
+
+
+def test_a_realtime_query_agent_is_niced_only_under_a_flood(monkeypatch):
+    """Niceness 0 for a client's occasional queries, the manifest's (19) under a flood."""
+    import time
+
+    import cans.agents.nodes.query as qmod
+    import cans.agents.runtime.process as proc
+    from cans.config.launch import AgentSpec
+
+    calls = []
+    monkeypatch.setattr(proc, "set_niceness", lambda nice, pid=None: calls.append(nice))
+    monkeypatch.setattr(qmod, "_NICE_HOLD_S", 0.0)
+    store = random_store(np.random.default_rng(9), 20)
+    ctx = RunContext(
+        config=CansConfig(), store=store, runtime="realtime", agent_spec=AgentSpec(nice=19)
+    )
+    agent = QueryAgent(InProcessBus(), ctx)  # no setup: only the admission is exercised
+    agent._admit()
+    assert calls == [0]  # the first query: calm, back to 0 from the 19 the runner set
+    t0 = time.monotonic()
+    while len(calls) < 2 and time.monotonic() - t0 < 5:  # > 100 queries in a second
+        agent._admit()
+    assert calls == [0, 19] and agent.counters["renice_flood"] == 1
+    time.sleep(1.05)
+    agent._admit()  # one query in the last second: calm again
+    assert calls == [0, 19, 0] and agent.counters["renice_calm"] == 2
+    lockstep = QueryAgent(InProcessBus(), RunContext(config=CansConfig(), store=store))
+    for _ in range(300):
+        lockstep._admit()
+    assert calls == [0, 19, 0]  # never in a lockstep run (or a test's own process)
