@@ -254,6 +254,11 @@ class QueryAgent(Agent):
         self._window_t = time.monotonic()
         self._niced_until = 0.0
         self._niced: bool | None = None  # unknown until the first check
+        # imported here, not on Zenoh's thread at the first query: in an agent process the
+        # runner module is __main__, so the import loads it a second time
+        from cans.agents.runtime.process import set_niceness
+
+        self._set_niceness = set_niceness
         self._overloaded = RangeReplyMsg.failure(
             f"overloaded: more queries than the agent answers now (at most {rate:g}/s, less "
             "while answers are slow); retry later"
@@ -386,9 +391,7 @@ class QueryAgent(Agent):
                 return
             self._niced = want
             self.counters["renice_flood" if want else "renice_calm"] += 1
-        from cans.agents.runtime.process import set_niceness
-
-        set_niceness(self._flood_nice if want else 0, pid=os.getpid())
+        self._set_niceness(self._flood_nice if want else 0, pid=os.getpid())
 
     def _handle(self, _key: str, request: Any) -> RangeReplyMsg:
         t0 = self._clock()

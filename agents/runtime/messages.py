@@ -1,8 +1,9 @@
 """Message schemas of the CANS bus and their msgpack codec.
 
 Every message is a frozen pydantic v2 model with ``extra="forbid"``, a ``schema_version`` (the
-current one is :data:`SCHEMA_VERSION`) and a literal ``kind`` tag that tells the messages apart on
-the wire. Units are part of the field names (``stamp_s``, ``position_m``, ``velocity_mps``,
+version of its kind, ``VERSION``: :data:`SCHEMA_VERSION`, or :data:`QUERY_SCHEMA_VERSION` for
+the range query and its columnar reply) and a literal ``kind`` tag that tells the messages
+apart on the wire. Units are part of the field names (``stamp_s``, ``position_m``, ``velocity_mps``,
 ``quat_xyzw``, ``T_world_camera_gt``, ``depth_m``); frames and conventions are those of
 ``docs/conventions.md``. Array fields hold read-only, C-contiguous numpy arrays of a fixed dtype,
 so a message cannot change after it was validated.

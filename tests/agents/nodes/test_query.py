@@ -472,6 +472,7 @@ def test_a_realtime_query_agent_is_niced_only_under_a_flood(monkeypatch):
         config=CansConfig(), store=store, runtime="realtime", agent_spec=AgentSpec(nice=19)
     )
     agent = QueryAgent(InProcessBus(), ctx)  # no setup: only the admission is exercised
+    agent._set_niceness = proc.set_niceness  # the recorder (imported when the agent was made)
     agent._admit()
     assert calls == [0]  # the first query: calm, back to 0 from the 19 the runner set
     t0 = time.monotonic()

@@ -235,7 +235,9 @@ def test_garbage_on_every_topic_is_counted_and_no_agent_dies(tmp_path, endpoint,
     agents = {
         "omnivore": dummy("Omnivore", health_period_s=0.1),
         "mapwriter": dummy("MapWriter", store="write", trigger="rate", rate_hz=200.0),
-        "query": {"store": "read", "health_period_s": 0.1},
+        # nice 0: at its default nice 19 the query agent, until its first query, can be starved
+        # past the gets' timeout on a loaded machine (as in the query flood test below)
+        "query": {"store": "read", "health_period_s": 0.1, "nice": 0},
     }
     proc, out = _run(tmp_path, endpoint, agents, watcher, keep_defaults=("query",))
     w = watcher
