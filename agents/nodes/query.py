@@ -33,6 +33,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import os
 import threading
 import time
 from pathlib import Path
@@ -42,9 +43,8 @@ import numpy as np
 
 from cans.agents.runtime.agent import Agent, RunContext
 from cans.agents.runtime.bus import Bus, Topic
-from cans.agents.runtime.messages import RangeQueryMsg, RangeReplyMsg
+from cans.agents.runtime.messages import FEATURE_KINDS, RangeQueryMsg, RangeReplyMsg
 from cans.config.errors import CansError, InputError
-from cans.config.metrics import AXES, CENTROID, QUAT_XYZW
 from cans.kvdb.live import LiveStore
 from cans.kvdb.query import range_rows
 from cans.kvdb.store import KINDS
@@ -60,91 +60,39 @@ __all__ = [
 _log = logging.getLogger(__name__)
 
 _KIND_CODE = {k: i for i, k in enumerate(KINDS)}  # the store's kind codes
+#: The share of the wall time the agent may spend answering queries; the admission rate is
+#: capped so that the queries admitted keep it below this (QueryAgent._admit).
+_BUSY_SHARE = 0.5
+#: Queries a second (admitted or not) above which a realtime query agent takes its manifest
+#: niceness (19 by default) and below which it runs at niceness 0, checked once a second
+#: (QueryAgent._renice); it stays niced at least _NICE_HOLD_S after the last busy second.
+_FLOOD_QPS = 100.0
+_NICE_HOLD_S = 5.0
+assert KINDS == FEATURE_KINDS, "the reply's kind codes are the store's"
 
 
 @functools.lru_cache(maxsize=64)
-def _layout(metrics: tuple[str, ...]) -> tuple[dict[str, int], Any, np.ndarray, np.ndarray]:
-    """Column numbers by metric name; how to take ``x y z``, ``a b c`` and ``qx qy qz qw`` out
-    of a row table: a slice when the columns are consecutive, else a list of columns (None if
-    one of them is missing); and the bounds (1, m) of an unbounded query, ``-inf`` and
+def _layout(metrics: tuple[str, ...]) -> tuple[dict[str, int], np.ndarray, np.ndarray]:
+    """Column numbers by metric name and the bounds (1, m) of an unbounded query, ``-inf`` and
     ``+inf`` (read-only templates, copied per query)."""
     col = {n: j for j, n in enumerate(metrics)}
     open_lo = np.full((1, len(metrics)), -math.inf)
     open_hi = np.full((1, len(metrics)), math.inf)
     open_lo.flags.writeable = False
     open_hi.flags.writeable = False
-    try:
-        groups = [[col[n] for n in names] for names in (CENTROID, AXES, QUAT_XYZW)]
-    except KeyError:
-        return col, None, open_lo, open_hi
-    take = tuple(
-        slice(g[0], g[-1] + 1) if g == list(range(g[0], g[0] + len(g))) else g for g in groups
-    )
-    return col, take, open_lo, open_hi
-
-
-def _columns(store: Any, names: tuple[str, ...], values: np.ndarray, fill: list[float]):
-    cols = {n: j for j, n in enumerate(store.metrics)}
-    out = np.empty((values.shape[0], len(names)))
-    for j, (n, f) in enumerate(zip(names, fill, strict=True)):
-        col = cols.get(n)
-        out[:, j] = values[:, col] if col is not None else f
-    return out
-
-
-def _unit_quaternions(q: np.ndarray) -> np.ndarray:
-    """``q`` (n, 4) scaled to unit length in place; NaN rows where the norm is 0 or not finite.
-
-    The store's ``qx qy qz qw`` are running means of the observed quaternions (dbutil's
-    updates and merges average them), so they are not unit length: in a real map 174 of 346
-    were more than 1 % off. ``quat_xyzw`` of a reply is a rotation, so it is normalised here;
-    ``values`` keeps the stored metrics as they are.
-    """
-    norm = np.sqrt(np.einsum("ij,ij->i", q, q))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q /= norm[:, None]
-    bad = ~((norm > 1e-12) & (norm < math.inf))  # NaN compares False: bad too
-    if bad.any():  # rare: skip the masked write (most of the cost) when every row is fine
-        q[bad] = math.nan
-    return q
-
-
-def _geometry(store: Any, take: Any, vals: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Centroid, axes and (unit) quaternion columns of the rows ``vals`` (:func:`_layout`)."""
-    if take is not None:  # the usual metrics: one copy each
-        cen, axe = (np.ascontiguousarray(vals[:, t]) for t in take[:2])
-        qua = np.array(vals[:, take[2]], dtype=np.float64)  # a copy: normalised in place
-        return cen, axe, _unit_quaternions(qua)
-    nan = math.nan
-    return (
-        _columns(store, CENTROID, vals, [nan] * 3),
-        _columns(store, AXES, vals, [nan] * 3),
-        _unit_quaternions(_columns(store, QUAT_XYZW, vals, [0.0, 0.0, 0.0, 1.0])),
-    )
+    return col, open_lo, open_hi
 
 
 def reply_from_store(store: Any, ids: np.ndarray, *, truncated: bool = False) -> RangeReplyMsg:
-    """The :class:`RangeReplyMsg` of features ``ids`` of ``store`` (every metric as a column).
-
-    ``centroid_m``, ``axes_m`` and ``quat_xyzw`` come from the metrics ``x y z``, ``a b c`` and
-    ``qx qy qz qw`` (NaN, or the identity quaternion, when the store lacks them).
-    """
+    """The :class:`RangeReplyMsg` of features ``ids`` of ``store`` (one column per metric)."""
     rows = store.get(np.asarray(ids, dtype=np.int64))
-    vals = np.ascontiguousarray(rows.values, dtype=np.float64)
-    metrics = tuple(store.metrics)
-    _col, take, _lo, _hi = _layout(metrics)
-    cen, axe, qua = _geometry(store, take, vals)
-    # The rows are copies (Store.get), handed over to the reply, which checks them by hand
-    # (ids and counts >= 0, kinds, shapes) instead of through the model: several times faster.
-    return RangeReplyMsg.from_columns(
+    # The rows are copies (Store.get), handed over to the reply (RangeReplyMsg.from_table)
+    return RangeReplyMsg.from_table(
         np.ascontiguousarray(rows.ids, dtype=np.int64),
         list(rows.kinds),
-        cen,
-        axe,
-        qua,
         np.ascontiguousarray(rows.n_obs, dtype=np.int64),
-        list(metrics),
-        vals,
+        list(store.metrics),
+        rows.values,
         truncated=truncated,
     )
 
@@ -196,7 +144,7 @@ def answer_query(store: Any, request: Any) -> RangeReplyMsg:
         got = "no payload" if request is None else type(request).__name__
         raise InputError(f"expected a range_query request, got {got}")
     metrics = store.metrics
-    col, take, open_lo, open_hi = _layout(metrics)
+    col, open_lo, open_hi = _layout(metrics)
     los = open_lo.copy()
     his = open_hi.copy()
     lo_row, hi_row = los[0], his[0]
@@ -221,13 +169,15 @@ def answer_query(store: Any, request: Any) -> RangeReplyMsg:
     kind = request.feature_kind
     code = -1 if kind is None else _KIND_CODE[kind]
     limit = request.limit
-    ids, kinds, vals, n_obs, n_match = range_rows(
-        store, los, his, np.array(bounded, dtype=np.int64), code, limit
-    )
-    cen, axe, qua = _geometry(store, take, vals)
+    rows = range_rows(store, los, his, np.array(bounded, dtype=np.int64), code, limit)
     # the arrays are new (gathered from the table), handed over to the reply
-    return RangeReplyMsg.from_columns(
-        ids, kinds, cen, axe, qua, n_obs, list(metrics), vals, truncated=n_match > limit
+    return RangeReplyMsg.from_table(
+        rows.ids,
+        rows.kind_codes,
+        rows.n_obs,
+        metrics,
+        rows.values,
+        truncated=rows.n_match > limit,
     )
 
 
@@ -246,10 +196,13 @@ class TokenBucket:
         self._t = time.monotonic()
         self._lock = threading.Lock()
 
-    def take(self) -> bool:
+    def take(self, rate: float | None = None) -> bool:
+        """One token if there is one; ``rate`` (> 0, at most :attr:`rate`) refills at a lower
+        rate than the configured one from now on (the caller's current capacity)."""
         with self._lock:
             now = time.monotonic()
-            self._tokens = min(self.burst, self._tokens + (now - self._t) * self.rate)
+            r = self.rate if rate is None else min(self.rate, rate)
+            self._tokens = min(self.burst, self._tokens + (now - self._t) * r)
             self._t = now
             if self._tokens >= 1.0:
                 self._tokens -= 1.0
@@ -260,8 +213,10 @@ class TokenBucket:
 class QueryAgent(Agent):
     """Answers :class:`RangeQueryMsg` queries on ``kvdb/query`` (module notes).
 
-    Counters: ``queries``, ``query_errors`` (refused queries), ``query_overloaded`` (beyond
-    ``max_queries_per_s`` of its manifest entry: an immediate ``overloaded`` error reply),
+    Counters: ``queries``, ``query_errors`` (refused queries), ``renice_flood`` and
+    ``renice_calm`` (the changes of niceness by load, :meth:`_renice`), ``query_overloaded`` (beyond
+    ``max_queries_per_s`` of its manifest entry, or beyond what it answers in half of the
+    time at its recent answer time: an immediate ``overloaded`` error reply),
     ``features_sent``, ``direct_endpoint_failed`` (1 when its own endpoint could not be bound),
     ``direct_bus_dropped`` (malformed requests that came in on its own endpoint).
 
@@ -289,8 +244,24 @@ class QueryAgent(Agent):
         self._listen = [] if spec is None else list(spec.listen)
         rate = 500.0 if spec is None else float(spec.max_queries_per_s)
         self._bucket = TokenBucket(rate, max(10.0, rate / 10))
+        # the wall time of an answer (EWMA, s): queries are admitted at most at the rate
+        # that keeps answering to _BUSY_SHARE of the time (see _admit)
+        self._answer_s = 0.0
+        self._clock = time.perf_counter
+        # niceness by load (realtime only, see _renice): the manifest's under a flood, 0 else
+        self._flood_nice = 0 if spec is None else int(spec.nice)
+        self._arrivals = 0
+        self._window_t = time.monotonic()
+        self._niced_until = 0.0
+        self._niced: bool | None = None  # unknown until the first check
+        # imported here, not on Zenoh's thread at the first query: in an agent process the
+        # runner module is __main__, so the import loads it a second time
+        from cans.agents.runtime.process import set_niceness
+
+        self._set_niceness = set_niceness
         self._overloaded = RangeReplyMsg.failure(
-            f"overloaded: more than {rate:g} queries/s; retry later"
+            f"overloaded: more queries than the agent answers now (at most {rate:g}/s, less "
+            "while answers are slow); retry later"
         )
 
     def setup(self) -> None:
@@ -312,7 +283,9 @@ class QueryAgent(Agent):
         realtime = self.context.runtime == "realtime"
         if realtime and self._source is not None:
             self._source.start_background()  # new generations indexed off the query's thread
-        self._queryable = self.bus.declare_queryable(Topic.QUERY, self._handle, admit=self._admit)
+        self._queryable = self.bus.declare_queryable(
+            Topic.QUERY, self._handle, admit=self._admit, direct=True
+        )
         if self._listen and realtime:
             self._open_direct()
 
@@ -330,7 +303,9 @@ class QueryAgent(Agent):
         )
         try:
             self._direct = ZenohBus(cfg)
-            self._direct.declare_queryable(Topic.QUERY, self._handle, admit=self._admit)
+            self._direct.declare_queryable(
+                Topic.QUERY, self._handle, admit=self._admit, direct=True
+            )
             # a client connected here sees no other agent: the token tells it the robot name
             # (a liveliness query on cans/*/alive/*) and that the query agent is up
             self._direct.declare_token(self.name)
@@ -372,14 +347,63 @@ class QueryAgent(Agent):
 
     def _admit(self) -> RangeReplyMsg | None:
         """The rate limit, before the request is even decoded: None, or the ``overloaded``
-        reply (immutable, so the bus encodes it once)."""
-        if self._bucket.take():
+        reply (immutable, so the bus encodes it once).
+
+        The limit is ``max_queries_per_s``, or less when answers take longer: at most
+        ``_BUSY_SHARE / answer time`` queries a second, the answer time being the wall time
+        of the recent answers (an EWMA), which grows when the cores are short. Queries reach
+        the agent one after the other on each link, so admitting more than it can answer
+        only queues them: under a 2000 q/s flood of 400-feature queries the answered probes
+        waited seconds behind the queue (docs/bus.md, "Query round trip, version 2").
+        """
+        if self._flood_nice and self.context.runtime == "realtime":
+            self._renice()
+        a = self._answer_s
+        if self._bucket.take(_BUSY_SHARE / a if a > 0 else None):
             return None
         with self._lock:
             self.counters["query_overloaded"] += 1
         return self._overloaded
 
+    def _renice(self) -> None:
+        """Niceness by load, checked once a second from the queries' arrivals: the manifest's
+        niceness (the pipeline first) while more than :data:`_FLOOD_QPS` queries a second
+        arrive and for :data:`_NICE_HOLD_S` after, niceness 0 otherwise.
+
+        At niceness 19 a query waited for the CPU the pipeline left: during a replay on a
+        loaded machine the probes took p50 0.39-1.07 s, against 1.5-7.5 ms at niceness 0; a
+        2000 q/s flood at niceness 0 cost more of the frame rate (docs/bus.md, "Query round
+        trip, version 2"). A client's occasional queries get the first, a flood the second.
+        """
+        with self._lock:
+            self._arrivals += 1
+            now = time.monotonic()
+            dt = now - self._window_t
+            if dt < 1.0 and self._niced is not None:
+                return
+            # the first query finds the runner's niceness and a window of no length: calm
+            busy = self._niced is not None and self._arrivals / max(dt, 1e-3) > _FLOOD_QPS
+            self._arrivals, self._window_t = 0, now
+            if busy:
+                self._niced_until = now + _NICE_HOLD_S
+            want = busy or now < self._niced_until
+            if want == self._niced:
+                return
+            self._niced = want
+            self.counters["renice_flood" if want else "renice_calm"] += 1
+        self._set_niceness(self._flood_nice if want else 0, pid=os.getpid())
+
     def _handle(self, _key: str, request: Any) -> RangeReplyMsg:
+        t0 = self._clock()
+        try:
+            return self._answer(request)
+        finally:
+            dt = self._clock() - t0
+            self._answer_s = (
+                dt if self._answer_s == 0 else self._answer_s + 0.1 * (dt - self._answer_s)
+            )
+
+    def _answer(self, request: Any) -> RangeReplyMsg:
         with self._lock:
             self.counters["queries"] += 1
             try:

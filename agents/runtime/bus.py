@@ -44,6 +44,7 @@ from cans.config.errors import CansError, ConfigError, InputError
 
 __all__ = [
     "KEY_PREFIX",
+    "SHARED_MEMORY_DEFAULT",
     "Bus",
     "BusError",
     "Codec",
@@ -617,13 +618,23 @@ class Bus(ABC):
 
     @abstractmethod
     def declare_queryable(
-        self, topic: str, handler: QueryHandler, *, admit: Callable[[], Any] | None = None
+        self,
+        topic: str,
+        handler: QueryHandler,
+        *,
+        admit: Callable[[], Any] | None = None,
+        direct: bool = False,
     ) -> Subscription:
         """Answer queries on ``cans/<robot>/<topic>`` with ``handler(key, request)``.
 
         ``admit``, when given, is called first, before the request is decoded: None lets the
         query through to ``handler``; a message is the reply instead (load shedding that costs
         no decoding; a message returned again and again is encoded once).
+
+        ``direct=True`` runs ``admit`` and ``handler`` on the thread that received the query
+        (Zenoh's network thread) instead of handing each query over to a Python thread: one
+        thread wake-up less per query, for handlers that are short and never block (the query
+        agent's). The in-process bus answers synchronously either way.
         """
 
     def get(
@@ -637,7 +648,9 @@ class Bus(ABC):
         """Query every queryable matching ``cans/<robot>/<topic>`` and return their replies.
 
         ``request`` is encoded with the codec (``None`` sends no payload). Undecodable replies are
-        counted and left out; error replies come back with :attr:`Reply.error` set.
+        counted and left out, except a reply of another schema version, which comes back as
+        an error reply ``a reply of another version (version: ...)`` naming both versions;
+        error replies come back with :attr:`Reply.error` set.
         """
         payload = None if request is None else self._encode(request)
         return self.get_bytes(topic, payload, robot=robot, timeout_s=timeout_s)
@@ -711,6 +724,13 @@ def _parse_liveliness_key(key: str) -> tuple[str, str] | None:
     if len(parts) == 4 and parts[0] == KEY_PREFIX and parts[2] == _ALIVE:
         return parts[1], parts[3]
     return None
+
+
+def _other_version(why: str) -> str:
+    """The error of a reply that decodes but is of another schema version (``why``: the
+    decoder's ``"version: ..."``): kept as an error reply rather than dropped, so the caller
+    learns that it and the answering side are of different builds."""
+    return f"a reply of another version ({why})"[:1000]
 
 
 def _malformed(why: str) -> str:
@@ -791,7 +811,12 @@ class InProcessBus(Bus):
         return self._own(self.network.add("sub", pattern, (self, callback)))
 
     def declare_queryable(
-        self, topic: str, handler: QueryHandler, *, admit: Callable[[], Any] | None = None
+        self,
+        topic: str,
+        handler: QueryHandler,
+        *,
+        admit: Callable[[], Any] | None = None,
+        direct: bool = False,
     ) -> Subscription:
         self._check_open()
         _check_handlers(handler, admit)
@@ -820,6 +845,8 @@ class InProcessBus(Bus):
             if reply.ok:
                 ok, msg = self._decode(reply.key, reply.message, "reply:")
                 if not ok:
+                    if msg.startswith("version:"):  # the answer of another build: say so
+                        replies.append(Reply(reply.key, error=_other_version(msg)))
                     continue
                 reply = Reply(reply.key, msg)
             replies.append(reply)
@@ -1068,6 +1095,10 @@ def _endpoint_list(value: Sequence[str], what: str) -> list[str]:
     return list(value)
 
 
+#: Whether a :class:`ZenohBus` opened without ``shared_memory=`` uses Zenoh's shared memory.
+#: The agents rely on it (frames); the test suite sets it to False for its own process.
+SHARED_MEMORY_DEFAULT = True
+
 #: The Zenoh buses not closed yet (strong references: a forgotten bus is closed at exit).
 _OPEN_BUSES: set[ZenohBus] = set()
 
@@ -1115,8 +1146,11 @@ class ZenohBus(Bus):
         Override the endpoints of ``config`` (see :func:`zenoh_config`).
     codec : Codec, optional
         Message codec; defaults to :mod:`cans.agents.runtime.messages`.
-    shared_memory : bool
-        Zenoh's shared-memory transport (see :func:`zenoh_config`).
+    shared_memory : bool, optional
+        Zenoh's shared-memory transport (see :func:`zenoh_config`); default
+        :data:`SHARED_MEMORY_DEFAULT` (on). A process that opened a session with it leaves
+        that session's segments in ``/dev/shm`` when it ends (Zenoh does not remove them), so
+        the test suite turns the default off for its own process (``tests/conftest.py``).
 
     Notes
     -----
@@ -1140,9 +1174,11 @@ class ZenohBus(Bus):
         listen: Sequence[str] | None = None,
         connect: Sequence[str] | None = None,
         codec: Codec | None = None,
-        shared_memory: bool = True,
+        shared_memory: bool | None = None,
     ) -> None:
         super().__init__(config, codec=codec)
+        if shared_memory is None:
+            shared_memory = SHARED_MEMORY_DEFAULT
         import zenoh
 
         self._z = zenoh
@@ -1226,7 +1262,12 @@ class ZenohBus(Bus):
         return self._own(pattern, self._session.declare_subscriber(pattern, on_sample))
 
     def declare_queryable(
-        self, topic: str, handler: QueryHandler, *, admit: Callable[[], Any] | None = None
+        self,
+        topic: str,
+        handler: QueryHandler,
+        *,
+        admit: Callable[[], Any] | None = None,
+        direct: bool = False,
     ) -> Subscription:
         self._check_open()
         _check_handlers(handler, admit)
@@ -1264,7 +1305,9 @@ class ZenohBus(Bus):
                     except self._z.ZError:
                         pass
 
-        return self._own(qkey, self._session.declare_queryable(qkey, on_query))
+        # direct: the callback runs on the receiving thread (zenoh-python's indirect=False)
+        target = self._z.handlers.Callback(on_query, indirect=False) if direct else on_query
+        return self._own(qkey, self._session.declare_queryable(qkey, target))
 
     def _serve(self, query: Any, key: str, reply_key: Any, handler: QueryHandler) -> None:
         """Decode, answer and reply to one query; ``reply_key`` is the queryable's own
@@ -1320,6 +1363,8 @@ class ZenohBus(Bus):
                 ok, msg = self._decode(key, r.ok.payload.to_bytes(), "reply:")
                 if ok:
                     replies.append(Reply(key, msg))
+                elif msg.startswith("version:"):  # the answer of another build: say so
+                    replies.append(Reply(key, error=_other_version(msg)))
             else:
                 text = r.err.payload.to_bytes().decode("utf-8", "replace")
                 replies.append(Reply(selector, error=text))

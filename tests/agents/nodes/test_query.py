@@ -73,7 +73,8 @@ def test_answers_equal_a_brute_force_filter():
             rows = store.get(rep.ids)
             np.testing.assert_array_equal(rep.values, rows.values)
             np.testing.assert_array_equal(rep.centroid_m, rows.values[:, :3])
-            assert list(rep.kinds) == list(rows.kinds)
+            assert rep.kind_names == list(rows.kinds)
+            assert rep.kinds.dtype == np.uint8 and rep.columns.shape == (len(METRICS), len(rep))
     assert used_index == 300  # every answer came from the k-vector index, not a scan
 
 
@@ -100,7 +101,7 @@ def test_the_agent_replies_with_errors_and_never_dies():
     bus, agent = _agent(store)
     (r,) = bus.get(Topic.QUERY, RangeQueryMsg(bounds={"nope": [0, 1]}))
     assert r.ok and "unknown metric(s) nope" in r.message.error and len(r.message) == 0
-    base = {"kind": "range_query", "schema_version": 1, "feature_kind": None}
+    base = {"kind": "range_query", "schema_version": 2, "feature_kind": None}
     malformed = [
         b"\xc1garbage",
         b"",
@@ -108,13 +109,16 @@ def test_the_agent_replies_with_errors_and_never_dies():
         msgpack.packb({**base, "bounds": {}, "limit": MAX_QUERY_LIMIT + 1}),  # huge limit
         msgpack.packb({**base, "bounds": {"x": [0.0]}, "limit": 10}),  # one bound
         msgpack.packb({**base, "bounds": {}, "limit": 10, "schema_version": 99}),
+        msgpack.packb({**base, "bounds": {}, "limit": 10, "schema_version": 1}),  # an old client
     ]
     for raw in malformed:
         (r,) = bus.get_bytes(Topic.QUERY, raw or None)
         if raw:
             assert not r.ok and "malformed request" in r.error
+    # the old client's error says which version this agent speaks
+    assert "schema_version 1 is not supported (this build reads range_query version 2" in r.error
     assert agent.counters["query_errors"] == 2  # the unknown metric and the empty payload
-    assert bus.dropped_total() == 5
+    assert bus.dropped_total() == 6
     q = RangeQueryMsg(bounds={"x": [-1, 1]}, limit=MAX_QUERY_LIMIT)
     (r,) = bus.get(Topic.QUERY, q)
     np.testing.assert_array_equal(r.message.ids, truth(store, q))
@@ -198,7 +202,9 @@ def test_cans_query_end_to_end_over_shared_memory(tmp_path, capsys):
             ]
             cmd += [str(tmp_path), "--config-file", str(cfg), "--connect", w.endpoint]
             cmd += ["--run-id", run]
-            procs.append(subprocess.Popen(cmd, env=env(), cwd=ROOT))
+            # a session of its own, as the supervisor starts agents: the query agent renices
+            # its session's autogroup (nice 19), which would otherwise be this test's too
+            procs.append(subprocess.Popen(cmd, env=env(), cwd=ROOT, start_new_session=True))
             w.wait_alive(name)
             w.wait(lambda: "mapwriter" in w.health, what="a mapwriter health report")
         n_at_query_start = w.health["mapwriter"].counters.get("features", 0)
@@ -435,6 +441,70 @@ def test_areas_of_a_class_are_one_more_range_of_a_query():
     rep = answer_query(s, req)
     want = [i for i in range(60) if v[i, jc] == flat and -0.5 <= v[i, 0] <= 1.0]
     assert rep.ids.tolist() == want and want
-    assert set(rep.kinds) == {"area"}
+    assert set(rep.kind_names) == {"area"}
     back = RangeReplyMsg.model_validate(rep.model_dump())  # the reply's schema takes "area"
-    assert back.kinds == rep.kinds
+    assert back.kind_names == rep.kind_names
+
+
+def test_slow_answers_lower_the_admission_rate():
+    """Queries are admitted at most at the rate that keeps answering to half of the time."""
+    import time
+
+    from cans.agents.nodes.query import _BUSY_SHARE, TokenBucket
+    from cans.config.launch import AgentSpec
+
+    b = TokenBucket(1000.0, 10.0)
+    assert all(b.take() for _ in range(10)) and not b.take()  # the burst, then empty
+    time.sleep(0.02)  # 20 tokens at the configured rate (capped at the burst of 10) ...
+    assert not b.take(rate=1e-6)  # ... none at a capacity of one answer a week
+    time.sleep(0.02)
+    assert b.take()  # the configured rate again
+    store = random_store(np.random.default_rng(8), 30)
+    bus = InProcessBus()
+    ctx = RunContext(config=CansConfig(), store=store, agent_spec=AgentSpec(max_queries_per_s=1e4))
+    agent = QueryAgent(bus, ctx)
+    agent.setup()
+    q = RangeQueryMsg(bounds={"x": [-1, 1]})
+    for _ in range(5):
+        assert bus.get(Topic.QUERY, q)[0].message.error is None
+    assert 0 < agent._answer_s < 1.0  # measured from the answers
+    ticks = iter(range(0, 10**9, 10))
+    agent._clock = lambda: float(next(ticks))  # every answer now takes 10 s of wall time
+    replies = [bus.get(Topic.QUERY, q)[0].message for _ in range(2000)]
+    refused = sum(r.error is not None and r.error.startswith("overloaded") for r in replies)
+    # one admitted every 10 / _BUSY_SHARE s: the burst of 1000 tokens at most passes
+    assert refused >= 2000 - 1000 and _BUSY_SHARE == 0.5
+    assert agent._answer_s == pytest.approx(10.0, rel=0.01)
+    assert agent.counters["query_overloaded"] == refused
+
+
+def test_a_realtime_query_agent_is_niced_only_under_a_flood(monkeypatch):
+    """Niceness 0 for a client's occasional queries, the manifest's (19) under a flood."""
+    import time
+
+    import cans.agents.nodes.query as qmod
+    import cans.agents.runtime.process as proc
+    from cans.config.launch import AgentSpec
+
+    calls = []
+    monkeypatch.setattr(proc, "set_niceness", lambda nice, pid=None: calls.append(nice))
+    monkeypatch.setattr(qmod, "_NICE_HOLD_S", 0.0)
+    store = random_store(np.random.default_rng(9), 20)
+    ctx = RunContext(
+        config=CansConfig(), store=store, runtime="realtime", agent_spec=AgentSpec(nice=19)
+    )
+    agent = QueryAgent(InProcessBus(), ctx)  # no setup: only the admission is exercised
+    agent._set_niceness = proc.set_niceness  # the recorder (imported when the agent was made)
+    agent._admit()
+    assert calls == [0]  # the first query: calm, back to 0 from the 19 the runner set
+    t0 = time.monotonic()
+    while len(calls) < 2 and time.monotonic() - t0 < 5:  # > 100 queries in a second
+        agent._admit()
+    assert calls == [0, 19] and agent.counters["renice_flood"] == 1
+    time.sleep(1.05)
+    agent._admit()  # one query in the last second: calm again
+    assert calls == [0, 19, 0] and agent.counters["renice_calm"] == 2
+    lockstep = QueryAgent(InProcessBus(), RunContext(config=CansConfig(), store=store))
+    for _ in range(300):
+        lockstep._admit()
+    assert calls == [0, 19, 0]  # never in a lockstep run (or a test's own process)

@@ -702,15 +702,12 @@ def test_zenoh_range_query_with_real_messages(zpair):
             keep &= (col >= lo) & (col <= hi)
         ids = np.flatnonzero(keep)[: q.limit]
         n = len(ids)
-        return RangeReplyMsg(
-            ids=ids.astype(np.int64),
-            kinds=["ellipsoid"] * n,
-            centroid_m=centroids[ids],
-            axes_m=np.ones((n, 3)),
-            quat_xyzw=np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)),
-            n_obs=np.ones(n, np.int64),
-            metric_names=[],
-            values=np.zeros((n, 0)),
+        return RangeReplyMsg.from_table(
+            ids.astype(np.int64),
+            ["ellipsoid"] * n,
+            np.ones(n, np.int64),
+            ["x", "y", "z"],
+            centroids[ids],
             truncated=bool(keep.sum() > q.limit),
         )
 
@@ -801,8 +798,8 @@ from cans.agents.runtime.bus import ZenohBus
 from cans.config.bus import BusConfig
 
 ep = sys.argv[1]
-router = ZenohBus(BusConfig(mode="router", listen=[ep], connect=[]))
-client = ZenohBus(BusConfig(mode="client", listen=[], connect=[ep]))
+router = ZenohBus(BusConfig(mode="router", listen=[ep], connect=[]), shared_memory=False)
+client = ZenohBus(BusConfig(mode="client", listen=[], connect=[ep]), shared_memory=False)
 router.subscribe("goal", lambda key, msg: None)
 router.subscribe_liveliness(lambda robot, agent, alive: None, history=False)
 router.declare_queryable("kvdb/query", lambda key, request: None)
@@ -829,3 +826,17 @@ def test_a_process_that_never_closes_its_buses_still_exits():
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert "leaving without close" in proc.stdout
+
+
+def test_a_reply_of_another_version_is_an_error_reply_not_nothing():
+    """A build answering in another schema version: the caller learns why, it does not see an
+    empty answer (docs/wire-format.md, Versioning)."""
+    from cans.agents.runtime.messages import QUERY_SCHEMA_VERSION
+
+    bus = InProcessBus()
+    old = RangeReplyMsg.model_construct(**{**dict(RangeReplyMsg.failure("x")), "schema_version": 1})
+    bus.declare_queryable(Topic.QUERY, lambda _k, _r: old)
+    (r,) = bus.get(Topic.QUERY, RangeQueryMsg())
+    assert not r.ok and r.error.startswith("a reply of another version (version: range_reply")
+    assert f"this build reads range_reply version {QUERY_SCHEMA_VERSION}" in r.error
+    assert bus.drop_summary()  # and counted
