@@ -88,6 +88,12 @@ class SyntheticConfig(Section):
     colour_noise: float = Field(
         2.0, ge=0, le=50, description="Gaussian colour noise sigma, 8-bit levels"
     )
+    colour_gain_sigma: float = Field(
+        0.02,
+        ge=0,
+        le=0.5,
+        description="Sigma of the log of a per-frame colour gain (auto exposure), 0 = none",
+    )
     gyro_noise_density: float = Field(
         8.7e-5, ge=0, description="Gyro white noise density, rad/s/sqrt(Hz)"
     )

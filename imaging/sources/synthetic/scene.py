@@ -42,7 +42,9 @@ Depth noise (applied to the exact ray-cast depth z, in this order)
 3. Invalid (0) outside 0.5–4.5 m (tested on the noisy value), where the incidence angle is
    grazing (cos θ < 0.1), on depth edges (a pixel whose exact depth differs from one of its
    4-neighbours by more than 5 cm is dropped with probability 0.6) and at random (0.2 %).
-Colour: Gaussian noise of σ = 2 levels per channel, rounded and clipped to uint8.
+Colour: a per-frame gain exp(σ_g n), n ~ N(0, 1) drawn once per frame, σ_g = 0.02 (a camera's
+auto exposure: the whole image 2 % brighter or darker from one frame to the next), then Gaussian
+noise of σ = 2 levels per channel, rounded and clipped to uint8.
 All of these are settings of ``imaging.sources.synthetic`` (:class:`~cans.config.imaging.SyntheticConfig`).
 
 IMU (camera optical frame)
@@ -67,7 +69,7 @@ each pixel's centre ray, -1 for background, **for every pixel, whether its depth
 Determinism
 -----------
 Everything derives from ``numpy.random.default_rng([seed, stream, frame])``: the scene, the IMU
-bias, and per frame the depth noise, colour noise and IMU noise. Frame k is the same whatever was
+bias, and per frame the depth noise, colour gain, colour noise and IMU noise. Frame k is the same whatever was
 read before, and the same seed gives byte-identical frames in every run and process.
 """
 
@@ -118,6 +120,7 @@ _STREAM_DEPTH = 3
 _STREAM_COLOUR = 4
 _STREAM_IMU = 5
 _STREAM_TRAJECTORY = 6
+_STREAM_GAIN = 8  # 7 is the active source's tracking error (active.py)
 
 _ROOM_LO = (-3.0, -3.0, 0.0)
 _ROOM_HI = (3.0, 3.0, 3.0)
@@ -984,6 +987,17 @@ class SyntheticSource(Source):
         accel = accel + self._accel_bias + noise[:, 3:] * (self.config.accel_noise_density * sq)
         return np.column_stack([t, gyro, accel])
 
+    def colour_gain(self, k: int) -> float:
+        """Frame ``k``'s colour gain ``exp(colour_gain_sigma · n)``, n ~ N(0, 1) of its own
+        stream (1.0 when ``colour_gain_sigma`` is 0): the whole image is scaled by it before
+        the colour noise, as a camera's auto exposure does from one frame to the next."""
+        k = self._check_index(k)
+        sg = self.config.colour_gain_sigma
+        if sg <= 0:
+            return 1.0
+        n = np.random.default_rng([self.seed, _STREAM_GAIN, k]).standard_normal()
+        return float(np.exp(sg * n))
+
     def frame(self, k: int) -> RGBDFrame:
         """Render frame ``k`` (random access; the same result whatever was read before)."""
         k = self._check_index(k)
@@ -999,6 +1013,9 @@ class SyntheticSource(Source):
             depth_scale=self.intrinsics.depth_scale,
         )
         rgb = view.rgb
+        gain = self.colour_gain(k)
+        if gain != 1.0:
+            rgb *= np.float32(gain)  # view.rgb is this frame's own array
         noise = np.zeros((1, 1, 1), dtype=np.float32)
         if cfg.colour_noise > 0:
             crng = np.random.default_rng([self.seed, _STREAM_COLOUR, k])

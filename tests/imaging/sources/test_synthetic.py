@@ -517,3 +517,26 @@ def test_bad_arguments():
     bare = RGBDFrame(0, 0.0, frame.rgb, frame.depth_m, frame.intrinsics)
     with pytest.raises(InputError, match="labels"):
         object_pixels(bare, 0)
+
+
+def test_colour_gain_scales_the_image_per_frame():
+    # The gain of frame k is exp(sigma n_k): the image without colour noise is the gain-free one
+    # times that factor (within the rounding to levels), and the log gains have sigma's spread.
+    plain = SyntheticSource(4, SyntheticConfig(colour_noise=0.0, colour_gain_sigma=0.0), width=W,
+                            height=H)  # fmt: skip
+    gained = SyntheticSource(4, SyntheticConfig(colour_noise=0.0, colour_gain_sigma=0.05),
+                             width=W, height=H)  # fmt: skip
+    assert plain.colour_gain(3) == 1.0
+    g = gained.colour_gain(3)
+    assert g != 1.0 and g == gained.colour_gain(3)  # one draw per frame, random access
+    a = plain.frame(3).rgb.astype(np.float64)
+    b = gained.frame(3).rgb.astype(np.float64)
+    inside = (a * g < 254) & (a > 0)
+    assert np.abs(b[inside] - a[inside] * g).max() <= 1.0
+    many = SyntheticSource(4, SyntheticConfig(colour_gain_sigma=0.02), frames=400)
+    logs = np.log([many.colour_gain(k)
+                   for k in range(400)])  # fmt: skip
+    assert abs(logs.mean()) < 4 * 0.02 / np.sqrt(400)
+    assert logs.std() == pytest.approx(0.02, rel=0.15)
+    # depth does not depend on the gain
+    np.testing.assert_array_equal(plain.frame(3).depth_m, gained.frame(3).depth_m)
