@@ -23,26 +23,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from cans.slam.evaluation import (
-    evaluate_trajectories,
-    read_tum_trajectory,
-    umeyama_alignment,
-    write_tum_trajectory,
-)
+from cans.slam.evaluation import evaluate_trajectories, read_tum_trajectory, write_tum_trajectory
 from cans.slam.loop import LoopCloser
 from cans.slam.posegraph import edge_covariance_from_information
-from cans.slam.vo_eval import trajectory_from_poses
+from cans.slam.vo_eval import ate_split, poses_from_trajectory, trajectory_from_poses
 
-__all__ = ["close_loops"]
-
-
-def _poses(traj) -> np.ndarray:
-    T = np.tile(np.eye(4), (len(traj), 1, 1))
-    T[:, :3, :3] = Rotation.from_quat(traj.quat_xyzw).as_matrix()
-    T[:, :3, 3] = traj.positions_m
-    return T
+__all__ = ["close_loops", "false_closures"]
 
 
 def close_loops(run_dir, frame_at=None, *, verify_scale: float = 30.0):
@@ -50,7 +37,7 @@ def close_loops(run_dir, frame_at=None, *, verify_scale: float = 30.0):
     corrected poses. ``frame_at(k)`` gives frame ``k`` of the source (an ``RGBDFrame``) for the
     image check; None: no check."""
     run = Path(run_dir)
-    online = _poses(read_tum_trajectory(run / "trajectory.tum"))
+    online = poses_from_trajectory(read_tum_trajectory(run / "trajectory.tum"))
     lines = (run / "features.jsonl").read_text().splitlines()
     verify = None
     if frame_at is not None:
@@ -83,6 +70,21 @@ def close_loops(run_dir, frame_at=None, *, verify_scale: float = 30.0):
         lc.add_frame(k, online[k], c, a, col)
     corrected = np.array([lc.corrected_pose(k, T) for k, T in enumerate(online)])
     return lc, online, corrected
+
+
+def false_closures(
+    lc: LoopCloser, corrected: np.ndarray, truth: np.ndarray, *, tolerance_m: float = 0.1
+) -> int:
+    """Closures of ``lc`` whose corrected relative pose (anchor to key keyframe) is more than
+    ``tolerance_m`` from the true one; ``corrected`` and ``truth`` are (n, 4, 4) poses of the
+    run's frames (:func:`close_loops`, the source's ground truth)."""
+    n = 0
+    for cl in lc.closures:
+        e = np.linalg.inv(np.linalg.inv(truth[cl.anchor]) @ truth[cl.key]) @ (
+            np.linalg.inv(corrected[cl.anchor]) @ corrected[cl.key]
+        )
+        n += bool(np.linalg.norm(e[:3, 3]) > tolerance_m)
+    return n
 
 
 def _main(argv: list[str] | None = None) -> int:
@@ -121,25 +123,18 @@ def _main(argv: list[str] | None = None) -> int:
     for name, P in (("online", online), ("corrected", corrected)):
         est = trajectory_from_poses(traj.stamps_s, P)
         r = evaluate_trajectories(gt, est, max_dt_s=1e-3)
-        R, t, _ = umeyama_alignment(P[:, :3, 3], gp[:, :3, 3])
-        err = np.linalg.norm(P[:, :3, 3] @ R.T + t - gp[:, :3, 3], axis=1)
-        first, rest = err[: a.lap], err[a.lap :]
+        first, rest = ate_split(P, gp, a.lap)
         out[name] = {
             "ate_rmse_m": r.ate_rmse_m,
             "rotation_rmse_deg": r.rotation_rmse_deg,
-            "ate_first_lap_m": float(np.sqrt(np.mean(first**2))),
-            "ate_after_first_lap_m": float(np.sqrt(np.mean(rest**2))) if len(rest) else None,
+            "ate_first_lap_m": first,
+            "ate_after_first_lap_m": None if np.isnan(rest) else rest,
         }
-    false = 0
-    for cl in lc.closures:
-        e = np.linalg.inv(np.linalg.inv(gp[cl.anchor]) @ gp[cl.key]) @ (
-            np.linalg.inv(corrected[cl.anchor]) @ corrected[cl.key]
-        )
-        false += bool(np.linalg.norm(e[:3, 3]) > 0.1)
-    out["false_closures"] = false
+    out["false_closures"] = false_closures(lc, corrected, gp)
     if a.write:
         write_tum_trajectory(
-            Path(a.run) / "trajectory_loop.tum", trajectory_from_poses(traj.stamps_s, corrected)
+            Path(a.run) / "trajectory_loop.tum",
+            trajectory_from_poses(traj.stamps_s, corrected),
         )
     print(json.dumps(out))
     return 0

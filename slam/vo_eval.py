@@ -26,7 +26,15 @@ from cans.imaging.frames import RGBDFrame
 from cans.slam.evaluation import EvalResult, Trajectory, evaluate_trajectories
 from cans.slam.odometry import OdometryResult, VisualOdometry, frame_gap
 
-__all__ = ["OdometryRun", "orb_baseline_ms", "run_odometry", "trajectory_from_poses"]
+__all__ = [
+    "OdometryRun",
+    "ate_split",
+    "motion_ratios",
+    "orb_baseline_ms",
+    "poses_from_trajectory",
+    "run_odometry",
+    "trajectory_from_poses",
+]
 
 
 def trajectory_from_poses(stamps_s: np.ndarray, poses: np.ndarray) -> Trajectory:
@@ -41,6 +49,97 @@ def trajectory_from_poses(stamps_s: np.ndarray, poses: np.ndarray) -> Trajectory
         return Trajectory(stamps, np.zeros((0, 3)), np.zeros((0, 4)))
     quat = Rotation.from_matrix(P[:, :3, :3]).as_quat()
     return Trajectory(stamps, P[:, :3, 3].copy(), quat)
+
+
+def poses_from_trajectory(traj: Trajectory) -> np.ndarray:
+    """(n, 4, 4) ``T_world_camera`` of a :class:`Trajectory` (the inverse of
+    :func:`trajectory_from_poses`)."""
+    if not isinstance(traj, Trajectory):
+        raise InputError(f"traj: expected a Trajectory, got {type(traj).__name__}")
+    T = np.tile(np.eye(4), (len(traj), 1, 1))
+    if len(traj):
+        T[:, :3, :3] = Rotation.from_quat(traj.quat_xyzw).as_matrix()
+        T[:, :3, 3] = traj.positions_m
+    return T
+
+
+def _check_pose_stack(P: object, name: str) -> np.ndarray:
+    A = np.asarray(P, dtype=np.float64)
+    if A.ndim != 3 or A.shape[1:] != (4, 4):
+        raise InputError(f"{name}: expected (n, 4, 4) poses, got shape {A.shape}")
+    if not np.all(np.isfinite(A)):
+        raise InputError(f"{name}: poses must be finite (NaN or inf found)")
+    return A
+
+
+def motion_ratios(est_poses: np.ndarray, gt_poses: np.ndarray) -> tuple[float, float]:
+    """Summed per-frame motion of an estimate over that of the truth.
+
+    Parameters
+    ----------
+    est_poses, gt_poses : numpy.ndarray
+        (n, 4, 4) ``T_world_camera`` of the same n frames, n ≥ 2 (each in its own world: only
+        the increments between consecutive frames are compared, no alignment).
+
+    Returns
+    -------
+    (float, float)
+        ``Σ|Δt_est| / Σ|Δt_true|`` (translation of each increment, metres) and
+        ``Σ|Δθ_est| / Σ|Δθ_true|`` (its rotation angle): 1 for an unbiased estimate, below 1
+        when the estimate under-estimates every frame's motion (issue 14's odometry target:
+        within 0.5 % of 1). NaN where the truth does not move.
+    """
+    E = _check_pose_stack(est_poses, "est_poses")
+    G = _check_pose_stack(gt_poses, "gt_poses")
+    if len(E) != len(G) or len(E) < 2:
+        raise InputError(
+            f"est_poses, gt_poses: expected the same number (>= 2) of poses, got {len(E)} and {len(G)}"
+        )
+
+    def steps(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        R0, R1 = P[:-1, :3, :3], P[1:, :3, :3]
+        dt = np.einsum("nji,nj->ni", R0, P[1:, :3, 3] - P[:-1, :3, 3])
+        cos = (np.einsum("nji,nji->n", R0, R1) - 1.0) / 2.0
+        return np.linalg.norm(dt, axis=1), np.arccos(np.clip(cos, -1.0, 1.0))
+
+    et, er = steps(E)
+    gt, gr = steps(G)
+    st, sr = gt.sum(), gr.sum()
+    return (
+        float(et.sum() / st) if st > 0 else float("nan"),
+        float(er.sum() / sr) if sr > 0 else float("nan"),
+    )
+
+
+def ate_split(est_poses: np.ndarray, gt_poses: np.ndarray, first: int) -> tuple[float, float]:
+    """ATE RMSE (metres) of the first ``first`` frames and of the rest, after one Umeyama SE(3)
+    alignment of the whole run (so a drift that grows after the first lap shows as a larger
+    second figure; NaN for an empty part).
+
+    Parameters
+    ----------
+    est_poses, gt_poses : numpy.ndarray
+        (n, 4, 4) ``T_world_camera`` of the same n ≥ 3 frames (only positions are used).
+    first : int
+        Frames in the first part, ≥ 1 (e.g. one lap of the synthetic loop, 300).
+    """
+    from cans.slam.evaluation import umeyama_alignment
+
+    E = _check_pose_stack(est_poses, "est_poses")
+    G = _check_pose_stack(gt_poses, "gt_poses")
+    if len(E) != len(G) or len(E) < 3:
+        raise InputError(
+            f"est_poses, gt_poses: expected the same number (>= 3) of poses, got {len(E)} and {len(G)}"
+        )
+    if isinstance(first, bool) or not isinstance(first, int | np.integer) or first < 1:
+        raise InputError(f"first: expected a positive integer, got {first!r}")
+    R, t, _ = umeyama_alignment(E[:, :3, 3], G[:, :3, 3])
+    err = np.linalg.norm(E[:, :3, 3] @ R.T + t - G[:, :3, 3], axis=1)
+    a, b = err[:first], err[first:]
+    return (
+        float(np.sqrt(np.mean(a**2))) if len(a) else float("nan"),
+        float(np.sqrt(np.mean(b**2))) if len(b) else float("nan"),
+    )
 
 
 @dataclass(frozen=True)
