@@ -124,8 +124,9 @@ def test_colour_quantise_equals_numpy():
 
 
 def test_frame_colour_is_the_documented_noise():
-    """A frame's rgb = clip(rint(view + 2 N(0, 1))) with numpy's own draws of the colour stream."""
-    from cans.imaging.sources.synthetic.scene import _STREAM_COLOUR, render_view
+    """A frame's rgb = clip(rint(g view + 2 N(0, 1))) with numpy's own draws of the colour stream
+    and the gain g = exp(0.02 n) of the gain stream."""
+    from cans.imaging.sources.synthetic.scene import _STREAM_COLOUR, _STREAM_GAIN, render_view
 
     src = SyntheticSource(4, width=80, height=60)
     frame = src.frame(3)
@@ -134,5 +135,7 @@ def test_frame_colour_is_the_documented_noise():
         view.rgb.shape, dtype=np.float32
     )
     noise *= np.float32(2.0)
-    ref = np.clip(np.rint(view.rgb + noise), 0, 255).astype(np.uint8)
+    gain = np.exp(0.02 * np.random.default_rng([4, _STREAM_GAIN, 3]).standard_normal())
+    assert src.colour_gain(3) == gain
+    ref = np.clip(np.rint(view.rgb * np.float32(gain) + noise), 0, 255).astype(np.uint8)
     np.testing.assert_array_equal(frame.rgb, ref)
