@@ -1,4 +1,4 @@
-"""``cans bench kvdb|imaging|bus|planning|association|realtime|codec|faults|mission``: benchmarks and harnesses.
+"""``cans bench kvdb|imaging|bus|planning|association|realtime|codec|faults|mission|slam``: benchmarks and harnesses.
 
 Each benchmark lives in :mod:`cans.agents.bench` as a module with ``add_arguments(parser)`` and
 ``main(args) -> int``; those modules keep their top-level imports light (heavy ones inside
@@ -21,6 +21,7 @@ BENCHES = {
     "codec": "cans.agents.bench.codec",
     "faults": "cans.agents.bench.faults",
     "mission": "cans.agents.bench.mission",
+    "slam": "cans.agents.bench.slam",
 }
 
 
