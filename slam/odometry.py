@@ -60,6 +60,11 @@ __all__ = [
 #: for the 2–3 residuals of a point).
 _HUBER = 2.0
 
+#: The descriptor fallback's RANSAC and inlier thresholds, pixels (chosen on
+#: tum_fr3_cabinet_keyframes, docs/odometry.md; independent of ``ransac_reprojection_px``).
+_FALLBACK_RANSAC_PX = 4.0
+_FALLBACK_INLIER_PX = 2.0
+
 
 @dataclass(frozen=True)
 class OdometryResult:
@@ -208,7 +213,12 @@ class VisualOdometry:
     min_corner_distance_px : float
         Minimum distance between corners, pixels.
     ransac_reprojection_px : float
-        RANSAC and final inlier threshold on the reprojection error, pixels.
+        RANSAC and final inlier threshold on the reprojection error, pixels. 3 rather than 2:
+        KLT tracks whose window spans a change of depth lag the true motion (1.7 % of their
+        flow at the median, up to several pixels), a 2 px gate drops them and the landmarks
+        placed in their stead carry the pose's error, so the map turns over faster and the
+        per-frame motion shrinks (0.6 % on the synthetic loop; ``docs/odometry.md``, "Motion
+        bias").
     pixel_sigma_px : float
         Standard deviation of a tracked corner's position, pixels (weights the reprojection term).
     depth_weight : float
@@ -264,7 +274,7 @@ class VisualOdometry:
         min_inliers: int = 15,
         redetect_fraction: float = 0.7,
         min_corner_distance_px: float = 12.0,
-        ransac_reprojection_px: float = 2.0,
+        ransac_reprojection_px: float = 3.0,
         pixel_sigma_px: float = 1.0,
         depth_weight: float = 1.0,
         depth_sigma_scale: float = 1.0,
@@ -610,7 +620,7 @@ class VisualOdometry:
         cv2.setRNGSeed(12345)
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
             X, uv, self.K, None, iterationsCount=4 * self.ransac_iterations,
-            reprojectionError=2.0 * self.reproj, confidence=0.999, flags=cv2.SOLVEPNP_EPNP,
+            reprojectionError=_FALLBACK_RANSAC_PX, confidence=0.999, flags=cv2.SOLVEPNP_EPNP,
         )  # fmt: skip
         if not ok or inl is None or len(inl) < self.min_inliers:
             return None
@@ -624,7 +634,7 @@ class VisualOdometry:
             T_cw = self._refine(T_cw, X[inl], uv[inl], zm[inl], np.eye(4))
             proj, zc = self._project(T_cw, X)
             err = np.linalg.norm(proj - uv, axis=1)
-            inl = np.flatnonzero((err < self.reproj) & (zc > 0))
+            inl = np.flatnonzero((err < _FALLBACK_INLIER_PX) & (zc > 0))
             if len(inl) < self.min_inliers:
                 return None
             T_cw = self._refine(T_cw, X[inl], uv[inl], zm[inl], np.eye(4))

@@ -308,7 +308,7 @@ def _system(case: dict, cfg: Any, run_dir: Path) -> dict[str, Any]:
 
 def main(args: argparse.Namespace) -> int:
     from cans.agents.cli import config_from_args
-    from cans.config.errors import InputError
+    from cans.config.errors import CansError, InputError
 
     if args.o3d_step < 1:
         raise InputError(f"--o3d-step: expected a positive integer, got {args.o3d_step}")
@@ -329,9 +329,12 @@ def main(args: argparse.Namespace) -> int:
     for i, case in enumerate(cases):
         res: dict[str, Any] = {"case": case["name"], "source": case["src"]}
         t0 = time.perf_counter()
-        res.update(_odometry_and_open3d(case, cfg, o3d, args.o3d_step))
-        if not args.no_system and "error" not in res:
-            res["system"] = _system(case, cfg, root / f"case{i}")
+        try:  # a recording that is absent or unreadable is reported, the others still run
+            res.update(_odometry_and_open3d(case, cfg, o3d, args.o3d_step))
+            if not args.no_system and "error" not in res:
+                res["system"] = _system(case, cfg, root / f"case{i}")
+        except CansError as exc:
+            res["error"] = str(exc)
         res["wall_s"] = round(time.perf_counter() - t0, 1)
         results.append(res)
         if not args.json:

@@ -264,7 +264,9 @@ def test_descriptor_fallback_bridges_a_jump_klt_cannot_follow():
     # must recover the motion (checked against the ground truth); without the fallback the
     # step fails
     src = SyntheticSource(1, width=320, height=240, frames=300)
-    weak = {"klt_window_px": 7, "klt_levels": 0}
+    # (the 2 px inlier gate of the test's first version: with the 3 px default, the crippled
+    # tracker keeps pair 0 with a wrong pose, 27 cm off, and only one pair reaches the fallback)
+    weak = {"klt_window_px": 7, "klt_levels": 0, "ransac_reprojection_px": 2.0}
     recovered = 0
     for k in (0, 30, 60, 90):
         a, b = src.frame(k), src.frame(k + 6)
