@@ -255,12 +255,16 @@ def _odometry_and_open3d(case: dict, cfg: Any, o3d: Any, o3d_step: int) -> dict[
 def _system(case: dict, cfg: Any, run_dir: Path) -> dict[str, Any]:
     """The whole system in lockstep over the case (module docstring, item 3)."""
     from cans.agents.runtime.lockstep import run_lockstep
-    from cans.slam.evaluation import map_evaluation, read_tum_trajectory, umeyama_alignment
+    from cans.slam.evaluation import (
+        associate,
+        map_evaluation,
+        read_tum_trajectory,
+        umeyama_alignment,
+    )
     from cans.slam.loop_eval import close_loops, false_closures
     from cans.slam.vo_eval import poses_from_trajectory
 
     src = _open(case, cfg)
-    truth = {}
     try:
         summary = run_lockstep(src, run_dir, cfg, force=True, progress=False, dump_features=True)
     finally:
@@ -269,15 +273,23 @@ def _system(case: dict, cfg: Any, run_dir: Path) -> dict[str, Any]:
     src = _open(case, cfg)  # again, for the truth and the loop closer's image check
     try:
         if hasattr(src, "trajectory"):
-            gp, _ = src.trajectory()
-            truth = dict(enumerate(gp))
+            gp, gs = src.trajectory()
             frame_at = src.frame
         else:
-            truth = {k: f.T_world_camera_gt for k, f in enumerate(src)}
+            pairs = [
+                (f.stamp_s, f.T_world_camera_gt) for f in src if f.T_world_camera_gt is not None
+            ]
+            gs = np.array([p[0] for p in pairs])
+            gp = np.array([p[1] for p in pairs]).reshape(-1, 4, 4)
             frame_at = None
+        # the run's poses against the truth at the same frame times
+        pairs = associate(est.stamps_s, gs, 1e-3)
         P_all = poses_from_trajectory(est)
-        keep = [k for k in range(len(P_all)) if truth.get(k) is not None]
-        P, G = P_all[keep], np.array([truth[k] for k in keep])
+        if len(pairs) < 3:
+            return {"frames": summary["frames"], "fps": summary["fps"],
+                    "error": f"{len(pairs)} poses with ground truth (3 needed)"}  # fmt: skip
+        P, G = P_all[pairs[:, 0]], gp[pairs[:, 1]]
+        keep = pairs[:, 0]
         out = _trajectory_figures(P, G, case["lap"])
         out.update(frames=summary["frames"], fps=summary["fps"])
         if "seed" in case:
