@@ -13,6 +13,7 @@ import pytest
 
 from cans.agents.runtime.lockstep import run_lockstep
 from cans.config import load_config
+from cans.config.imaging import SyntheticConfig
 from cans.imaging.frames import Source
 from cans.imaging.sources.synthetic import SyntheticSource
 from cans.slam.evaluation import read_tum_trajectory
@@ -22,10 +23,14 @@ W, H, N, BLANK = 160, 120, 12, 6
 
 class _BlankOne(Source):
     """``SyntheticSource(1)`` at 160 × 120 with frame ``BLANK``'s colour image black (no
-    corners: the odometry fails there)."""
+    corners: the odometry fails there). Without the per-frame colour gain: at 160 × 120 the
+    KLT odometry drifts 7 mm per frame under it (3 mm without), which would swamp the
+    prediction over the blank frame that this file checks (docs/odometry.md, "Motion bias")."""
 
     def __init__(self) -> None:
-        self.base = SyntheticSource(1, frames=N, width=W, height=H)
+        self.base = SyntheticSource(
+            1, SyntheticConfig(colour_gain_sigma=0.0), frames=N, width=W, height=H
+        )
         self.intrinsics = self.base.intrinsics
 
     def __len__(self) -> int:
