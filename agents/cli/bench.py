@@ -1,4 +1,5 @@
-"""``cans bench kvdb|imaging|bus|planning|association|realtime|codec|faults|mission|areas``: benchmarks and harnesses.
+"""``cans bench kvdb|imaging|bus|planning|association|realtime|codec|faults|mission|areas|slam``:
+benchmarks and harnesses.
 
 Each benchmark lives in :mod:`cans.agents.bench` as a module with ``add_arguments(parser)`` and
 ``main(args) -> int``; those modules keep their top-level imports light (heavy ones inside
@@ -22,6 +23,7 @@ BENCHES = {
     "faults": "cans.agents.bench.faults",
     "mission": "cans.agents.bench.mission",
     "areas": "cans.agents.bench.areas",
+    "slam": "cans.agents.bench.slam",
 }
 
 
