@@ -453,29 +453,41 @@ def l0_insert(bkeys, brows, bcnt, bq0, bs0, vals, rws, i0, f32):
 @njit(cache=True, nogil=True)
 def l0_flush(bkeys, brows, bcnt, dys, drows, w):
     """Write the live level-0 entries to ``dys``/``drows`` from ``w`` on as one sorted run
-    (buckets in order, each sorted by insertion: they hold disjoint key ranges) and empty the
-    buckets. Returns the end of the run."""
+    (buckets in order, each sorted on its own: they hold disjoint key ranges) and empty the
+    buckets. Returns the end of the run.
+
+    A bucket (a few dozen entries) is sorted by rank: an entry's place is the number of
+    entries before it with a key <= its own plus those after it with a smaller key (stable:
+    equal keys keep their insertion order). The two counting loops have no branch on the
+    data, so the compiler vectorises them; the insertion sort this replaces mispredicted a
+    branch per entry (1.7 times slower at 16384 buckets of ~15 entries, docs/kvdb.md).
+    """
     nb = bcnt.shape[0]
     cap = bkeys.shape[0] // nb
+    tk = np.empty(cap, dtype=bkeys.dtype)
+    tr = np.empty(cap, dtype=np.int32)
     for bk in range(nb):
         c = bcnt[bk]
         if c == 0:
             continue
         base = bk * cap
-        s = w
+        n = 0
         for i in range(base, base + c):
             r = brows[i]
-            if r < 0:
-                continue
-            y = bkeys[i]
-            j = w - 1
-            while j >= s and dys[j] > y:
-                dys[j + 1] = dys[j]
-                drows[j + 1] = drows[j]
-                j -= 1
-            dys[j + 1] = y
-            drows[j + 1] = r
-            w += 1
+            if r >= 0:  # tombstones are dropped
+                tk[n] = bkeys[i]
+                tr[n] = r
+                n += 1
+        for i in range(n):
+            y = tk[i]
+            rank = 0
+            for j in range(i):
+                rank += tk[j] <= y
+            for j in range(i + 1, n):
+                rank += tk[j] < y
+            dys[w + rank] = y
+            drows[w + rank] = tr[i]
+        w += n
         bcnt[bk] = 0
     return w
 
@@ -844,19 +856,43 @@ def nd_estimate_one(dims, glo, ginv, nc, cell_load, lo, hi):
     return cells * (cell_load + 1.0)
 
 
-@njit(cache=True)
-def nd_insert(start, srows, svals, ohead, orow, onext, ovals, n_ovf, cell, rws, coords):
-    """Put new points into a free slot of their cell, or chain them into the overflow pool
-    of the cell when it has none (the pool must have room for every point). Returns the new
-    pool length.
+@njit(cache=True, nogil=True)
+def nd_insert(
+    start, srows, svals, ohead, orow, onext, ovals, n_ovf, glo, ghi, ginv, nc, values, dims, rws
+):  # fmt: skip
+    """Insert points ``values[i, dims]`` with rows ``rws[i]`` into the N-D index: each into a
+    free slot of its cell, or chained into the overflow pool of the cell when it has none
+    (the pool must have room for every point). ``values`` is (b, m) and ``dims`` the columns
+    of the index, so the Store's rows go in without a copy of their coordinates.
 
-    In passes over the batch (the cell starts, then the slots, then the coordinates): each
-    pass's memory reads are independent of one another, so the processor keeps many cache
-    misses in flight instead of one chain of dependent misses per point (about twice as fast
-    at 10^6 cells).
+    Returns the new pool length, or -1 with nothing changed when a point lies outside the
+    grid's box ``[glo, ghi]`` (the caller then rebuilds, section IV.F).
+
+    In passes over the batch (the box and cells, the cell starts, then the slots, then the
+    coordinates): each pass's memory reads are independent of one another, so the processor
+    keeps many cache misses in flight instead of one chain of dependent misses per point
+    (about twice as fast at 10^6 cells).
     """
     b = rws.shape[0]
-    dim = coords.shape[1]
+    dim = dims.shape[0]
+    cell = np.empty(b, dtype=np.int64)
+    for i in range(b):
+        c = 0
+        for d in range(dim):
+            x = values[i, dims[d]]
+            if not (x >= glo[d] and x <= ghi[d]):
+                return -1
+            t = (x - glo[d]) * ginv[d]
+            if not t >= 0.0:  # as nd_cells (an overflowing extent has ginv 0: inf * 0)
+                cd = 0
+            elif t >= nc[d]:
+                cd = nc[d] - 1
+            else:
+                cd = int(t)
+                if cd >= nc[d]:
+                    cd = nc[d] - 1
+            c = c * nc[d] + cd
+        cell[i] = c
     s0 = np.empty(b, dtype=np.int64)
     s1 = np.empty(b, dtype=np.int64)
     for i in range(b):
@@ -877,13 +913,13 @@ def nd_insert(start, srows, svals, ohead, orow, onext, ovals, n_ovf, cell, rws, 
         w = slot[i]
         if w >= 0:
             for d in range(dim):
-                svals[w, d] = coords[i, d]
+                svals[w, d] = values[i, dims[d]]
             continue
         c = cell[i]
         h = n_ovf
         orow[h] = rws[i]
         for d in range(dim):
-            ovals[h, d] = coords[i, d]
+            ovals[h, d] = values[i, dims[d]]
         onext[h] = ohead[c]
         ohead[c] = h
         n_ovf += 1

@@ -58,7 +58,14 @@ _L0_CAP = 32
 _L0_LOAD = 32
 _L0_MAX_BUCKETS = 16384
 _MAX_RUNS = 6  # sorted runs kept before the newest are merged
-_EMPTY_KEYS = {"float32": np.empty(0, np.float32), "float64": np.empty(0, np.float64)}
+# a level-0 slot holds its key and row side by side: an insert then writes one cache line,
+# not two (about 20 % of the level-0 insert at 6 x 4 MB of buckets); the kernels take the two
+# fields as strided views
+_SLOT = {
+    "float32": np.dtype([("k", np.float32), ("r", np.int32)]),
+    "float64": np.dtype([("k", np.float64), ("r", np.int32)], align=True),
+}
+_EMPTY_SLOTS = {name: np.empty(0, dt) for name, dt in _SLOT.items()}
 _EMPTY_ROWS = np.empty(0, np.int32)
 
 
@@ -215,8 +222,9 @@ class KVector:
         while nb < _L0_MAX_BUCKETS and nb * _L0_LOAD < self.n_old:
             nb *= 2
         self._l0_buckets = nb
-        self.bkeys = _EMPTY_KEYS[np.dtype(kd).name]
-        self.brows = _EMPTY_ROWS
+        self._bslots = _EMPTY_SLOTS[np.dtype(kd).name]
+        self.bkeys = self._bslots["k"]
+        self.brows = self._bslots["r"]
         self.bcnt = _EMPTY_ROWS
         span = self.y_max - self.y_min
         self.bq0 = float(self.y_min)
@@ -308,7 +316,7 @@ class KVector:
             a.nbytes
             for a in (
                 self.ys, self.rows, self.k, self.dys, self.drows, self.doff, self._tk, self._tr,
-                self.bkeys, self.brows, self.bcnt,
+                self._bslots, self.bcnt,
             )
         )  # fmt: skip
 
@@ -391,8 +399,9 @@ class KVector:
         keys = np.ascontiguousarray(v, dtype=np.float64)  # rounded to the keys in the kernel
         if self.bcnt.shape[0] == 0:
             nb = self._l0_buckets
-            self.bkeys = np.empty(nb * _L0_CAP, dtype=self.key_dtype)
-            self.brows = np.empty(nb * _L0_CAP, dtype=np.int32)
+            self._bslots = np.empty(nb * _L0_CAP, dtype=_SLOT[np.dtype(self.key_dtype).name])
+            self.bkeys = self._bslots["k"]
+            self.brows = self._bslots["r"]
             self.bcnt = np.zeros(nb, dtype=np.int32)
         n = keys.shape[0]
         i = 0

@@ -90,6 +90,7 @@ class NDIndex:
             if not (np.isfinite(load) and load > 0):
                 raise InputError(f"load: expected a finite number > 0, got {load!r}")
         self.dim = c.shape[1]
+        self._dims = np.arange(self.dim, dtype=np.int64)
         self.source = source
         self.coord_dtype = np.float64 if source is None else np.float32
         self.load = float(load)
@@ -253,41 +254,53 @@ class NDIndex:
             return True
         return bool((coords < self.glo).any() or (coords > self.ghi).any())
 
-    def insert(self, coords: np.ndarray, rows: np.ndarray) -> bool:
-        """Insert points (validated float64 (b, D), int32 (b,)); True if it rebuilt."""
+    def insert(self, coords: np.ndarray, rows: np.ndarray, dims: np.ndarray | None = None) -> bool:
+        """Insert points; True if it took a static build.
+
+        ``coords``: validated float64, (b, D) or, with ``dims`` (int64 (D,)), (b, m) whose
+        columns ``dims`` are the point coordinates (the Store's rows, read without a copy);
+        ``rows``: int32 (b,).
+        """
         b = rows.shape[0]
         if b == 0:
             return False
-        if self.needs_rebuild(coords):
-            c, r = self.live()
-            self._build(
-                np.ascontiguousarray(np.concatenate([c, coords])), np.concatenate([r, rows])
-            )
-            return True
-        if self.ohead.shape[0] != self.n_cells:
-            self.ohead = np.full(self.n_cells, -1, dtype=np.int32)
-        need = self.n_ovf + b
-        if need > self.orow.shape[0]:
-            cap = max(need, 2 * self.orow.shape[0], 64)
-            for name in ("orow", "onext"):
-                new = np.empty(cap, dtype=np.int32)
-                new[: self.n_ovf] = getattr(self, name)[: self.n_ovf]
-                setattr(self, name, new)
-            ov = np.empty((cap, self.dim), dtype=self.coord_dtype)
-            ov[: self.n_ovf] = self.ovals[: self.n_ovf]
-            self.ovals = ov
-        cell = K.nd_cells(coords, self.glo, self.ginv, self.nc)
-        n0 = self.n_ovf
-        self.n_ovf = int(
-            K.nd_insert(
-                self.start, self.srows, self.svals, self.ohead, self.orow, self.onext,
-                self.ovals, self.n_ovf, cell, rows, coords,
-            )
-        )  # fmt: skip
-        self.n_changes += self.n_ovf - n0
-        self.n_live += b
-        self.n_dynamic_inserts += b
-        return False
+        if dims is None:
+            dims = self._dims
+        thr = self.allowance_threshold
+        if not (self.n_old < 2 or thr == 0 or self.allowance >= thr):
+            if self.ohead.shape[0] != self.n_cells:
+                self.ohead = np.full(self.n_cells, -1, dtype=np.int32)
+            if self.n_ovf + b > self.orow.shape[0]:
+                self._grow_pool(self.n_ovf + b)
+            n0 = self.n_ovf
+            # the box check comes first in the kernel: -1 means nothing was inserted
+            n1 = int(
+                K.nd_insert(
+                    self.start, self.srows, self.svals, self.ohead, self.orow, self.onext,
+                    self.ovals, n0, self.glo, self.ghi, self.ginv, self.nc, coords, dims, rows,
+                )
+            )  # fmt: skip
+            if n1 >= 0:
+                self.n_ovf = n1
+                self.n_changes += n1 - n0
+                self.n_live += b
+                self.n_dynamic_inserts += b
+                return False
+        # a static build (section IV.F): see needs_rebuild
+        c, r = self.live()
+        new = coords if coords.shape[1] == self.dim and dims is self._dims else coords[:, dims]
+        self._build(np.ascontiguousarray(np.concatenate([c, new])), np.concatenate([r, rows]))
+        return True
+
+    def _grow_pool(self, need: int) -> None:
+        cap = max(need, 2 * self.orow.shape[0], 64)
+        for name in ("orow", "onext"):
+            arr = np.empty(cap, dtype=np.int32)
+            arr[: self.n_ovf] = getattr(self, name)[: self.n_ovf]
+            setattr(self, name, arr)
+        ov = np.empty((cap, self.dim), dtype=self.coord_dtype)
+        ov[: self.n_ovf] = self.ovals[: self.n_ovf]
+        self.ovals = ov
 
     def delete(self, coords: np.ndarray, rows: np.ndarray) -> None:
         """Delete points whose indexed coordinates are ``coords``; unknown pairs raise."""

@@ -521,7 +521,7 @@ class Store:
         else:
             self._index_insert_1d(rows, vals)
         if self._nd is not None:
-            if self._nd.insert(np.ascontiguousarray(vals[:, self._nd_dims]), rows):
+            if self._nd.insert(vals, rows, self._nd_dims):
                 self.stats.static_rebuilds["nd"] += 1
             else:
                 self.stats.dynamic_inserts["nd"] = self.stats.dynamic_inserts.get("nd", 0) + b
@@ -801,10 +801,13 @@ class Store:
         """
         v = self._check_values(values, None, "values")
         n = v.shape[0]
-        s = self._check_sigmas(sigmas, n)
-        kc = self._check_kinds(kinds, n)
-        no = self._check_n_obs(n_obs, n, 1)
-        ls = self._check_last_seen(last_seen, n, 0.0)
+        # defaults are written into the table as scalars (no (n, m) array built per batch)
+        s = self._default_sigma if sigmas is None else self._check_sigmas(sigmas, n)
+        kc = _KIND_CODE.get(kinds) if isinstance(kinds, str) else None
+        if kc is None:
+            kc = self._check_kinds(kinds, n)
+        no = 1 if n_obs is None else self._check_n_obs(n_obs, n, 1)
+        ls = 0.0 if last_seen is None else self._check_last_seen(last_seen, n, 0.0)
         if n == 0:
             return np.empty(0, dtype=np.int64)
         if self._n_rows + n > np.iinfo(np.int32).max:
