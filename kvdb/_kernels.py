@@ -656,22 +656,28 @@ def nd_cells(coords, glo, ginv, nc):
 
 
 @njit(cache=True, nogil=True)
-def nd_build(coords, rws, cell, n_cells, slack, svals_dtype):
-    """Counting sort of the points by cell into slots with ``slack`` free slots after each
-    cell's points: ``cell_start`` (n_cells + 1), slot rows (-1 = free) and the coordinates in
-    slot order (``svals``, (slots, D) of ``svals_dtype``)."""
-    n = coords.shape[0]
-    dim = coords.shape[1]
+def nd_starts(cell, n_cells, slack):
+    """``cell_start`` (n_cells + 1, int32) of a counting sort of the points by cell with
+    ``slack`` free slots after each cell's points (the last entry is the number of slots)."""
     start = np.zeros(n_cells + 1, dtype=np.int32)
-    for i in range(n):
+    for i in range(cell.shape[0]):
         start[cell[i] + 1] += 1
     for c in range(n_cells):
         start[c + 1] += start[c] + slack
-    total = start[n_cells]
+    return start
+
+
+@njit(cache=True, nogil=True)
+def nd_fill(coords, rws, cell, start, srows, svals):
+    """Put the points into the slots of their cells (after :func:`nd_starts`): slot rows
+    (``srows``, -1 = free) and the coordinates in slot order (``svals``, (slots, D)).
+    Free slots' coordinates are never read (their row is -1), so they are not written."""
+    n = coords.shape[0]
+    dim = coords.shape[1]
+    n_cells = start.shape[0] - 1
     fill = start[:n_cells].copy()
-    srows = np.full(total, -1, dtype=np.int32)
-    # free slots' coordinates are never read (their row is -1): no need to zero them
-    svals = np.empty((total, dim), dtype=svals_dtype)
+    for s in range(srows.shape[0]):
+        srows[s] = -1
     for i in range(n):
         c = cell[i]
         s = fill[c]
@@ -679,7 +685,6 @@ def nd_build(coords, rws, cell, n_cells, slack, svals_dtype):
         srows[s] = rws[i]
         for d in range(dim):
             svals[s, d] = coords[i, d]
-    return start, srows, svals
 
 
 @njit(cache=True, inline="always")

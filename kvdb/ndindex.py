@@ -93,6 +93,9 @@ class NDIndex:
         self._dims = np.arange(self.dim, dtype=np.int64)
         self.source = source
         self.coord_dtype = np.float64 if source is None else np.float32
+        self._slot_dtype = np.dtype(
+            [("r", np.int32), ("c", self.coord_dtype, (self.dim,))], align=True
+        )
         self.load = float(load)
         self.allowance_threshold = float(allowance_threshold)
         self.n_static_builds = 0
@@ -132,9 +135,14 @@ class NDIndex:
         self.nc = nc
         self.n_cells = int(np.prod(nc))
         cell = K.nd_cells(c, self.glo, self.ginv, self.nc)
-        self.start, self.srows, self.svals = K.nd_build(
-            c, r, cell, self.n_cells, _SLACK, self.coord_dtype
-        )
+        self.start = K.nd_starts(cell, self.n_cells, _SLACK)
+        # a slot holds its row and coordinates side by side (one cache line for both where
+        # two arrays took two: an insert or a search reads fewer lines); the kernels take the
+        # fields as strided views
+        self._slots = np.empty(int(self.start[-1]), dtype=self._slot_dtype)
+        self.srows = self._slots["r"]
+        self.svals = self._slots["c"]
+        K.nd_fill(c, r, cell, self.start, self.srows, self.svals)
         self.n_old = n
         self.n_changes = 0
         self.n_live = n  # live points, slots and chains
@@ -162,8 +170,7 @@ class NDIndex:
             a.nbytes
             for a in (
                 self.start,
-                self.srows,
-                self.svals,
+                self._slots,
                 self.ohead,
                 self.orow,
                 self.onext,
