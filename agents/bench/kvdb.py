@@ -238,6 +238,7 @@ def _sustained(n, rows, window, batch, q, rng, repeat):
             for i in range(q)
         )
         kv = store._kv[0]
+        nbytes = store.nbytes()
         windows.append(
             {
                 "rows_inserted": (w + 1) * window,
@@ -252,6 +253,8 @@ def _sustained(n, rows, window, batch, q, rng, repeat):
                 "ckdtree_rebuild_rows_per_s": window / t_tree,
                 "ckdtree_us_per_query": t_tq / q * 1e6,
                 "differ_from_ckdtree": int(differ),
+                "index_bytes_per_row": nbytes["index"] / len(store),
+                "table_bytes_per_row": nbytes["table"] / len(store),
             }
         )
     every = np.vstack(parts)
@@ -269,6 +272,11 @@ def _sustained(n, rows, window, batch, q, rng, repeat):
         "max_cpu_us_per_query": max(x["cpu_us_per_query"] for x in windows),
         "exact_at_end": exact,
         "differ_from_ckdtree": sum(x["differ_from_ckdtree"] for x in windows),
+        # memory at the end against the raw row (the float64 metric values alone)
+        "raw_row_bytes": 8 * len(METRICS),
+        "index_bytes_per_row": windows[-1]["index_bytes_per_row"],
+        "table_bytes_per_row": windows[-1]["table_bytes_per_row"],
+        "max_index_bytes_per_row": max(x["index_bytes_per_row"] for x in windows),
         "rows_per_s_target": 2e6,
         "us_per_query_target": 2.0,
     }
@@ -934,7 +942,7 @@ def main(args: argparse.Namespace) -> int:
         print(
             f"{'inserted':>9s}{'rows':>9s}{'M rows/s':>9s}{'cpu':>7s}{'rebuilds':>9s}{'runs':>5s}"
             f"{'us/q':>7s}{'cpu':>6s}{'kd build ms':>12s}{'kd M rows/s':>12s}{'kd us/q':>8s}"
-            f"{'differ':>7s}"
+            f"{'differ':>7s}{'idx B/row':>10s}"
         )
         for x in sus["windows"]:
             print(
@@ -943,12 +951,20 @@ def main(args: argparse.Namespace) -> int:
                 f"{x['us_per_query']:7.2f}{x['cpu_us_per_query']:6.2f}"
                 f"{x['ckdtree_rebuild_ms']:12.0f}{x['ckdtree_rebuild_rows_per_s'] / 1e6:12.2f}"
                 f"{x['ckdtree_us_per_query']:8.2f}{x['differ_from_ckdtree']:7d}"
+                f"{x['index_bytes_per_row']:10.1f}"
             )
         print(
             f"over all windows: {sm['rows_per_s'] / 1e6:.2f} M rows/s (cpu "
             f"{sm['cpu_rows_per_s'] / 1e6:.2f}), slowest window {sm['min_window_rows_per_s'] / 1e6:.2f}"
             f"; queries at most {sm['max_us_per_query']:.2f} us (cpu {sm['max_cpu_us_per_query']:.2f})"
             f"; exact at the end: {sm['exact_at_end']}"
+        )
+        raw = sm["raw_row_bytes"]
+        print(
+            f"memory at the end, bytes per row: index {sm['index_bytes_per_row']:.1f} "
+            f"({sm['index_bytes_per_row'] / raw:.2f}x the raw {raw} B row, at most "
+            f"{sm['max_index_bytes_per_row']:.1f}), table {sm['table_bytes_per_row']:.1f} "
+            f"(every column, allocated capacity)"
         )
     print(f"\nTargets at N = {top}:")
     for k, v in targets.items():
