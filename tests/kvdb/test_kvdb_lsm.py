@@ -171,3 +171,59 @@ def test_compaction_with_rows_in_buckets_and_runs():
         lo[3], hi[3] = a, b
         want = keys[(every[:, 3] >= a) & (every[:, 3] <= b)]
         assert np.array_equal(s.search(lo, hi), want), j
+
+
+@pytest.mark.parametrize("key_dtype", [np.float64, np.float32])
+def test_level0_flush_is_a_stable_sort_dropping_tombstones(key_dtype):
+    # the rank sort of each bucket against numpy's stable sort: ties (many equal keys) keep
+    # their insertion order, tombstones (row -1) are dropped, the buckets are emptied
+    from cans.kvdb import _kernels as K
+    from cans.kvdb.kvector import _SLOT
+
+    rng = np.random.default_rng(55)
+    nb, cap = 64, 32
+    slots = np.empty(nb * cap, dtype=_SLOT[np.dtype(key_dtype).name])
+    bkeys, brows = slots["k"], slots["r"]
+    bcnt = np.zeros(nb, dtype=np.int32)
+    y = np.round(rng.uniform(0, 1, 1500), 2)  # about 100 distinct keys: many ties
+    rows = np.arange(y.shape[0], dtype=np.int32)
+    stop = int(K.l0_insert(bkeys, brows, bcnt, 0.0, float(nb), y, rows, 0, key_dtype == np.float32))
+    assert 0 < stop <= y.shape[0] and bcnt.sum() == stop
+    used = (np.arange(nb * cap) % cap) < np.repeat(bcnt, cap)
+    dead = rng.choice(np.flatnonzero(used), 40, replace=False)
+    gone = set(brows[dead].tolist())
+    brows[dead] = -1
+    dys = np.empty(stop, dtype=key_dtype)
+    drows = np.empty(stop, dtype=np.int32)
+    end = int(K.l0_flush(bkeys, brows, bcnt, dys, drows, 0))
+    keep = np.array([r for r in range(stop) if r not in gone], dtype=np.int64)
+    keys = y[keep].astype(key_dtype)
+    order = np.argsort(keys, kind="stable")
+    assert end == keep.shape[0] and not bcnt.any()
+    assert np.array_equal(dys[:end], keys[order])
+    assert np.array_equal(drows[:end], keep[order])
+
+
+def test_nd_insert_outside_the_box_rebuilds_and_reads_store_rows_by_column():
+    rng = np.random.default_rng(56)
+    pts = rng.uniform(0, 10, (400, 2))
+    nd = NDIndex(pts, load=1.0, allowance_threshold=1.0)
+    # rows of a (b, 4) table whose columns 3 and 1 are the point coordinates
+    table = rng.uniform(0, 10, (50, 4))
+    table[:, 3] = np.clip(table[:, 3], pts[:, 0].min(), pts[:, 0].max())
+    table[:, 1] = np.clip(table[:, 1], pts[:, 1].min(), pts[:, 1].max())
+    dims = np.array([3, 1], dtype=np.int64)
+    assert nd.insert(table, np.arange(400, 450, dtype=np.int32), dims) is False
+    assert nd.n_static_builds == 1 and len(nd) == 450
+    # one point beyond the box: nothing goes in by the dynamic path, the index is rebuilt
+    far = table[:3].copy()
+    far[1, 3] = 11.0
+    assert nd.insert(far, np.arange(450, 453, dtype=np.int32), dims) is True
+    assert nd.n_static_builds == 2 and len(nd) == 453 and nd.n_ovf == 0
+    every = np.vstack([pts, table[:, [3, 1]], far[:, [3, 1]]])
+    for _ in range(30):
+        c = rng.uniform(0, 11, 2)
+        lo, hi = c - 2.0, c + 2.0
+        flat, _ = nd.search_many(every, np.array([0, 1]), lo[None], hi[None], np.zeros(1, np.int64))
+        want = np.flatnonzero(np.all((every >= lo) & (every <= hi), axis=1))
+        assert np.array_equal(np.sort(flat), want)
