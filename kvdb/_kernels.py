@@ -667,24 +667,62 @@ def nd_starts(cell, n_cells, slack):
     return start
 
 
+_FILL_BLOCK_SLOTS = 4096  # slots per block of nd_fill's second pass: 64 KB of 16-byte slots
+
+
 @njit(cache=True, nogil=True)
 def nd_fill(coords, rws, cell, start, srows, svals):
     """Put the points into the slots of their cells (after :func:`nd_starts`): slot rows
     (``srows``, -1 = free) and the coordinates in slot order (``svals``, (slots, D)).
-    Free slots' coordinates are never read (their row is -1), so they are not written."""
+    Free slots' coordinates are never read (their row is -1), so they are not written.
+
+    Two passes, so that no write goes to a random place in memory: the points (cell, row,
+    coordinates) are first partitioned by block of consecutive cells holding about
+    ``_FILL_BLOCK_SLOTS`` slots (a counting sort with one sequential write stream per block),
+    then each block is scattered into its slots, which stay in cache. A direct scatter took
+    two cache misses per point (the cell's fill count and its slot): about 100 ns a point at
+    2 * 10^6 points. Both passes are stable, so each cell holds its points in input order.
+    """
     n = coords.shape[0]
     dim = coords.shape[1]
     n_cells = start.shape[0] - 1
-    fill = start[:n_cells].copy()
-    for s in range(srows.shape[0]):
-        srows[s] = -1
+    # blocks of 2**shift consecutive cells
+    per_cell = max(1.0, srows.shape[0] / max(n_cells, 1))
+    shift = 0
+    while (1 << (shift + 1)) * per_cell <= _FILL_BLOCK_SLOTS:
+        shift += 1
+    n_blk = ((n_cells - 1) >> shift) + 1
+    bstart = np.zeros(n_blk + 1, dtype=np.int64)
+    for i in range(n):
+        bstart[(cell[i] >> shift) + 1] += 1
+    for b in range(n_blk):
+        bstart[b + 1] += bstart[b]
+    pos = bstart[:n_blk].copy()
+    tcell = np.empty(n, dtype=np.int64)
+    trow = np.empty(n, dtype=np.int32)
+    tval = np.empty((n, dim), dtype=svals.dtype)
     for i in range(n):
         c = cell[i]
-        s = fill[c]
-        fill[c] += 1
-        srows[s] = rws[i]
+        b = c >> shift
+        k = pos[b]
+        pos[b] = k + 1
+        tcell[k] = c
+        trow[k] = rws[i]
         for d in range(dim):
-            svals[s, d] = coords[i, d]
+            tval[k, d] = coords[i, d]
+    fill = start[:n_cells].copy()
+    for b in range(n_blk):
+        for k in range(bstart[b], bstart[b + 1]):
+            c = tcell[k]
+            s = fill[c]
+            fill[c] = s + 1
+            srows[s] = trow[k]
+            for d in range(dim):
+                svals[s, d] = tval[k, d]
+        # then the block's free slots, while its slots are in cache
+        for c in range(b << shift, min((b + 1) << shift, n_cells)):
+            for s in range(fill[c], start[c + 1]):
+                srows[s] = -1
 
 
 @njit(cache=True, inline="always")
