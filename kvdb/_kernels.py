@@ -593,41 +593,6 @@ def kv_delete(
     return n_static, n_dyn, missing
 
 
-@njit(cache=True, nogil=True)
-def kv_collect(ys, rows, dys, drows, nd):
-    """Every live (key, row) pair of the static part and the sorted run ``dys[:nd]``, sorted
-    by key (a merge; ties: static first). Keys keep the dtype of ``ys``."""
-    n = ys.shape[0]
-    live = 0
-    for i in range(n):
-        if rows[i] >= 0:
-            live += 1
-    for j in range(nd):
-        if drows[j] >= 0:
-            live += 1
-    tot = live
-    v = np.empty(tot, dtype=ys.dtype)
-    r = np.empty(tot, dtype=np.int32)
-    i = 0
-    j = 0
-    w = 0
-    while w < tot:
-        while i < n and rows[i] < 0:
-            i += 1
-        while j < nd and drows[j] < 0:
-            j += 1
-        if i < n and (j >= nd or ys[i] <= dys[j]):
-            v[w] = ys[i]
-            r[w] = rows[i]
-            i += 1
-        else:
-            v[w] = dys[j]
-            r[w] = drows[j]
-            j += 1
-        w += 1
-    return v, r
-
-
 # --------------------------------------------------------------------------------------------
 # N-D k-vector (Arnas, Leake & Mortari 2020): a linear cell map per dimension, rows by cell
 
@@ -1398,52 +1363,50 @@ def view_search_many(ys, rows, k, mq, values, ids, lo, hi, bounded):
 
 
 @njit(cache=True, nogil=True)
-def kv_fold(ys, rows, dys, drows, doff):
-    """Every live (key, row) of the static part and of every sorted run ``dys[doff[i]:
-    doff[i + 1]]``, sorted by key: one k-way merge (the fold of a 1-D index; ties: the
-    static part first, then the runs in order). Keys keep the dtype of ``ys``."""
-    n_runs = doff.shape[0] - 1
-    k = n_runs + 1
-    pos = np.empty(k, dtype=np.int64)
-    end = np.empty(k, dtype=np.int64)
-    pos[0] = 0
-    end[0] = ys.shape[0]
-    for u in range(n_runs):
-        pos[u + 1] = doff[u]
-        end[u + 1] = doff[u + 1]
+def kv_fold(ys, rows, dys, drows, s, e):
+    """Every live (key, row) of the static part and of the sorted run ``dys[s:e]``, sorted by
+    key (ties: the static part first): the last step of the fold of a 1-D index, after its
+    runs were merged into one. Keys keep the dtype of ``ys``.
+
+    Branch-free: each step writes the smaller head and advances the output only when its row
+    is live (tombstones, row -1, are overwritten by the next entry), so the loop has no
+    data-dependent branch to mispredict; the k-way merge of every run at once that this
+    replaces took a quarter longer at 2.1 * 10^6 entries (docs/kvdb.md).
+    """
     live = 0
     for i in range(ys.shape[0]):
-        if rows[i] >= 0:
-            live += 1
-    for i in range(doff[0], doff[n_runs]):
-        if drows[i] >= 0:
-            live += 1
-    v = np.empty(live, dtype=ys.dtype)
-    r = np.empty(live, dtype=np.int32)
+        live += rows[i] >= 0
+    for i in range(s, e):
+        live += drows[i] >= 0
+    v = np.empty(live + 1, dtype=ys.dtype)  # one spare slot: a trailing tombstone's write
+    r = np.empty(live + 1, dtype=np.int32)
+    n = ys.shape[0]
+    i = 0
+    j = s
     w = 0
-    while w < live:
-        best = -1
-        bk = ys[0] if ys.shape[0] else dys[0]
-        for s in range(k):
-            # skip tombstones at the head of source s
-            if s == 0:
-                while pos[0] < end[0] and rows[pos[0]] < 0:
-                    pos[0] += 1
-                if pos[0] < end[0] and (best < 0 or ys[pos[0]] < bk):
-                    best = 0
-                    bk = ys[pos[0]]
-            else:
-                while pos[s] < end[s] and drows[pos[s]] < 0:
-                    pos[s] += 1
-                if pos[s] < end[s] and (best < 0 or dys[pos[s]] < bk):
-                    best = s
-                    bk = dys[pos[s]]
-        p = pos[best]
-        v[w] = bk
-        r[w] = rows[p] if best == 0 else drows[p]
-        pos[best] = p + 1
-        w += 1
-    return v, r
+    while i < n and j < e:
+        x = ys[i]
+        y = dys[j]
+        take = y < x
+        row = drows[j] if take else rows[i]
+        v[w] = y if take else x
+        r[w] = row
+        w += row >= 0
+        j += take
+        i += 1 - take
+    while i < n:
+        row = rows[i]
+        v[w] = ys[i]
+        r[w] = row
+        w += row >= 0
+        i += 1
+    while j < e:
+        row = drows[j]
+        v[w] = dys[j]
+        r[w] = row
+        w += row >= 0
+        j += 1
+    return v[:live], r[:live]
 
 
 @njit(cache=True, nogil=True)

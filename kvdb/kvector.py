@@ -246,11 +246,15 @@ class KVector:
         self._build(v, r, presorted=True)
 
     def _collect(self) -> tuple[np.ndarray, np.ndarray]:
-        # every live (key, row), sorted: flush level 0 into a run, then one k-way merge of
-        # the static part and every run (merging the runs pairwise first moved each entry of
-        # the newer runs several times)
+        # every live (key, row), sorted: flush level 0 into a run, merge the runs into one
+        # (newest first: they shrink geometrically towards the newest, so the small ones move
+        # most), then one branch-free merge with the static part. The k-way merge of every
+        # part at once moved each entry once but compared k heads per entry: 25 % slower.
         self._flush_l0(cascade=False)
-        return K.kv_fold(self.ys, self.rows, self.dys, self.drows, self.doff)
+        while self.n_runs > 1:
+            self._merge_top()
+        e = int(self.doff[-1])
+        return K.kv_fold(self.ys, self.rows, self.dys, self.drows, int(self.doff[0]), e)
 
     def _ensure_runs(self, extra: int) -> None:
         need = int(self.doff[-1]) + extra
