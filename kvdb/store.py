@@ -1317,18 +1317,25 @@ class Store:
 
         Only the metrics in ``bounded`` (and the N-D index when one of its metrics is among
         them) are estimated: an unbounded metric's estimate is the whole index, never below
-        that of a bounded one, so leaving it out changes no choice that matters.
+        that of a bounded one, so leaving it out changes no choice that matters. A query whose
+        N-D estimate is at most ``_CHEAP`` goes to the N-D index without 1-D estimates.
         """
         nq = los.shape[0]
         qall = np.arange(nq, dtype=np.int64)
         m = len(self.metrics)
         nd_on = self._nd is not None and len(self._nd) > 0 and bool(self._is_nd[bounded].any())
         cost = np.full((nq, m + 1), np.inf)
-        for j in bounded.tolist():
-            kv = self._kv[j]
-            cost[:, j] = K.kv_estimate(kv.ys, kv.k, kv.m, kv.q, kv.nd, los, his, j, qall)
+        need = qall
         if nd_on:
             cost[:, m] = self._nd.estimate(self._nd_dims, los, his, qall)
+            # as for single queries: where the N-D estimate is small the 1-D indices are not
+            # estimated (two random reads of a k-vector per metric and query, 0.3-0.8 us per
+            # association box at 10^6 rows, more than a better choice could save)
+            need = np.flatnonzero(cost[:, m] > _CHEAP)
+        if need.shape[0]:
+            for j in bounded.tolist():
+                kv = self._kv[j]
+                cost[need, j] = K.kv_estimate(kv.ys, kv.k, kv.m, kv.q, kv.nd, los, his, j, need)
         best = np.argmin(cost, axis=1)
         return np.where(best == m, -1, best)
 
