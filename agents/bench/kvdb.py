@@ -192,7 +192,9 @@ def _sustained(n, rows, window, batch, q, rng, repeat):
     the association queries on the store and a cKDTree rebuilt over every row (the peer).
 
     Returns ``{"windows": [...], "summary": {...}}``; the store's answers are compared with
-    the cKDTree's in every window and with the compiled full scan after the last one.
+    the cKDTree's in every window and with the compiled full scan after the last one. Each
+    window also gives the index and table bytes per row (``Store.nbytes``, allocated
+    capacity), against the raw row (the float64 metric values: 8 bytes per metric).
     """
     import time
 
