@@ -65,7 +65,10 @@ _SLOT = {
     "float32": np.dtype([("k", np.float32), ("r", np.int32)]),
     "float64": np.dtype([("k", np.float64), ("r", np.int32)], align=True),
 }
-_EMPTY_SLOTS = {name: np.empty(0, dt) for name, dt in _SLOT.items()}
+# before the first insert: two never-used slots (bcnt is empty, so no kernel reads them),
+# so that the field views are strided like allocated ones; an empty (or one-slot) view is
+# contiguous and numba would compile every kernel a second time for that layout
+_EMPTY_SLOTS = {name: np.zeros(2, dt) for name, dt in _SLOT.items()}
 _EMPTY_ROWS = np.empty(0, np.int32)
 
 
