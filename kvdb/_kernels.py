@@ -453,29 +453,41 @@ def l0_insert(bkeys, brows, bcnt, bq0, bs0, vals, rws, i0, f32):
 @njit(cache=True, nogil=True)
 def l0_flush(bkeys, brows, bcnt, dys, drows, w):
     """Write the live level-0 entries to ``dys``/``drows`` from ``w`` on as one sorted run
-    (buckets in order, each sorted by insertion: they hold disjoint key ranges) and empty the
-    buckets. Returns the end of the run."""
+    (buckets in order, each sorted on its own: they hold disjoint key ranges) and empty the
+    buckets. Returns the end of the run.
+
+    A bucket (a few dozen entries) is sorted by rank: an entry's place is the number of
+    entries before it with a key <= its own plus those after it with a smaller key (stable:
+    equal keys keep their insertion order). The two counting loops have no branch on the
+    data, so the compiler vectorises them; the insertion sort this replaces mispredicted a
+    branch per entry (1.7 times slower at 16384 buckets of ~15 entries, docs/kvdb.md).
+    """
     nb = bcnt.shape[0]
     cap = bkeys.shape[0] // nb
+    tk = np.empty(cap, dtype=bkeys.dtype)
+    tr = np.empty(cap, dtype=np.int32)
     for bk in range(nb):
         c = bcnt[bk]
         if c == 0:
             continue
         base = bk * cap
-        s = w
+        n = 0
         for i in range(base, base + c):
             r = brows[i]
-            if r < 0:
-                continue
-            y = bkeys[i]
-            j = w - 1
-            while j >= s and dys[j] > y:
-                dys[j + 1] = dys[j]
-                drows[j + 1] = drows[j]
-                j -= 1
-            dys[j + 1] = y
-            drows[j + 1] = r
-            w += 1
+            if r >= 0:  # tombstones are dropped
+                tk[n] = bkeys[i]
+                tr[n] = r
+                n += 1
+        for i in range(n):
+            y = tk[i]
+            rank = 0
+            for j in range(i):
+                rank += tk[j] <= y
+            for j in range(i + 1, n):
+                rank += tk[j] < y
+            dys[w + rank] = y
+            drows[w + rank] = tr[i]
+        w += n
         bcnt[bk] = 0
     return w
 
@@ -581,41 +593,6 @@ def kv_delete(
     return n_static, n_dyn, missing
 
 
-@njit(cache=True, nogil=True)
-def kv_collect(ys, rows, dys, drows, nd):
-    """Every live (key, row) pair of the static part and the sorted run ``dys[:nd]``, sorted
-    by key (a merge; ties: static first). Keys keep the dtype of ``ys``."""
-    n = ys.shape[0]
-    live = 0
-    for i in range(n):
-        if rows[i] >= 0:
-            live += 1
-    for j in range(nd):
-        if drows[j] >= 0:
-            live += 1
-    tot = live
-    v = np.empty(tot, dtype=ys.dtype)
-    r = np.empty(tot, dtype=np.int32)
-    i = 0
-    j = 0
-    w = 0
-    while w < tot:
-        while i < n and rows[i] < 0:
-            i += 1
-        while j < nd and drows[j] < 0:
-            j += 1
-        if i < n and (j >= nd or ys[i] <= dys[j]):
-            v[w] = ys[i]
-            r[w] = rows[i]
-            i += 1
-        else:
-            v[w] = dys[j]
-            r[w] = drows[j]
-            j += 1
-        w += 1
-    return v, r
-
-
 # --------------------------------------------------------------------------------------------
 # N-D k-vector (Arnas, Leake & Mortari 2020): a linear cell map per dimension, rows by cell
 
@@ -644,30 +621,73 @@ def nd_cells(coords, glo, ginv, nc):
 
 
 @njit(cache=True, nogil=True)
-def nd_build(coords, rws, cell, n_cells, slack, svals_dtype):
-    """Counting sort of the points by cell into slots with ``slack`` free slots after each
-    cell's points: ``cell_start`` (n_cells + 1), slot rows (-1 = free) and the coordinates in
-    slot order (``svals``, (slots, D) of ``svals_dtype``)."""
-    n = coords.shape[0]
-    dim = coords.shape[1]
+def nd_starts(cell, n_cells, slack):
+    """``cell_start`` (n_cells + 1, int32) of a counting sort of the points by cell with
+    ``slack`` free slots after each cell's points (the last entry is the number of slots)."""
     start = np.zeros(n_cells + 1, dtype=np.int32)
-    for i in range(n):
+    for i in range(cell.shape[0]):
         start[cell[i] + 1] += 1
     for c in range(n_cells):
         start[c + 1] += start[c] + slack
-    total = start[n_cells]
-    fill = start[:n_cells].copy()
-    srows = np.full(total, -1, dtype=np.int32)
-    # free slots' coordinates are never read (their row is -1): no need to zero them
-    svals = np.empty((total, dim), dtype=svals_dtype)
+    return start
+
+
+_FILL_BLOCK_SLOTS = 4096  # slots per block of nd_fill's second pass: 64 KB of 16-byte slots
+
+
+@njit(cache=True, nogil=True)
+def nd_fill(coords, rws, cell, start, srows, svals):
+    """Put the points into the slots of their cells (after :func:`nd_starts`): slot rows
+    (``srows``, -1 = free) and the coordinates in slot order (``svals``, (slots, D)).
+    Free slots' coordinates are never read (their row is -1), so they are not written.
+
+    Two passes, so that no write goes to a random place in memory: the points (cell, row,
+    coordinates) are first partitioned by block of consecutive cells holding about
+    ``_FILL_BLOCK_SLOTS`` slots (a counting sort with one sequential write stream per block),
+    then each block is scattered into its slots, which stay in cache. A direct scatter took
+    two cache misses per point (the cell's fill count and its slot): about 100 ns a point at
+    2 * 10^6 points. Both passes are stable, so each cell holds its points in input order.
+    """
+    n = coords.shape[0]
+    dim = coords.shape[1]
+    n_cells = start.shape[0] - 1
+    # blocks of 2**shift consecutive cells
+    per_cell = max(1.0, srows.shape[0] / max(n_cells, 1))
+    shift = 0
+    while (1 << (shift + 1)) * per_cell <= _FILL_BLOCK_SLOTS:
+        shift += 1
+    n_blk = ((n_cells - 1) >> shift) + 1
+    bstart = np.zeros(n_blk + 1, dtype=np.int64)
+    for i in range(n):
+        bstart[(cell[i] >> shift) + 1] += 1
+    for b in range(n_blk):
+        bstart[b + 1] += bstart[b]
+    pos = bstart[:n_blk].copy()
+    tcell = np.empty(n, dtype=np.int64)
+    trow = np.empty(n, dtype=np.int32)
+    tval = np.empty((n, dim), dtype=svals.dtype)
     for i in range(n):
         c = cell[i]
-        s = fill[c]
-        fill[c] += 1
-        srows[s] = rws[i]
+        b = c >> shift
+        k = pos[b]
+        pos[b] = k + 1
+        tcell[k] = c
+        trow[k] = rws[i]
         for d in range(dim):
-            svals[s, d] = coords[i, d]
-    return start, srows, svals
+            tval[k, d] = coords[i, d]
+    fill = start[:n_cells].copy()
+    for b in range(n_blk):
+        for k in range(bstart[b], bstart[b + 1]):
+            c = tcell[k]
+            s = fill[c]
+            fill[c] = s + 1
+            srows[s] = trow[k]
+            for d in range(dim):
+                svals[s, d] = tval[k, d]
+        # then the block's free slots, while its slots are in cache
+        for c in range(b << shift, min((b + 1) << shift, n_cells)):
+            for s in range(fill[c], start[c + 1]):
+                srows[s] = -1
 
 
 @njit(cache=True, inline="always")
@@ -844,19 +864,43 @@ def nd_estimate_one(dims, glo, ginv, nc, cell_load, lo, hi):
     return cells * (cell_load + 1.0)
 
 
-@njit(cache=True)
-def nd_insert(start, srows, svals, ohead, orow, onext, ovals, n_ovf, cell, rws, coords):
-    """Put new points into a free slot of their cell, or chain them into the overflow pool
-    of the cell when it has none (the pool must have room for every point). Returns the new
-    pool length.
+@njit(cache=True, nogil=True)
+def nd_insert(
+    start, srows, svals, ohead, orow, onext, ovals, n_ovf, glo, ghi, ginv, nc, values, dims, rws
+):  # fmt: skip
+    """Insert points ``values[i, dims]`` with rows ``rws[i]`` into the N-D index: each into a
+    free slot of its cell, or chained into the overflow pool of the cell when it has none
+    (the pool must have room for every point). ``values`` is (b, m) and ``dims`` the columns
+    of the index, so the Store's rows go in without a copy of their coordinates.
 
-    In passes over the batch (the cell starts, then the slots, then the coordinates): each
-    pass's memory reads are independent of one another, so the processor keeps many cache
-    misses in flight instead of one chain of dependent misses per point (about twice as fast
-    at 10^6 cells).
+    Returns the new pool length, or -1 with nothing changed when a point lies outside the
+    grid's box ``[glo, ghi]`` (the caller then rebuilds, section IV.F).
+
+    In passes over the batch (the box and cells, the cell starts, then the slots, then the
+    coordinates): each pass's memory reads are independent of one another, so the processor
+    keeps many cache misses in flight instead of one chain of dependent misses per point
+    (about twice as fast at 10^6 cells).
     """
     b = rws.shape[0]
-    dim = coords.shape[1]
+    dim = dims.shape[0]
+    cell = np.empty(b, dtype=np.int64)
+    for i in range(b):
+        c = 0
+        for d in range(dim):
+            x = values[i, dims[d]]
+            if not (x >= glo[d] and x <= ghi[d]):
+                return -1
+            t = (x - glo[d]) * ginv[d]
+            if not t >= 0.0:  # as nd_cells (an overflowing extent has ginv 0: inf * 0)
+                cd = 0
+            elif t >= nc[d]:
+                cd = nc[d] - 1
+            else:
+                cd = int(t)
+                if cd >= nc[d]:
+                    cd = nc[d] - 1
+            c = c * nc[d] + cd
+        cell[i] = c
     s0 = np.empty(b, dtype=np.int64)
     s1 = np.empty(b, dtype=np.int64)
     for i in range(b):
@@ -877,13 +921,13 @@ def nd_insert(start, srows, svals, ohead, orow, onext, ovals, n_ovf, cell, rws, 
         w = slot[i]
         if w >= 0:
             for d in range(dim):
-                svals[w, d] = coords[i, d]
+                svals[w, d] = values[i, dims[d]]
             continue
         c = cell[i]
         h = n_ovf
         orow[h] = rws[i]
         for d in range(dim):
-            ovals[h, d] = coords[i, d]
+            ovals[h, d] = values[i, dims[d]]
         onext[h] = ohead[c]
         ohead[c] = h
         n_ovf += 1
@@ -1319,52 +1363,50 @@ def view_search_many(ys, rows, k, mq, values, ids, lo, hi, bounded):
 
 
 @njit(cache=True, nogil=True)
-def kv_fold(ys, rows, dys, drows, doff):
-    """Every live (key, row) of the static part and of every sorted run ``dys[doff[i]:
-    doff[i + 1]]``, sorted by key: one k-way merge (the fold of a 1-D index; ties: the
-    static part first, then the runs in order). Keys keep the dtype of ``ys``."""
-    n_runs = doff.shape[0] - 1
-    k = n_runs + 1
-    pos = np.empty(k, dtype=np.int64)
-    end = np.empty(k, dtype=np.int64)
-    pos[0] = 0
-    end[0] = ys.shape[0]
-    for u in range(n_runs):
-        pos[u + 1] = doff[u]
-        end[u + 1] = doff[u + 1]
+def kv_fold(ys, rows, dys, drows, s, e):
+    """Every live (key, row) of the static part and of the sorted run ``dys[s:e]``, sorted by
+    key (ties: the static part first): the last step of the fold of a 1-D index, after its
+    runs were merged into one. Keys keep the dtype of ``ys``.
+
+    Branch-free: each step writes the smaller head and advances the output only when its row
+    is live (tombstones, row -1, are overwritten by the next entry), so the loop has no
+    data-dependent branch to mispredict; the k-way merge of every run at once that this
+    replaces took a quarter longer at 2.1 * 10^6 entries (docs/kvdb.md).
+    """
     live = 0
     for i in range(ys.shape[0]):
-        if rows[i] >= 0:
-            live += 1
-    for i in range(doff[0], doff[n_runs]):
-        if drows[i] >= 0:
-            live += 1
-    v = np.empty(live, dtype=ys.dtype)
-    r = np.empty(live, dtype=np.int32)
+        live += rows[i] >= 0
+    for i in range(s, e):
+        live += drows[i] >= 0
+    v = np.empty(live + 1, dtype=ys.dtype)  # one spare slot: a trailing tombstone's write
+    r = np.empty(live + 1, dtype=np.int32)
+    n = ys.shape[0]
+    i = 0
+    j = s
     w = 0
-    while w < live:
-        best = -1
-        bk = ys[0] if ys.shape[0] else dys[0]
-        for s in range(k):
-            # skip tombstones at the head of source s
-            if s == 0:
-                while pos[0] < end[0] and rows[pos[0]] < 0:
-                    pos[0] += 1
-                if pos[0] < end[0] and (best < 0 or ys[pos[0]] < bk):
-                    best = 0
-                    bk = ys[pos[0]]
-            else:
-                while pos[s] < end[s] and drows[pos[s]] < 0:
-                    pos[s] += 1
-                if pos[s] < end[s] and (best < 0 or dys[pos[s]] < bk):
-                    best = s
-                    bk = dys[pos[s]]
-        p = pos[best]
-        v[w] = bk
-        r[w] = rows[p] if best == 0 else drows[p]
-        pos[best] = p + 1
-        w += 1
-    return v, r
+    while i < n and j < e:
+        x = ys[i]
+        y = dys[j]
+        take = y < x
+        row = drows[j] if take else rows[i]
+        v[w] = y if take else x
+        r[w] = row
+        w += row >= 0
+        j += take
+        i += 1 - take
+    while i < n:
+        row = rows[i]
+        v[w] = ys[i]
+        r[w] = row
+        w += row >= 0
+        i += 1
+    while j < e:
+        row = drows[j]
+        v[w] = dys[j]
+        r[w] = row
+        w += row >= 0
+        j += 1
+    return v[:live], r[:live]
 
 
 @njit(cache=True, nogil=True)

@@ -58,7 +58,17 @@ _L0_CAP = 32
 _L0_LOAD = 32
 _L0_MAX_BUCKETS = 16384
 _MAX_RUNS = 6  # sorted runs kept before the newest are merged
-_EMPTY_KEYS = {"float32": np.empty(0, np.float32), "float64": np.empty(0, np.float64)}
+# a level-0 slot holds its key and row side by side: an insert then writes one cache line,
+# not two (about 20 % of the level-0 insert at 6 x 4 MB of buckets); the kernels take the two
+# fields as strided views
+_SLOT = {
+    "float32": np.dtype([("k", np.float32), ("r", np.int32)]),
+    "float64": np.dtype([("k", np.float64), ("r", np.int32)], align=True),
+}
+# before the first insert: two never-used slots (bcnt is empty, so no kernel reads them),
+# so that the field views are strided like allocated ones; an empty (or one-slot) view is
+# contiguous and numba would compile every kernel a second time for that layout
+_EMPTY_SLOTS = {name: np.zeros(2, dt) for name, dt in _SLOT.items()}
 _EMPTY_ROWS = np.empty(0, np.int32)
 
 
@@ -215,8 +225,9 @@ class KVector:
         while nb < _L0_MAX_BUCKETS and nb * _L0_LOAD < self.n_old:
             nb *= 2
         self._l0_buckets = nb
-        self.bkeys = _EMPTY_KEYS[np.dtype(kd).name]
-        self.brows = _EMPTY_ROWS
+        self._bslots = _EMPTY_SLOTS[np.dtype(kd).name]
+        self.bkeys = self._bslots["k"]
+        self.brows = self._bslots["r"]
         self.bcnt = _EMPTY_ROWS
         span = self.y_max - self.y_min
         self.bq0 = float(self.y_min)
@@ -238,11 +249,15 @@ class KVector:
         self._build(v, r, presorted=True)
 
     def _collect(self) -> tuple[np.ndarray, np.ndarray]:
-        # every live (key, row), sorted: flush level 0 into a run, then one k-way merge of
-        # the static part and every run (merging the runs pairwise first moved each entry of
-        # the newer runs several times)
+        # every live (key, row), sorted: flush level 0 into a run, merge the runs into one
+        # (newest first: they shrink geometrically towards the newest, so the small ones move
+        # most), then one branch-free merge with the static part. The k-way merge of every
+        # part at once moved each entry once but compared k heads per entry: 25 % slower.
         self._flush_l0(cascade=False)
-        return K.kv_fold(self.ys, self.rows, self.dys, self.drows, self.doff)
+        while self.n_runs > 1:
+            self._merge_top()
+        e = int(self.doff[-1])
+        return K.kv_fold(self.ys, self.rows, self.dys, self.drows, int(self.doff[0]), e)
 
     def _ensure_runs(self, extra: int) -> None:
         need = int(self.doff[-1]) + extra
@@ -308,7 +323,7 @@ class KVector:
             a.nbytes
             for a in (
                 self.ys, self.rows, self.k, self.dys, self.drows, self.doff, self._tk, self._tr,
-                self.bkeys, self.brows, self.bcnt,
+                self._bslots, self.bcnt,
             )
         )  # fmt: skip
 
@@ -391,8 +406,9 @@ class KVector:
         keys = np.ascontiguousarray(v, dtype=np.float64)  # rounded to the keys in the kernel
         if self.bcnt.shape[0] == 0:
             nb = self._l0_buckets
-            self.bkeys = np.empty(nb * _L0_CAP, dtype=self.key_dtype)
-            self.brows = np.empty(nb * _L0_CAP, dtype=np.int32)
+            self._bslots = np.empty(nb * _L0_CAP, dtype=_SLOT[np.dtype(self.key_dtype).name])
+            self.bkeys = self._bslots["k"]
+            self.brows = self._bslots["r"]
             self.bcnt = np.zeros(nb, dtype=np.int32)
         n = keys.shape[0]
         i = 0
