@@ -61,12 +61,10 @@ def test_run_with_a_bad_mission_leaves_the_folder_alone(tmp_path, capsys) -> Non
     rc = cli_main(["run", "--source", "synthetic:0", "--out", str(out), "--mission", str(f)])
     assert rc == 2 and not out.exists()
     assert "unknown task type" in capsys.readouterr().err
-    g = tmp_path / "good.toml"
-    g.write_text(GOOD)
-    rc = cli_main(["run", "--source", "synthetic:0", "--out", str(out), "--mission", str(g),
+    rc = cli_main(["run", "--source", "synthetic:0", "--out", str(out), "--mission", str(f),
                    "--mode", "realtime"])  # fmt: skip
-    assert rc == 2 and not out.exists()
-    assert "lockstep only" in capsys.readouterr().err
+    assert rc == 2 and not out.exists()  # realtime checks the file before DIR is touched too
+    assert "unknown task type" in capsys.readouterr().err
 
 
 def test_demo_mission_writes_the_top_view(tmp_path, capsys) -> None:

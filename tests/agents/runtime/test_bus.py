@@ -84,6 +84,7 @@ def test_key_expr_builds_every_topic():
         "FEATURES": "imaging/features",
         "MATCHES": "match/matches",
         "STATE": "slam/state",
+        "CORRECTION": "slam/correction",
         "BUFFER": "kvdb/buffer",
         "QUERY": "kvdb/query",
         "GOAL": "planning/goal",

@@ -329,7 +329,7 @@ def _i64(*values: int) -> bytes:
         (_r(0, error="e" * 4097), False),
         (_r(0, error="e" * 4096), True),
         (_r(truncated=1), False),
-        (_r(kinds={"data": b"\x01\x02"}), False),  # code 2: no such kind
+        (_r(kinds={"data": b"\x01\x03"}), False),  # code 3: no such kind
         (_r(kinds={"data": b"\x01"}), False),
         (_r(kinds=["prism", "ellipsoid"]), False),  # names: version 1's form
         (_r(kinds={"dtype": "int64", "data": _i64(0, 1)}), False),  # lossy: refused
@@ -381,7 +381,7 @@ def test_from_table_equals_the_model_and_hands_the_arrays_over() -> None:
         (0, np.array([1, -2, 3, 4, 5, 6, 7]), "expected values >= 0"),
         (2, np.array([0, 0, 0, -1, 0, 0, 0]), "expected values >= 0"),
         (1, ["prism"] * 6 + ["cube"], "kinds"),
-        (1, np.array([0, 1, 0, 1, 0, 1, 2], np.int8), "kinds"),
+        (1, np.array([0, 1, 0, 1, 0, 1, 3], np.int8), "kinds"),
         (1, np.array([0, 1, 0, 1, 0, 1, -1], np.int8), "kinds"),
         (3, ["x", "x", "y"], "duplicates"),
         (3, ["x", "y", "bad name"], "metric_names"),

@@ -279,9 +279,10 @@ def test_niceness_is_validated_and_only_the_query_agent_yields_by_default():
     from cans.config import CansConfig, ConfigError, load_config
 
     # the pipeline at full priority; range queries from outside get what it leaves
-    # (measured under a query flood, docs/realtime.md), and the optional viewer yields too
+    # (measured under a query flood, docs/realtime.md); the optional viewer and loop closer
+    # (off the frame path) yield too
     nices = {n: a.nice for n, a in CansConfig().launch.agents.items()}
-    assert nices.pop("query") == 19 and nices.pop("viz") == 10
+    assert nices.pop("query") == 19 and nices.pop("viz") == 10 and nices.pop("loop") == 10
     assert set(nices.values()) == {0}
     assert load_config(None, ["launch.agents.query.nice=10"]).launch.agents["query"].nice == 10
     with pytest.raises(ConfigError, match="nice"):
