@@ -822,7 +822,10 @@ class Store:
         self._sigmas[r0 : r0 + n] = s
         self._ids[r0 : r0 + n] = ids
         self._kinds[r0 : r0 + n] = kc
-        self._n_areas += int((kc == _KIND_CODE["area"]).sum())
+        # kc is one code (a single kind given as a str) or one per row
+        self._n_areas += int(np.count_nonzero(kc == _KIND_CODE["area"])) * (
+            n if np.ndim(kc) == 0 else 1
+        )
         self._n_obs[r0 : r0 + n] = no
         self._last_seen[r0 : r0 + n] = ls
         self._alive[r0 : r0 + n] = True
