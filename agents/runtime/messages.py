@@ -678,6 +678,14 @@ class ImuMsg(BaseMessage):
 # --------------------------------------------------------------------------------------------
 
 
+def _unit_quaternion(q: np.ndarray) -> np.ndarray:
+    """``q`` when its norm is within 1 % of 1 (a validator's body)."""
+    n = math.hypot(*q.tolist())
+    if not 0.99 < n < 1.01:
+        raise ValueError(f"expected a unit quaternion, got norm {n:.4f}")
+    return q
+
+
 class FeatureRecord(BaseRecord):
     """One feature, field for field :class:`cans.imaging.features.Feature`.
 
@@ -699,10 +707,7 @@ class FeatureRecord(BaseRecord):
     @field_validator("quat_xyzw")
     @classmethod
     def _unit(cls, q: np.ndarray) -> np.ndarray:
-        n = math.hypot(*q.tolist())
-        if not 0.99 < n < 1.01:
-            raise ValueError(f"expected a unit quaternion, got norm {n:.4f}")
-        return q
+        return _unit_quaternion(q)
 
     @classmethod
     def from_feature(cls, f: Feature) -> FeatureRecord:
@@ -842,10 +847,7 @@ class SlamStateMsg(BaseMessage):
     @field_validator("quat_xyzw", "correction_quat_xyzw")
     @classmethod
     def _unit(cls, q: np.ndarray) -> np.ndarray:
-        n = math.hypot(*q.tolist())
-        if not 0.99 < n < 1.01:
-            raise ValueError(f"expected a unit quaternion, got norm {n:.4f}")
-        return q
+        return _unit_quaternion(q)
 
 
 class SlamCorrectionMsg(BaseMessage):
@@ -867,10 +869,7 @@ class SlamCorrectionMsg(BaseMessage):
     @field_validator("quat_xyzw")
     @classmethod
     def _unit(cls, q: np.ndarray) -> np.ndarray:
-        n = math.hypot(*q.tolist())
-        if not 0.99 < n < 1.01:
-            raise ValueError(f"expected a unit quaternion, got norm {n:.4f}")
-        return q
+        return _unit_quaternion(q)
 
 
 class BufferEntry(BaseRecord):
