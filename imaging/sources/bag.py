@@ -153,7 +153,21 @@ class _AnyBackend:
         self._reader.close()
 
 
-class _Ros1Scan:
+class _Scan:
+    """A bag read record by record by the subclass's ``_scan()`` (topic, type, time, bytes),
+    up to its first damaged record."""
+
+    def messages(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
+        wanted = set(topics)
+        for topic, _msgtype, t_ns, raw in self._scan():
+            if topic in wanted:
+                yield topic, int(t_ns), raw
+
+    def close(self) -> None:
+        pass
+
+
+class _Ros1Scan(_Scan):
     """A ROS 1 bag read record by record from the start (no index needed), up to the first
     damaged record: what a bag cut short by a crash or a full disk still holds."""
 
@@ -220,20 +234,11 @@ class _Ros1Scan:
                     self.good_end = bio.tell()
                 yield from out
 
-    def messages(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
-        wanted = set(topics)
-        for topic, _msgtype, t_ns, raw in self._scan():
-            if topic in wanted:
-                yield topic, int(t_ns), raw
-
     def deserialize(self, raw: bytes, msgtype: str) -> Any:
         return self._ts.deserialize_ros1(raw, msgtype)
 
-    def close(self) -> None:
-        pass
 
-
-class _McapScan:
+class _McapScan(_Scan):
     """An MCAP file read record by record from the start (no summary or footer needed), up
     to the first damaged record."""
 
@@ -322,20 +327,11 @@ class _McapScan:
                         self.good_end = bio.tell()
                     return
 
-    def messages(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
-        wanted = set(topics)
-        for topic, _msgtype, t_ns, raw in self._scan():
-            if topic in wanted:
-                yield topic, int(t_ns), raw
-
     def deserialize(self, raw: bytes, msgtype: str) -> Any:
         return self._ts.deserialize_cdr(raw, msgtype)
 
-    def close(self) -> None:
-        pass
 
-
-class _Db3Scan:
+class _Db3Scan(_Scan):
     """A ROS 2 SQLite bag (``.db3``) read row by row in insertion order, up to the first
     damaged page: what a bag cut short by a crash or a full disk still holds.
 
@@ -398,17 +394,8 @@ class _Db3Scan:
             if record_damage:
                 self._good_rows = n
 
-    def messages(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
-        wanted = set(topics)
-        for topic, _msgtype, t_ns, raw in self._scan():
-            if topic in wanted:
-                yield topic, int(t_ns), raw
-
     def deserialize(self, raw: bytes, msgtype: str) -> Any:
         return self._ts.deserialize_cdr(raw, msgtype)
-
-    def close(self) -> None:
-        pass
 
 
 def _open_backend(path: Path):
