@@ -22,6 +22,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cans.agents.runtime.lockstep import run_lockstep
+from cans.agents.runtime.run_folder import loop_segments
 from cans.config import CansConfig
 from cans.slam.evaluation import (
     Trajectory,
@@ -69,7 +70,7 @@ def _plots(out: Path, gt: Trajectory, est: Trajectory, R, t, map_doc, objects) -
         on = read_tum_trajectory(online)
         on_p = on.positions_m @ R.T + t
         ax.plot(on_p[:, 0], on_p[:, 1], ":", color="grey", lw=1, label="online (before closures)")
-    loops = _loop_segments(out / "loops.jsonl", est)
+    loops = loop_segments(out / "loops.jsonl", est)[0]
     for k, (a, b) in enumerate(loops):
         ab = np.array([a, b]) @ R.T + t
         ax.plot(ab[:, 0], ab[:, 1], "-", color="tab:green", lw=1.5,
@@ -113,20 +114,6 @@ def _plots(out: Path, gt: Trajectory, est: Trajectory, R, t, map_doc, objects) -
     fig.tight_layout()
     fig.savefig(out / "demo_states.png", dpi=100)
     plt.close(fig)
-
-
-def _loop_segments(path: Path, est: Trajectory) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The closures of ``loops.jsonl`` as (closing keyframe, anchor) positions of ``est``."""
-    if not path.is_file():
-        return []
-    index = {round(float(t), 6): i for i, t in enumerate(est.stamps_s)}
-    segs = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        rec = json.loads(line)
-        a, b = index.get(rec.get("stamp_s")), index.get(rec.get("anchor_stamp_s"))
-        if a is not None and b is not None:
-            segs.append((est.positions_m[a], est.positions_m[b]))
-    return segs
 
 
 def _timing_plot(out: Path) -> None:
@@ -208,6 +195,6 @@ def run_demo(
     if (out / "trajectory_online.tum").is_file():
         on = evaluate_trajectories(gt, read_tum_trajectory(out / "trajectory_online.tum"))
         result["online_ate_rmse_cm"] = round(on.ate_rmse_m * 100, 3)
-        result["loop_closures"] = len(_loop_segments(out / "loops.jsonl", est))
+        result["loop_closures"] = len(loop_segments(out / "loops.jsonl", est)[0])
     (out / "demo.json").write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
     return result

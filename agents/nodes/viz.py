@@ -583,28 +583,10 @@ def log_run_folder(
 
 def _log_loops(log: RunLogger, path: Path, est: Any) -> int:
     """``loops.jsonl``'s closures as segments between the two keyframes' poses in the run's
-    (corrected) trajectory, found by stamp; records without both stamps are skipped."""
-    if not path.is_file() or not len(est):
-        return 0
-    stamps = np.asarray(est.stamps_s, dtype=np.float64)
+    (corrected) trajectory (:func:`cans.agents.runtime.run_folder.loop_segments`)."""
+    from cans.agents.runtime.run_folder import loop_segments
 
-    def at(t: Any) -> np.ndarray | None:
-        if not isinstance(t, int | float) or not np.isfinite(t):
-            return None
-        i = int(np.argmin(np.abs(stamps - float(t))))
-        return est.positions_m[i] if abs(stamps[i] - float(t)) < 1e-3 else None
-
-    segs, labels = [], []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            rec = json.loads(line)
-            a, b = at(rec["stamp_s"]), at(rec["anchor_stamp_s"])
-            label = f"{int(rec['key'])}→{int(rec['anchor'])}"
-        except (ValueError, KeyError, TypeError):
-            continue
-        if a is not None and b is not None:
-            segs.append((a, b))
-            labels.append(label)
+    segs, labels = loop_segments(path, est)
     log.log_loop_closures(segs, labels)
     return len(segs)
 

@@ -43,6 +43,7 @@ __all__ = [
     "CsvAppender",
     "TrajectoryWriter",
     "append_jsonl",
+    "loop_segments",
     "merge_timing_logs",
     "open_features_file",
     "prepare_run_dir",
@@ -216,6 +217,36 @@ def append_jsonl(out_dir: str | Path, name: str, records: Iterable[dict[str, Any
         return
     with open(Path(out_dir) / name, "a", encoding="utf-8") as fh:
         fh.write("\n".join(lines) + "\n")
+
+
+def loop_segments(path: str | Path, trajectory: Any) -> tuple[list[tuple[Any, Any]], list[str]]:
+    """``loops.jsonl``'s closures as (closing keyframe, anchor) positions in ``trajectory`` (a
+    :class:`~cans.slam.evaluation.Trajectory`, found by stamp within 1 ms), with a
+    ``"key→anchor"`` label each; malformed records and stamps without a pose are skipped.
+    ``([], [])`` without the file."""
+    path = Path(path)
+    if not path.is_file() or not len(trajectory):
+        return [], []
+    stamps = np.asarray(trajectory.stamps_s, dtype=np.float64)
+
+    def at(t: Any) -> Any:
+        if not isinstance(t, int | float) or not np.isfinite(t):
+            return None
+        i = int(np.argmin(np.abs(stamps - float(t))))
+        return trajectory.positions_m[i] if abs(stamps[i] - float(t)) < 1e-3 else None
+
+    segs, labels = [], []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            rec = json.loads(line)
+            a, b = at(rec["stamp_s"]), at(rec["anchor_stamp_s"])
+            label = f"{int(rec['key'])}→{int(rec['anchor'])}"
+        except (ValueError, KeyError, TypeError):
+            continue
+        if a is not None and b is not None:
+            segs.append((a, b))
+            labels.append(label)
+    return segs, labels
 
 
 def write_summary(out_dir: str | Path, summary: dict[str, Any]) -> Path:
