@@ -989,8 +989,7 @@ def with_mission_agent(config: CansConfig, mission: Any) -> CansConfig:
     spec = config.launch.agents.get("mission")
     if spec is None:
         raise ConfigError("--mission: the manifest has no 'mission' agent (launch.agents)")
-    agents = {**config.launch.agents, "mission": spec.model_copy(update={"enabled": True})}
-    return config.model_copy(update={"launch": config.launch.model_copy(update={"agents": agents})})
+    return _enable_agent(config, "mission")
 
 
 def with_loop_agent(config: CansConfig) -> CansConfig:
@@ -999,7 +998,13 @@ def with_loop_agent(config: CansConfig) -> CansConfig:
     spec = config.launch.agents.get("loop")
     if not config.slam.loop_closure or spec is None or spec.enabled:
         return config
-    agents = {**config.launch.agents, "loop": spec.model_copy(update={"enabled": True})}
+    return _enable_agent(config, "loop")
+
+
+def _enable_agent(config: CansConfig, name: str) -> CansConfig:
+    """``config`` with the manifest's agent ``name`` (present) enabled."""
+    spec = config.launch.agents[name].model_copy(update={"enabled": True})
+    agents = {**config.launch.agents, name: spec}
     return config.model_copy(update={"launch": config.launch.model_copy(update={"agents": agents})})
 
 
